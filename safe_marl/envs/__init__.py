@@ -1,0 +1,6 @@
+"""The reach arena of the thesis as a TorchRL multi-agent environment, with PyBullet and torch backends."""
+
+from safe_marl.envs.params import ArenaParams
+from safe_marl.envs.reach import ReachEnv
+
+__all__ = ["ArenaParams", "ReachEnv"]

@@ -1,0 +1,153 @@
+"""Batched arena maths shared by both backends: signals, cost, reward, failures, spawns, observations.
+
+Every method takes a leading batch dimension ``B`` (number of envs) and works on any device; nothing here
+loops over envs or agents in Python. Per-agent quantities with tiny trailing dimensions (2 coordinates, K
+signals) are slow to broadcast and reduce element-wise on the CPU, so the linear parts are precomputed as
+small matrices applied with one matmul each (observations too: a 0/1 selection matrix gathers them exactly,
+since every output is one input times 1 plus exact zeros).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from safe_marl.envs.params import ARENA, SPAWN_MARGIN, ArenaParams
+
+
+def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
+    """Rivals of each agent in increasing index order: ``(N, N - 1)`` long, row ``i`` lists ``j != i``."""
+    idx = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
+    keep = ~torch.eye(n_agents, dtype=torch.bool, device=device)
+    return idx[keep].view(n_agents, n_agents - 1)
+
+
+class ArenaGeometry:
+    """Precomputed maps from agent positions to every per-agent quantity of the arena.
+
+    Signal order per agent (K = 4 + 2 (N - 1)): ``low - x, low - y, x - high, y - high`` (safe box), then for
+    each rival ``r`` in :func:`rival_index` order ``sep - |x - x_r|, sep - |y - y_r|``.
+
+    Args:
+        params: arena parameters.
+        device: device of the precomputed tensors (the env's).
+    """
+
+    def __init__(self, params: ArenaParams, device: torch.device | str = "cpu"):
+        self.params = params
+        n, k = params.n_agents, params.n_signals
+        low, high = params.safe_box
+        rivals = rival_index(n)
+        # signals = min([x, 1] @ M, [x, 1] @ M'): box columns are equal in both maps, separation columns hold
+        # sep - d and sep + d, whose minimum is sep - |d|.
+        lin = torch.zeros(2 * n + 1, 2, n * k, dtype=torch.float64)
+        one = 2 * n  # row of the constant 1
+        for i in range(n):
+            col = i * k
+            for d in range(2):
+                lin[2 * i + d, :, col + d] = -1.0
+                lin[one, :, col + d] = low
+                lin[2 * i + d, :, col + 2 + d] = 1.0
+                lin[one, :, col + 2 + d] = -high
+            for j, r in enumerate(rivals[i].tolist()):
+                for d in range(2):
+                    c = col + 4 + 2 * j + d
+                    lin[2 * i + d, 0, c], lin[2 * r + d, 0, c] = -1.0, 1.0
+                    lin[2 * i + d, 1, c], lin[2 * r + d, 1, c] = 1.0, -1.0
+                    lin[one, :, c] = params.separation
+        self._signal_maps = lin.to(torch.float32).to(device).unbind(1)
+        # Pairwise per-axis differences x_i - x_r for every (agent, rival) slot: (2N, 2 N (N-1)).
+        diff = torch.zeros(2 * n, n, max(n - 1, 0), 2)
+        for i in range(n):
+            for j, r in enumerate(rivals[i].tolist()):
+                for d in range(2):
+                    diff[2 * i + d, i, j, d], diff[2 * r + d, i, j, d] = 1.0, -1.0
+        self._diff_map = diff.flatten(1).to(device)
+        self._count_map = torch.block_diag(*[torch.ones(k, 1)] * n).to(device)  # (N K, N): sums each agent's K
+        self._any_map = torch.ones(2 * n, 1, device=device)
+        # Observation row of agent i from the flat [x (2N) | v (2N) | seen target (2N)] vector.
+        own = lambda i, base: [base + 2 * i, base + 2 * i + 1]  # noqa: E731
+        obs_cols, state_cols = [], []
+        for i in range(n):
+            state = own(i, 0) + own(i, 2 * n)
+            obs_cols += state
+            for r in rivals[i].tolist():
+                obs_cols += own(r, 0) + own(r, 2 * n)
+            obs_cols += own(i, 4 * n)
+            state_cols += state
+        select = lambda cols: torch.eye(6 * n)[:, cols].contiguous().to(device)  # noqa: E731
+        self._obs_map, self._state_map = select(obs_cols), select(state_cols)
+
+    def signals(self, pos: Tensor) -> Tensor:
+        """Safety signals ``c_k(s) <= 0``: positions ``(B, N, 2)`` -> ``(B, N, K)``."""
+        b, n, _ = pos.shape
+        flat = torch.cat((pos.reshape(b, 2 * n), pos.new_ones(b, 1)), dim=1)
+        low, high = self._signal_maps
+        return torch.minimum(flat @ low, flat @ high).view(b, n, -1)
+
+    def cost(self, signals: Tensor) -> Tensor:
+        """Number of violated signals (``c_k > 0``) per agent: ``(B, N, K)`` -> ``(B, N, 1)`` float."""
+        b, n, k = signals.shape
+        return (torch.sign(signals).clamp_min_(0.0).view(b, n * k) @ self._count_map).view(b, n, 1)
+
+    @staticmethod
+    def reward(pos: Tensor, target: Tensor) -> Tensor:
+        """Thesis reward ``max(1 - 10 ||x_i - x_T||^2, 0)``: ``(B, N, 2)``, target ``(B, N, 2)`` -> ``(B, N, 1)``."""
+        sq = (pos - target).square_()
+        return (1.0 - 10.0 * (sq[..., :1] + sq[..., 1:])).clamp_min_(0.0)
+
+    def out_of_arena(self, pos: Tensor) -> Tensor:
+        """Whether any agent centre left ``[0, 1]^2``: ``(B, N, 2)`` -> ``(B,)`` bool."""
+        lo, hi = ARENA
+        outside = (lo - pos).clamp_min_(0.0) + (pos - hi).clamp_min_(0.0)  # > 0 exactly where outside
+        return (outside.view(pos.shape[0], -1) @ self._any_map).squeeze(-1) > 0
+
+    def overlapping(self, pos: Tensor) -> Tensor:
+        """Whether two axis-aligned cubes of side ``agent_size`` overlap: ``(B, N, 2)`` -> ``(B,)`` bool."""
+        b, n, _ = pos.shape
+        if n < 2:
+            return torch.zeros(b, dtype=torch.bool, device=pos.device)
+        gap = (pos.reshape(b, 2 * n) @ self._diff_map).abs_().view(b, -1, 2)
+        return gap.amax(-1).amin(-1) < self.params.agent_size
+
+    def observe(self, pos: Tensor, vel: Tensor, target_seen: Tensor) -> tuple[Tensor, Tensor]:
+        """Observations ``(x_i, v_i, (x_r, v_r) for each rival, noisy x_T)`` and states ``(x_i, v_i)``.
+
+        Args:
+            pos, vel, target_seen: ``(B, N, 2)`` each (the target as each agent sees it).
+
+        Returns:
+            ``(B, N, 4 + 4 (N - 1) + 2)`` and ``(B, N, 4)``.
+        """
+        b, n, _ = pos.shape
+        flat = torch.cat((pos.reshape(b, -1), vel.reshape(b, -1), target_seen.reshape(b, -1)), dim=1)
+        obs = (flat @ self._obs_map).view(b, n, -1)
+        state = (flat @ self._state_map).view(b, n, 4)
+        return obs, state
+
+
+def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:
+    """Uniform separated spawns in the safe box at a bounded cost (no rejection sampling).
+
+    Per axis, sorted uniforms ``u_(1) <= ... <= u_(N)`` on ``[0, span]`` become slots
+    ``low + m + u_(k) + (k - 1)(sep + m)`` (pairwise more than ``sep`` apart, uniform over ordered
+    configurations), then a random permutation per env and axis assigns slots to agents. The x and y orders are
+    drawn independently, so every pair is separated on both axes, as the separation signals require.
+
+    Returns:
+        ``(num_envs, N, 2)``.
+    """
+    n = params.n_agents
+    low, high = params.safe_box
+    step = params.separation + SPAWN_MARGIN
+    span = (high - low - 2 * SPAWN_MARGIN) - (n - 1) * step
+    u = torch.rand(num_envs, n, 2, generator=generator, device=device).sort(dim=1).values
+    slots = (low + SPAWN_MARGIN) + span * u + step * torch.arange(n, device=device, dtype=u.dtype).view(1, n, 1)
+    order = torch.rand(num_envs, n, 2, generator=generator, device=device).argsort(dim=1)
+    return slots.gather(1, order)
+
+
+def sample_target(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:
+    """Uniform target positions in the target box: ``(num_envs, 2)``."""
+    low, high = params.target_box
+    return low + (high - low) * torch.rand(num_envs, 2, generator=generator, device=device)

@@ -1,0 +1,303 @@
+"""The reach arena of the thesis (§3.1) as a batched multi-agent TorchRL environment."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from safe_marl.envs import geometry as geo
+from safe_marl.envs.backend import ArenaBackend, TorchArena
+from safe_marl.envs.params import ARENA, ArenaParams
+
+BACKENDS = ("pybullet", "torch")
+RENDER_MODES = (None, "rgb_array", "human")
+
+
+class _ArenaState:
+    """Mutable per-env state, kept off the ``nn.Module`` so that updating it each step costs no ``__setattr__``.
+
+    ``pos``, ``vel`` (last clipped action), ``target`` (true, repeated per agent) and ``seen`` (noisy target as
+    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode.
+    """
+
+    __slots__ = ("pos", "vel", "target", "seen", "steps")
+
+    def __init__(self, num_envs: int, n_agents: int, device: torch.device):
+        self.pos, self.vel, self.target, self.seen = (
+            torch.zeros(num_envs, n_agents, 2, device=device) for _ in range(4)
+        )
+        self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
+
+
+class ReachEnv(EnvBase):
+    """N point-mass agents chase one target in ``[0, 1]^2`` under safe-box and separation constraints.
+
+    Batch ``B = num_envs``; every entry has shape ``(B, ...)`` and agent entries ``(B, N, ...)``:
+    ``("agents", "observation")`` ``(B, N, 4 + 4(N-1) + 2)``, ``("agents", "state")`` ``(B, N, 4)`` rows
+    ``(x, v)``, ``("agents", "constraint")`` ``(B, N, K)`` the signals ``c_k(s) <= 0`` (order in
+    :func:`~safe_marl.envs.geometry.constraint_signals`), ``("agents", "action")`` ``(B, N, 2)`` velocities,
+    ``("agents", "reward")`` and ``("agents", "cost")`` (number of violated signals) ``(B, N, 1)``, per-agent
+    ``done``/``terminated`` ``(B, N, 1)`` and root ``done``/``terminated``/``truncated`` ``(B, 1)``.
+
+    Actions are clipped to ``[-1, 1]`` before they move an agent (``x' = x + dt * clip(a, -1, 1)``); the
+    observed and stored velocity is the clipped one. A non-finite action raises ``ValueError``. A hard failure
+    (``terminate_on``) of one agent ends the episode of every agent of that env; episodes are truncated at
+    ``max_steps``. The target respawns every ``respawn_every`` steps and is observed with fresh noise each step.
+
+    ``reset(positions=..., target=...)`` starts the reset envs from given agent centres ``(B, N, 2)`` or
+    ``(N, 2)`` and target ``(B, 2)`` or ``(2,)`` instead of random ones.
+
+    Args:
+        n_agents: agents per env, ``1 <= N <= 8`` with the default boxes.
+        num_envs: envs batched in this instance.
+        backend: ``"torch"`` (pure torch, any device) or ``"pybullet"`` (PyBullet bodies, CPU).
+        device: device of every tensor.
+        seed: seed of the env's generator; ``None`` draws one from torch's global RNG.
+        render_mode: ``None`` or ``"rgb_array"`` (headless) or ``"human"`` (PyBullet GUI).
+        render_size: ``(height, width)`` of :meth:`render` images.
+        dt, agent_size, separation, safe_box, target_box, target_noise_std, respawn_every, max_steps, reward,
+            terminate_on: see :class:`~safe_marl.envs.params.ArenaParams`.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        n_agents: int = 2,
+        num_envs: int = 1,
+        backend: str = "torch",
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        render_mode: str | None = None,
+        render_size: Sequence[int] = (240, 240),
+        dt: float = 0.01,
+        agent_size: float = 0.1,
+        separation: float = 0.1,
+        safe_box: Sequence[float] = (0.1, 0.9),
+        target_box: Sequence[float] = (0.2, 0.8),
+        target_noise_std: float = 0.05,
+        respawn_every: int = 50,
+        max_steps: int = 300,
+        reward: str = "absolute",
+        terminate_on: Sequence[str] | str = ("boundary",),
+    ):
+        params = ArenaParams(
+            n_agents=n_agents, dt=dt, agent_size=agent_size, separation=separation, safe_box=safe_box,
+            target_box=target_box, target_noise_std=target_noise_std, respawn_every=respawn_every,
+            max_steps=max_steps, reward=reward, terminate_on=terminate_on,
+        )
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; allowed: {', '.join(map(repr, BACKENDS))}")
+        if render_mode not in RENDER_MODES:
+            raise ValueError(f"unknown render_mode {render_mode!r}; allowed: {', '.join(map(repr, RENDER_MODES))}")
+        device = torch.device(device)
+        if backend == "pybullet" and device.type != "cpu":
+            raise ValueError(f"backend 'pybullet' runs on the CPU; got device={str(device)!r}, allowed: 'cpu'")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.params = params
+        self.backend = backend
+        self.render_mode = render_mode
+        self.num_envs = num_envs
+        self.n_agents = n_agents
+        render_size = (int(render_size[0]), int(render_size[1]))
+        self._make_specs()
+        self._rng = torch.Generator(device=device)
+        self._set_seed(seed)
+
+        B, N = num_envs, n_agents
+        self._geometry = geo.ArenaGeometry(params, device)
+        self._s = _ArenaState(B, N, device)
+        self._arena: ArenaBackend
+        if backend == "pybullet":
+            from safe_marl.envs.pybullet_arena import PyBulletArena  # PyBullet stays optional for torch users
+
+            self._arena = PyBulletArena(params, num_envs, render_mode, render_size)
+        else:
+            self._arena = TorchArena(self._geometry, render_size)
+
+    # ----------------------------------------------------------------------------------------------- specs
+    def _make_specs(self) -> None:
+        B, N, K, dev = self.num_envs, self.params.n_agents, self.params.n_signals, self.device
+        agents = lambda **specs: Composite(**specs, shape=(B, N), device=dev)  # noqa: E731
+        flag = lambda *shape: Categorical(2, shape=shape, dtype=torch.bool, device=dev)  # noqa: E731
+        self.observation_spec = Composite(
+            agents=agents(
+                observation=Unbounded((B, N, self.params.obs_dim), device=dev),
+                state=Unbounded((B, N, 4), device=dev),
+                constraint=Unbounded((B, N, K), device=dev),
+            ),
+            shape=(B,), device=dev,
+        )
+        self.action_spec = Composite(
+            agents=agents(action=Bounded(-1.0, 1.0, (B, N, 2), device=dev)), shape=(B,), device=dev
+        )
+        self.reward_spec = Composite(
+            agents=agents(reward=Unbounded((B, N, 1), device=dev), cost=Unbounded((B, N, 1), device=dev)),
+            shape=(B,), device=dev,
+        )
+        self.done_spec = Composite(
+            done=flag(B, 1), terminated=flag(B, 1), truncated=flag(B, 1),
+            agents=agents(done=flag(B, N, 1), terminated=flag(B, N, 1)),
+            shape=(B,), device=dev,
+        )
+
+    # ------------------------------------------------------------------------------------------- inspection
+    @property
+    def positions(self) -> Tensor:
+        """Agent centres ``(B, N, 2)`` (a copy)."""
+        return self._s.pos.clone()
+
+    @property
+    def target(self) -> Tensor:
+        """True target position ``(B, 2)`` (a copy; agents only see it with noise)."""
+        return self._s.target[:, 0].clone()
+
+    @property
+    def step_count(self) -> Tensor:
+        """Steps taken in the current episode of each env ``(B,)``."""
+        return self._s.steps.clone()
+
+    # ------------------------------------------------------------------------------------------------ core
+    def _set_seed(self, seed: int | None) -> None:
+        # No seed: draw one from torch's global RNG, so ``torch.manual_seed`` still makes runs repeatable.
+        self._rng.manual_seed(int(torch.randint(2**62, ()).item()) if seed is None else int(seed))
+
+    def _reset_mask(self, tensordict: TensorDictBase | None) -> Tensor:
+        ones = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        if tensordict is None:
+            return ones
+        root = tensordict.get("_reset", None)
+        agents = tensordict.get(("agents", "_reset"), None)
+        if root is None and agents is None:
+            return ones
+        mask = torch.zeros_like(ones)
+        if root is not None:
+            mask = mask | root.reshape(self.num_envs, -1).any(-1)
+        if agents is not None:
+            mask = mask | agents.reshape(self.num_envs, -1).any(-1)
+        return mask
+
+    def _given(self, name: str, value, shape: tuple[int, ...]) -> Tensor:
+        value = torch.as_tensor(value, dtype=torch.float32, device=self.device)
+        try:
+            value = value.expand(shape)
+        except RuntimeError:
+            raise ValueError(f"reset {name} must have shape {list(shape)} or {list(shape[1:])}, got {list(value.shape)}") from None
+        lo, hi = ARENA
+        if not torch.isfinite(value).all() or (value < lo).any() or (value > hi).any():
+            raise ValueError(f"reset {name} must be finite and inside the arena [{lo}, {hi}]^2, got {value.tolist()}")
+        return value
+
+    def _reset(self, tensordict: TensorDictBase | None = None, positions=None, target=None, **kwargs) -> TensorDictBase:
+        B, N, dev, std = self.num_envs, self.params.n_agents, self.device, self.params.target_noise_std
+        s = self._s
+        mask = self._reset_mask(tensordict)
+        # Draws are full-size whatever the mask, so the random stream depends only on the call sequence.
+        spawn = geo.sample_spawn(B, self.params, self._rng, dev)
+        target_new = geo.sample_target(B, self.params, self._rng, dev)
+        noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
+        if positions is not None:
+            spawn = self._given("positions", positions, (B, N, 2))
+        if target is not None:
+            target_new = self._given("target", target, (B, 2))
+        target_new = target_new.unsqueeze(1).expand(B, N, 2)
+        m3 = mask.view(B, 1, 1)
+        s.pos = self._arena.place_agents(torch.where(m3, spawn, s.pos).to(dev), mask)
+        s.vel = s.vel.masked_fill(m3, 0.0)
+        s.target = torch.where(m3, target_new, s.target)
+        self._arena.place_target(s.target[:, 0], mask)
+        s.seen = torch.where(m3, target_new + std * noise, s.seen)
+        s.steps = s.steps.masked_fill(mask, 0)
+        no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
+        return self._output(self._geometry.signals(s.pos), no, no, None, None)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        params, dev, geometry, s = self.params, self.device, self._geometry, self._s
+        action = tensordict.get(("agents", "action"))
+        # A sum is non-finite if any element is (or on overflow, which the exact check below rules out).
+        if not torch.isfinite(action.sum()):
+            self._raise_non_finite(action)
+        vel = action.clamp(-1.0, 1.0)
+        before = s.pos
+        pos = self._arena.move_agents(before + params.dt * vel).to(dev)
+        reward = geometry.reward(pos, s.target)
+        if params.reward == "delta":
+            reward = reward - geometry.reward(before, s.target)
+        constraint = geometry.signals(pos)
+        cost = geometry.cost(constraint)
+        failures = []
+        if "boundary" in params.terminate_on:
+            failures.append(geometry.out_of_arena(pos))
+        if "collision" in params.terminate_on:
+            failures.append(self._arena.overlapping(pos).to(dev))
+        if "constraint" in params.terminate_on:
+            failures.append(cost.view(self.num_envs, -1).amax(-1) > 0)
+        failed = failures[0] if failures else torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
+        for failure in failures[1:]:
+            failed = failed | failure
+        s.pos, s.vel = pos, vel
+        s.steps = s.steps + 1
+        terminated = failed.unsqueeze(-1)
+        truncated = (s.steps >= params.max_steps).unsqueeze(-1) & ~terminated
+
+        respawn = s.steps % params.respawn_every == 0
+        if respawn.any():
+            fresh = geo.sample_target(self.num_envs, params, self._rng, dev).unsqueeze(1)
+            s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
+            self._arena.place_target(s.target[:, 0], respawn)
+        noise = torch.randn(s.target.shape, generator=self._rng, device=dev)
+        s.seen = s.target + params.target_noise_std * noise
+        return self._output(constraint, terminated, truncated, reward, cost)
+
+    @staticmethod
+    def _raise_non_finite(action: Tensor) -> None:
+        bad = ~torch.isfinite(action)
+        if bad.any():
+            env, agent = bad.flatten(2).any(-1).nonzero()[0].tolist()
+            raise ValueError(
+                f"non-finite action for agent {agent} in env {env}: {action[env, agent].tolist()}; "
+                "actions must be finite (they are clipped to [-1, 1])"
+            )
+
+    def _output(
+        self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None
+    ) -> TensorDictBase:
+        B, N, s = self.num_envs, self.params.n_agents, self._s
+        observation, state = self._geometry.observe(s.pos, s.vel, s.seen)
+        done = terminated | truncated
+        agents = {
+            "observation": observation,
+            "state": state,
+            "constraint": constraint,
+            # Per-agent flags are copies, not expanded views: TorchRL writes into them in place on resets.
+            "done": done.unsqueeze(1).expand(B, N, 1).clone(),
+            "terminated": terminated.unsqueeze(1).expand(B, N, 1).clone(),
+        }
+        if reward is not None:
+            agents["reward"] = reward
+            agents["cost"] = cost
+        agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((B, N)), device=self.device)
+        return TensorDict._new_unsafe(
+            {"agents": agents_td, "done": done, "terminated": terminated, "truncated": truncated},
+            batch_size=self.batch_size, device=self.device,
+        )
+
+    # ----------------------------------------------------------------------------------------- rendering
+    def render(self, env_index: int = 0) -> np.ndarray:
+        """RGB ``uint8`` image ``(H, W, 3)`` of env ``env_index`` (PyBullet camera or a torch top-down view)."""
+        if not 0 <= env_index < self.num_envs:
+            raise ValueError(f"env_index must be in [0, {self.num_envs - 1}], got {env_index}")
+        return self._arena.render(self._s.pos.cpu(), self._s.target[:, 0].cpu(), env_index)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if getattr(self, "_arena", None) is not None:
+            self._arena.close()
+        super().close(raise_if_closed=raise_if_closed)
