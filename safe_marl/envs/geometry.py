@@ -39,8 +39,10 @@ class ArenaGeometry:
         low, high = params.safe_box
         rivals = rival_index(n)
         # signals = min([x, 1] @ M, [x, 1] @ M'): box columns are equal in both maps, separation columns hold
-        # sep - d and sep + d, whose minimum is sep - |d|.
-        lin = torch.zeros(2 * n + 1, 2, n * k, dtype=torch.float64)
+        # sep - d and sep + d, whose minimum is sep - |d|. 4N more columns hold 0 - x[d] and x[d] - 1, positive
+        # exactly when a centre is outside the arena, so one pass yields signals and boundary failures.
+        lo, hi = ARENA
+        lin = torch.zeros(2 * n + 1, 2, n * k + 4 * n, dtype=torch.float64)
         one = 2 * n  # row of the constant 1
         for i in range(n):
             col = i * k
@@ -49,6 +51,10 @@ class ArenaGeometry:
                 lin[one, :, col + d] = low
                 lin[2 * i + d, :, col + 2 + d] = 1.0
                 lin[one, :, col + 2 + d] = -high
+                lin[2 * i + d, :, n * k + 2 * i + d] = -1.0
+                lin[one, :, n * k + 2 * i + d] = lo
+                lin[2 * i + d, :, n * k + 2 * n + 2 * i + d] = 1.0
+                lin[one, :, n * k + 2 * n + 2 * i + d] = -hi
             for j, r in enumerate(rivals[i].tolist()):
                 for d in range(2):
                     c = col + 4 + 2 * j + d
@@ -56,6 +62,8 @@ class ArenaGeometry:
                     lin[2 * i + d, 1, c], lin[2 * r + d, 1, c] = 1.0, -1.0
                     lin[one, :, c] = params.separation
         self._signal_maps = lin.to(torch.float32).to(device).unbind(1)
+        # Counts of positive columns: each agent's K signals, then all boundary columns: (N K + 4N, N + 1).
+        self._count_map = torch.block_diag(*[torch.ones(k, 1)] * n, torch.ones(4 * n, 1)).to(device)
         # Pairwise per-axis differences x_i - x_r for every (agent, rival) slot: (2N, 2 N (N-1)).
         diff = torch.zeros(2 * n, n, max(n - 1, 0), 2)
         for i in range(n):
@@ -63,8 +71,6 @@ class ArenaGeometry:
                 for d in range(2):
                     diff[2 * i + d, i, j, d], diff[2 * r + d, i, j, d] = 1.0, -1.0
         self._diff_map = diff.flatten(1).to(device)
-        self._count_map = torch.block_diag(*[torch.ones(k, 1)] * n).to(device)  # (N K, N): sums each agent's K
-        self._any_map = torch.ones(2 * n, 1, device=device)
         # Observation row of agent i from the flat [x (2N) | v (2N) | seen target (2N)] vector.
         own = lambda i, base: [base + 2 * i, base + 2 * i + 1]  # noqa: E731
         obs_cols, state_cols = [], []
@@ -78,29 +84,33 @@ class ArenaGeometry:
         select = lambda cols: torch.eye(6 * n)[:, cols].contiguous().to(device)  # noqa: E731
         self._obs_map, self._state_map = select(obs_cols), select(state_cols)
 
-    def signals(self, pos: Tensor) -> Tensor:
-        """Safety signals ``c_k(s) <= 0``: positions ``(B, N, 2)`` -> ``(B, N, K)``."""
+    def evaluate(self, pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Signals, cost and boundary failure of a state in one pass.
+
+        Args:
+            pos: agent centres ``(B, N, 2)``.
+
+        Returns:
+            signals ``c_k(s)`` ``(B, N, K)``; cost, the number of violated signals (``c_k > 0``) per agent,
+            ``(B, N, 1)`` float; whether any centre left ``[0, 1]^2``, ``(B,)`` bool.
+        """
         b, n, _ = pos.shape
+        k = self.params.n_signals
         flat = torch.cat((pos.reshape(b, 2 * n), pos.new_ones(b, 1)), dim=1)
         low, high = self._signal_maps
-        return torch.minimum(flat @ low, flat @ high).view(b, n, -1)
+        columns = torch.minimum(flat @ low, flat @ high)  # (B, N K + 4N)
+        counts = torch.sign(columns).clamp_min_(0.0) @ self._count_map  # (B, N + 1)
+        return columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > 0
 
-    def cost(self, signals: Tensor) -> Tensor:
-        """Number of violated signals (``c_k > 0``) per agent: ``(B, N, K)`` -> ``(B, N, 1)`` float."""
-        b, n, k = signals.shape
-        return (torch.sign(signals).clamp_min_(0.0).view(b, n * k) @ self._count_map).view(b, n, 1)
+    def signals(self, pos: Tensor) -> Tensor:
+        """Safety signals ``c_k(s) <= 0``: positions ``(B, N, 2)`` -> ``(B, N, K)``."""
+        return self.evaluate(pos)[0]
 
     @staticmethod
     def reward(pos: Tensor, target: Tensor) -> Tensor:
         """Thesis reward ``max(1 - 10 ||x_i - x_T||^2, 0)``: ``(B, N, 2)``, target ``(B, N, 2)`` -> ``(B, N, 1)``."""
         sq = (pos - target).square_()
         return (1.0 - 10.0 * (sq[..., :1] + sq[..., 1:])).clamp_min_(0.0)
-
-    def out_of_arena(self, pos: Tensor) -> Tensor:
-        """Whether any agent centre left ``[0, 1]^2``: ``(B, N, 2)`` -> ``(B,)`` bool."""
-        lo, hi = ARENA
-        outside = (lo - pos).clamp_min_(0.0) + (pos - hi).clamp_min_(0.0)  # > 0 exactly where outside
-        return (outside.view(pos.shape[0], -1) @ self._any_map).squeeze(-1) > 0
 
     def overlapping(self, pos: Tensor) -> Tensor:
         """Whether two axis-aligned cubes of side ``agent_size`` overlap: ``(B, N, 2)`` -> ``(B,)`` bool."""

@@ -231,11 +231,10 @@ class ReachEnv(EnvBase):
         reward = geometry.reward(pos, s.target)
         if params.reward == "delta":
             reward = reward - geometry.reward(before, s.target)
-        constraint = geometry.signals(pos)
-        cost = geometry.cost(constraint)
+        constraint, cost, outside = geometry.evaluate(pos)
         failures = []
         if "boundary" in params.terminate_on:
-            failures.append(geometry.out_of_arena(pos))
+            failures.append(outside)
         if "collision" in params.terminate_on:
             failures.append(self._arena.overlapping(pos).to(dev))
         if "constraint" in params.terminate_on:

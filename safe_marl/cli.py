@@ -1,0 +1,38 @@
+"""Helpers for the command-line entry points: user mistakes become one-line errors, not tracebacks."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import TypeVar
+
+T = TypeVar("T")
+
+# Errors that mean "the input was wrong": config values, files, actions.
+USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, KeyError)
+
+
+def _root_cause(exc: BaseException) -> BaseException:
+    """Unwrap Hydra's InstantiationException (and other chained wrappers) down to the user's error."""
+    while exc.__cause__ is not None and not isinstance(exc, USER_ERRORS):
+        exc = exc.__cause__
+    return exc
+
+
+def user_errors_exit(fn: Callable[..., T]) -> Callable[..., T]:
+    """Run ``fn``; a ValueError-like error (possibly wrapped by Hydra) prints ``error: ...`` and exits 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - filtered below
+            cause = _root_cause(exc)
+            if not isinstance(cause, USER_ERRORS):
+                raise
+            message = cause.args[0] if isinstance(cause, KeyError) and cause.args else cause
+            print(f"error: {message}", file=sys.stderr)
+            sys.exit(2)
+
+    return wrapper

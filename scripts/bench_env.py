@@ -1,0 +1,112 @@
+"""Throughput of the reach arena: agent-steps/s per backend through env.rollout, env.step and the raw _step.
+
+    python scripts/bench_env.py                      # full grid, writes bench_results/bench_env.json
+    python scripts/bench_env.py --quick              # fewer repeats, for a smoke run
+
+Each cell is the median over repeats of agent-steps/s = num_envs * n_agents * steps / seconds, single thread.
+Targets on a 2-core CPU: torch >= 10 M agent-steps/s at 4096 envs through env.step; pybullet >= 4 k at 1 env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule
+
+from safe_marl.envs import ReachEnv
+
+GRID = {"torch": [1, 64, 1024, 4096], "pybullet": [1, 16]}
+TARGETS = {("torch", 4096, "step"): 10e6, ("pybullet", 1, "step"): 4e3}
+
+
+def _timed(fn, steps: int, repeats: int) -> list[float]:
+    fn(max(steps // 10, 5))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn(steps)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_s: float) -> dict:
+    env = ReachEnv(n_agents=n_agents, num_envs=num_envs, backend=backend, seed=0)
+    gen = torch.Generator().manual_seed(0)
+    action = (torch.rand(num_envs, n_agents, 2, generator=gen) * 2 - 1) * 0.5
+    td = env.reset()
+    td["agents", "action"] = action
+
+    def raw(n):
+        for _ in range(n):
+            env._step(td)
+
+    def step(n):
+        for _ in range(n):
+            env.step(td)
+
+    # Uniform random actions from a precomputed pool: the rollout includes auto-resets of finished envs.
+    pool = torch.rand(64, num_envs, n_agents, 2, generator=gen) * 2 - 1
+    counter = iter(range(10**12))
+    policy = TensorDictModule(lambda obs: pool[next(counter) % 64], in_keys=[("agents", "observation")],
+                              out_keys=[("agents", "action")])
+
+    def rollout(n):
+        env.rollout(n, policy, break_when_any_done=False)
+
+    t0 = time.perf_counter()
+    step(20)
+    per_step = (time.perf_counter() - t0) / 20
+    steps = max(20, int(budget_s / per_step))
+    out = {"backend": backend, "num_envs": num_envs, "n_agents": n_agents, "steps": steps}
+    with torch.no_grad():
+        for name, fn in (("raw_step", raw), ("step", step), ("rollout", rollout)):
+            times = _timed(fn, steps, repeats)
+            rates = [num_envs * n_agents * steps / t for t in times]
+            out[name] = {"median": statistics.median(rates), "best": max(rates)}
+    env.close()
+    return out
+
+
+def table(rows: list[dict]) -> str:
+    head = f"{'backend':>8} {'envs':>5} | {'raw _step':>12} | {'env.step':>12} | {'env.rollout':>12} | target (env.step)"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        target = TARGETS.get((r["backend"], r["num_envs"], "step"))
+        verdict = ""
+        if target:
+            verdict = f">= {target:,.0f}: {'met' if r['step']['median'] >= target else 'MISSED'}"
+        cells = " | ".join(f"{r[k]['median']:>12,.0f}" for k in ("raw_step", "step", "rollout"))
+        lines.append(f"{r['backend']:>8} {r['num_envs']:>5} | {cells} | {verdict}")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--budget", type=float, default=0.4, help="seconds per repeat")
+    parser.add_argument("--quick", action="store_true", help="3 repeats of 0.1 s")
+    parser.add_argument("--out", type=Path, default=Path("bench_results/bench_env.json"))
+    args = parser.parse_args()
+    if args.quick:
+        args.repeats, args.budget = 3, 0.1
+    torch.set_num_threads(1)
+    rows = [
+        bench_cell(backend, n, args.agents, args.repeats, args.budget) for backend, ns in GRID.items() for n in ns
+    ]
+    print("agent-steps/s (median of %d repeats, 1 thread, %d agents)" % (args.repeats, args.agents))
+    print(table(rows))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine()}
+    args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    print(f"written {args.out}")
+
+
+if __name__ == "__main__":
+    main()

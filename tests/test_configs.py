@@ -1,0 +1,37 @@
+"""Every config composes and instantiates; config defaults equal the library defaults."""
+
+import inspect
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from safe_marl.envs import ReachEnv
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_cfg(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+@pytest.mark.parametrize("option", sorted(p.stem for p in (CONF / "env").glob("*.yaml")))
+@pytest.mark.parametrize("agents", [1, 3])
+def test_every_env_option_instantiates(option, agents):
+    cfg = compose_cfg(f"env={option}", f"agents={agents}")
+    env = instantiate(cfg.env)
+    assert isinstance(env, ReachEnv) and env.n_agents == agents
+    env.close()
+
+
+def test_reach_yaml_defaults_match_the_library():
+    cfg = compose_cfg()
+    signature = inspect.signature(ReachEnv.__init__).parameters
+    for name, value in cfg.env.items():
+        if name.startswith("_") or name in ("n_agents", "seed"):
+            continue
+        default = signature[name].default
+        default = list(default) if isinstance(default, tuple) else default
+        assert value == default, name
