@@ -1,10 +1,42 @@
-# Entry config: `python scripts/rollout.py` (random-policy rollout of the arena).
+# `python scripts/train.py safety=rsgsm agents=2`: the thesis protocol (DESIGN.md §4).
 defaults:
   - env: reach
+  - safety: none
+  - algo: iddpg
+  - collector: sync
+  - logger: wandb
   - _self_
 
-agents: 2      # number of agents N in the arena
-seed: 0        # seeds the env's generator (and torch's global RNG)
+agents: 2              # number of agents N in the arena
+seed: 0                # seeds torch, the envs and the safety pre-training data
+device: auto           # auto (cuda if available, else cpu) | cpu | cuda | cuda:1 ...
+threads: 1             # torch CPU threads (1 is fastest for these small networks on a 2-core machine)
+experiment: default    # groups runs (wandb group, output folder)
+resume: null           # a checkpoint directory (or a run directory) to continue from
+progress: true         # tqdm progress bars
+
+train:                 # see safe_marl.training.TrainSettings
+  epochs: 10
+  steps_per_epoch: 6000
+  eval_steps: 1500
+  eval_envs: 5
+  start_steps: 500
+  update_after: 2000
+  updates_per_episode: 10
+  utd_ratio: null      # set (e.g. 0.1) to replace the thesis schedule by updates per collected transition
+  batch_size: 256
+  buffer_size: 1000000
+  checkpoint_every: 1
+  log_every: 1000      # frames between two train-metric records
 
 rollout:
-  steps: 1200  # env steps of the random-policy rollout (per env of the batch)
+  steps: 1200          # scripts/rollout.py: env steps of the random-policy rollout
+
+hydra:
+  run:
+    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${hydra:runtime.choices.safety}__${hydra:runtime.choices.algo}__${seed}
+  sweep:
+    dir: multirun/${experiment}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}__${hydra:runtime.choices.safety}__${hydra:runtime.choices.algo}__${seed}
+  job:
+    chdir: false

@@ -36,3 +36,24 @@ def user_errors_exit(fn: Callable[..., T]) -> Callable[..., T]:
             sys.exit(2)
 
     return wrapper
+
+
+def check_output_dirs(argv: list[str], default: str = ".") -> None:
+    """Exit with a one-line error if an output directory given on the command line cannot be created.
+
+    Hydra creates ``hydra.run.dir`` / ``hydra.sweep.dir`` before the task starts, and reports a failure there
+    with a traceback; checking the nearest existing ancestor first keeps the error to one line.
+    """
+    targets = [a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] in ("hydra.run.dir", "hydra.sweep.dir")]
+    import os
+    from pathlib import Path
+
+    for target in targets or [default]:
+        path = Path(target).absolute()
+        ancestor = path
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if not ancestor.is_dir() or not os.access(ancestor, os.W_OK | os.X_OK):
+            print(f"error: output directory {str(path)!r} cannot be created ({str(ancestor)!r} is not a writable "
+                  "directory); set hydra.run.dir=PATH", file=sys.stderr)
+            sys.exit(2)

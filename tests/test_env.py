@@ -312,3 +312,23 @@ def test_bad_reset_positions():
 def test_params_derived_sizes():
     p = ArenaParams(n_agents=4)
     assert (p.n_signals, p.obs_dim, p.max_agents) == (10, 18, 8)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_arena_state_round_trip_continues_identically(backend):
+    actions = torch.rand(80, 2, 2, 2) * 2 - 1
+    env = make(backend, num_envs=2, seed=4)
+    td = env.reset()
+    for t in range(30):
+        td = env.step(td.set(("agents", "action"), actions[t]))["next"]
+    saved = env.arena_state()
+    tail = [env.step(td.set(("agents", "action"), a.clone()))["next"] for a in actions[30:]]
+    other = make(backend, num_envs=2, seed=99)
+    other.reset()
+    other.load_arena_state(saved)
+    td2 = td.clone()
+    for a, ref in zip(actions[30:], tail):
+        td2 = other.step(td2.set(("agents", "action"), a.clone()))["next"]
+        assert torch.equal(td2["agents", "observation"], ref["agents", "observation"])
+    with pytest.raises(ValueError, match="arena state does not fit"):
+        make(backend, num_envs=3).load_arena_state(saved)

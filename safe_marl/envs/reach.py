@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -87,6 +88,13 @@ class ReachEnv(EnvBase):
         reward: str = "absolute",
         terminate_on: Sequence[str] | str = ("boundary",),
     ):
+        self._init_kwargs = dict(
+            n_agents=n_agents, num_envs=num_envs, backend=backend, device=str(device), seed=seed,
+            render_mode=render_mode, render_size=tuple(render_size), dt=dt, agent_size=agent_size,
+            separation=separation, safe_box=tuple(safe_box), target_box=tuple(target_box),
+            target_noise_std=target_noise_std, respawn_every=respawn_every, max_steps=max_steps, reward=reward,
+            terminate_on=terminate_on,
+        )
         params = ArenaParams(
             n_agents=n_agents, dt=dt, agent_size=agent_size, separation=separation, safe_box=safe_box,
             target_box=target_box, target_noise_std=target_noise_std, respawn_every=respawn_every,
@@ -164,6 +172,33 @@ class ReachEnv(EnvBase):
     def step_count(self) -> Tensor:
         """Steps taken in the current episode of each env ``(B,)``."""
         return self._s.steps.clone()
+
+    def factory(self, **overrides) -> functools.partial:
+        """A picklable constructor of this env (e.g. for collectors that build envs in worker processes)."""
+        return functools.partial(ReachEnv, **{**self._init_kwargs, **overrides})
+
+    def arena_state(self) -> dict[str, Tensor]:
+        """Everything that fixes the env's future given the actions (for checkpoints): a dict of copies.
+
+        ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)``, ``steps`` ``(B,)`` and the generator state ``rng``.
+        """
+        s = self._s
+        state = {name: getattr(s, name).clone() for name in _ArenaState.__slots__}
+        state["rng"] = self._rng.get_state()
+        return state
+
+    def load_arena_state(self, state: dict[str, Tensor]) -> None:
+        """Restore a state from :meth:`arena_state` (bodies are moved too on the PyBullet backend)."""
+        expected = self.arena_state()
+        if set(state) != set(expected) or any(state[k].shape != v.shape for k, v in expected.items()):
+            got = {k: tuple(v.shape) for k, v in state.items()}
+            raise ValueError(f"arena state does not fit this env ({self.num_envs} envs x {self.n_agents} agents): {got}")
+        s, everywhere = self._s, torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        for name in _ArenaState.__slots__:
+            setattr(s, name, state[name].to(self.device).clone())
+        s.pos = self._arena.place_agents(s.pos, everywhere).to(self.device)
+        self._arena.place_target(s.target[:, 0], everywhere)
+        self._rng.set_state(state["rng"])
 
     # ------------------------------------------------------------------------------------------------ core
     def _set_seed(self, seed: int | None) -> None:

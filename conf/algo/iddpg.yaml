@@ -1,0 +1,14 @@
+# Independent DDPG per agent, thesis hyperparameters (§4; DESIGN.md §3).
+_target_: safe_marl.algorithms.DDPGSettings
+_convert_: all
+centralised: false         # true: MADDPG critics over all observations and actions
+actor_hidden: [128, 64]    # ReLU hidden layers, tanh output
+critic_obs_hidden: 64      # observation branch of the critic
+critic_act_hidden: 64      # action branch of the critic
+critic_hidden: [128, 32]   # after concatenating the branches, then one output
+actor_lr: 1.0e-3
+critic_lr: 1.0e-3
+gamma: 0.99
+polyak: 0.995              # target <- polyak * target + (1 - polyak) * online
+loss_function: smooth_l1   # smooth_l1 (the original code) | l2 (the DDPG paper)
+noise_std: 0.01            # additive Gaussian exploration noise

@@ -1,0 +1,106 @@
+"""The safety layer as a TensorDict module: ``actor -> exploration noise -> SafetyLayer -> env``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+
+from safe_marl.safety.model import ConstraintModel
+from safe_marl.safety.projection import closed_form_correction, exact_correction
+
+SOLVERS = ("closed_form", "exact")
+AGENTS = "agents"
+
+
+class SafetyLayer(TensorDictModuleBase):
+    """Correct each agent's proposed action with a learned linear safety-signal model.
+
+    With ``g, g^R = model(s)`` and the observed signals ``c(s)``, every agent solves
+
+        ``a* = argmin_a ||a - mu||^2 / 2   s.t.   c_k(s) + g_k^T a [+ g^R_k^T a^R] <= 0  for all k``
+
+    ``closed_form`` (thesis eq. 2.8-2.9) keeps only the most violated constraint; its result is clipped to the
+    action bounds (the env clips anyway, so the stored action is the executed one). ``exact`` solves the QP
+    with the bounds ``low <= a <= high`` exactly and falls back to the least-violating action where it is
+    infeasible. For ``rgsm`` the rivals' actions ``a^R`` start as their (clipped) proposals and ``iterations``
+    simultaneous rounds re-correct every agent given the rivals' current corrected actions.
+
+    Reads ``("agents", "action")`` ``(*B, N, 2)``, ``("agents", "state")`` ``(*B, N, 4)`` and
+    ``("agents", "constraint")`` ``(*B, N, K)``; writes the corrected ``("agents", "action")``, the proposal
+    ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)``,
+    ``correction`` ``||a* - mu||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` bool.
+
+    Args:
+        model: the constraint model (its gradients are not trained through this layer).
+        solver: ``"closed_form"`` or ``"exact"``.
+        iterations: rounds of the rival-gnostic update (``rgsm`` only; 1 otherwise).
+        low, high: action bounds.
+    """
+
+    def __init__(
+        self,
+        model: ConstraintModel,
+        solver: str = "closed_form",
+        iterations: int = 1,
+        low: float = -1.0,
+        high: float = 1.0,
+    ):
+        super().__init__()
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown safety solver {solver!r}; allowed: {', '.join(map(repr, SOLVERS))}")
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ValueError(f"safety.iterations must be an integer >= 1, got {iterations!r}")
+        if model.kind != "rgsm" and iterations != 1:
+            raise ValueError(f"safety.iterations={iterations} needs model 'rgsm' (got {model.kind!r}); use 1")
+        self.model, self.solver, self.iterations = model, solver, iterations
+        self.low, self.high = float(low), float(high)
+        self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
+        self.out_keys = [
+            (AGENTS, "action"), (AGENTS, "action_proposed"),
+            (AGENTS, "safety", "multiplier"), (AGENTS, "safety", "correction"), (AGENTS, "safety", "infeasible"),
+        ]
+
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The batched correction behind :meth:`forward`.
+
+        Args:
+            mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+
+        Returns:
+            actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
+        """
+        for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
+            if not torch.isfinite(x).all():
+                raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
+        with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
+            g, g_rival = self.model(state)
+        action = mu
+        rounds = self.iterations if g_rival is not None else 1
+        for _ in range(rounds):
+            c = constraint
+            if g_rival is not None:
+                rivals = self.model.rival_actions(action.clamp(self.low, self.high))
+                c = c + (g_rival @ rivals.unsqueeze(-1)).squeeze(-1)
+            action, multiplier, infeasible = self._solve(mu, g, c)
+        return action, multiplier, infeasible
+
+    def _solve(self, mu: Tensor, g: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        if self.solver == "closed_form":
+            action, multiplier = closed_form_correction(mu, g, c)
+            return action.clamp(self.low, self.high), multiplier, torch.zeros_like(c[..., 0], dtype=torch.bool)
+        result = exact_correction(mu, g, c, low=self.low, high=self.high)
+        return result.action, result.multiplier, ~result.feasible
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mu = tensordict.get((AGENTS, "action"))
+        action, multiplier, infeasible = self.correct(
+            mu, tensordict.get((AGENTS, "state")), tensordict.get((AGENTS, "constraint"))
+        )
+        tensordict.set((AGENTS, "action_proposed"), mu)
+        tensordict.set((AGENTS, "action"), action)
+        tensordict.set((AGENTS, "safety", "multiplier"), multiplier)
+        tensordict.set((AGENTS, "safety", "correction"), (action - mu).norm(dim=-1, keepdim=True))
+        tensordict.set((AGENTS, "safety", "infeasible"), infeasible.unsqueeze(-1))
+        return tensordict

@@ -1,0 +1,165 @@
+"""Learned linear safety-signal models: ``c_k(s') ~ c_k(s) + g_k(z)^T a [+ g^R_k(z)^T a^R]`` (thesis eq. 2.3, 3.2, 3.5).
+
+One :class:`HeadBank` evaluates all ``K`` per-signal MLPs of every agent in a few batched matmuls; the
+:class:`ConstraintModel` picks each model's input ``z`` from the agents' states. For ``rgsm`` each signal's MLP
+also outputs the rival-action gradients ``g^R_k``: eq. 3.5 writes ``g`` and ``g^R`` with the same weights ``w_i``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from safe_marl.envs.geometry import rival_index
+
+MODELS = ("rasm", "rsgsm", "rgsm")
+STATE_DIM = 4  # (x, v) per agent
+ACTION_DIM = 2
+
+
+class HeadBank(nn.Module):
+    """``H`` independent MLPs ``in -> hidden... -> out`` (ReLU) evaluated together, optionally per group.
+
+    Hidden layers use ``nn.Linear``'s default initialisation; the last layer is uniform in ``±last_init``
+    (DDPG's small-output init, as in the thesis's code).
+
+    Args:
+        n_heads: ``H``, one MLP per safety signal.
+        in_dim, out_dim: input and output sizes of each MLP.
+        hidden: hidden layer sizes.
+        n_groups: ``G`` independent copies of the bank (1 = shared by all agents, N = one per agent).
+        last_init: half-width of the last layer's uniform initialisation.
+    """
+
+    def __init__(
+        self,
+        n_heads: int,
+        in_dim: int,
+        out_dim: int,
+        hidden: Sequence[int] = (10, 10),
+        n_groups: int = 1,
+        last_init: float = 3e-3,
+    ):
+        super().__init__()
+        dims = [in_dim, *hidden, out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for layer, (fan_in, fan_out) in enumerate(zip(dims[:-1], dims[1:])):
+            bound = last_init if layer == len(dims) - 2 else 1.0 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(n_groups, n_heads, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n_groups, n_heads, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, z: Tensor) -> Tensor:
+        """Evaluate every head on every row of its group.
+
+        The heads' layers run as one matmul each: the first on the shared input with all heads' weights side
+        by side, the next ones with block-diagonal weights (cheaper on the CPU than H small matmuls).
+
+        Args:
+            z: ``(G, M, in_dim)`` rows of each group.
+
+        Returns:
+            ``(G, M, H, out_dim)``.
+        """
+        first = self.weights[0]
+        g, h, fan_in, fan_out = first.shape
+        x = torch.bmm(z, first.permute(0, 2, 1, 3).reshape(g, fan_in, h * fan_out)).add_(self._bias(0))
+        eye = torch.eye(h, dtype=z.dtype, device=z.device)
+        for layer, w in enumerate(self.weights[1:], start=1):
+            block = torch.einsum("hk,ghio->ghiko", eye, w).reshape(g, h * w.shape[2], h * w.shape[3])
+            x = torch.bmm(torch.relu_(x), block).add_(self._bias(layer))
+        return x.view(g, z.shape[1], h, -1)
+
+    def _bias(self, layer: int) -> Tensor:
+        b = self.biases[layer]  # (G, H, 1, out)
+        return b.transpose(1, 2).reshape(b.shape[0], 1, -1)
+
+
+class ConstraintModel(nn.Module):
+    """Per-agent gradients ``g_k`` (and ``g^R_k`` for ``rgsm``) of the linearised safety signals.
+
+    ``z`` is the agent's own state ``(x_i, v_i)`` for ``rasm``, and its own followed by its rivals' states (in
+    :func:`~safe_marl.envs.geometry.rival_index` order) for ``rsgsm`` and ``rgsm``.
+
+    Args:
+        kind: ``"rasm"``, ``"rsgsm"`` or ``"rgsm"``.
+        n_agents: ``N``.
+        n_signals: ``K`` signals per agent.
+        hidden: hidden sizes of each per-signal MLP.
+        shared: one set of heads for all agents (default; the arena is symmetric) or one per agent.
+    """
+
+    def __init__(self, kind: str, n_agents: int, n_signals: int, hidden: Sequence[int] = (10, 10), shared: bool = True):
+        super().__init__()
+        if kind not in MODELS:
+            raise ValueError(f"unknown safety model {kind!r}; allowed: {', '.join(map(repr, MODELS))}")
+        if n_agents < 1 or n_signals < 1:
+            raise ValueError(f"n_agents and n_signals must be >= 1, got {n_agents} and {n_signals}")
+        self.kind, self.n_agents, self.n_signals, self.shared = kind, n_agents, n_signals, shared
+        self.hidden = tuple(int(h) for h in hidden)
+        in_dim = STATE_DIM if kind == "rasm" else STATE_DIM * n_agents
+        self.rival_dim = ACTION_DIM * (n_agents - 1) if kind == "rgsm" else 0
+        self.heads = HeadBank(n_signals, in_dim, ACTION_DIM + self.rival_dim, self.hidden, 1 if shared else n_agents)
+        self.register_buffer("rivals", rival_index(n_agents), persistent=False)
+
+    @property
+    def uses_rival_actions(self) -> bool:
+        return self.rival_dim > 0
+
+    def inputs(self, state: Tensor) -> Tensor:
+        """Model input ``z`` from all agents' states ``(*batch, N, 4)`` -> ``(*batch, N, in_dim)``."""
+        if self.kind == "rasm":
+            return state
+        return torch.cat((state, state[..., self.rivals, :].flatten(-2)), dim=-1)
+
+    def _heads(self, z: Tensor) -> Tensor:
+        batch, n = z.shape[:-2], z.shape[-2]
+        rows = z.reshape(-1, n, z.shape[-1])  # (M, N, in)
+        if self.shared:
+            out = self.heads(rows.reshape(1, -1, rows.shape[-1]))[0]  # (M N, K, d)
+        else:
+            out = self.heads(rows.transpose(0, 1).contiguous()).transpose(0, 1)  # (N, M, K, d) -> (M, N, K, d)
+        return out.reshape(*batch, n, self.n_signals, -1)
+
+    def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Gradients of the signals with respect to the own and the rivals' actions.
+
+        Args:
+            state: all agents' states ``(*batch, N, 4)``.
+
+        Returns:
+            ``g`` ``(*batch, N, K, 2)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, 2 (N - 1))``
+            (rival actions in rival order), else ``None``.
+        """
+        if state.shape[-2:] != (self.n_agents, STATE_DIM):
+            raise ValueError(
+                f"states must have shape (*batch, {self.n_agents}, {STATE_DIM}), got {tuple(state.shape)}"
+            )
+        out = self._heads(self.inputs(state))
+        if not self.uses_rival_actions:
+            return out, None
+        return out[..., :ACTION_DIM], out[..., ACTION_DIM:]
+
+    def rival_actions(self, action: Tensor) -> Tensor:
+        """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
+        return action[..., self.rivals, :].flatten(-2)
+
+    def predict(self, state: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
+        """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
+
+        Args:
+            state: ``(*batch, N, 4)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, 2)``.
+        """
+        g, g_rival = self(state)
+        pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
+        if g_rival is not None:
+            pred = pred + (g_rival @ self.rival_actions(action).unsqueeze(-1)).squeeze(-1)
+        return pred
+
+    def config(self) -> dict:
+        """What a checkpoint must match to be loaded into this model."""
+        return {"kind": self.kind, "n_agents": self.n_agents, "n_signals": self.n_signals,
+                "hidden": list(self.hidden), "shared": self.shared}

@@ -1,0 +1,182 @@
+"""Training pipeline: every config option composes, tiny runs of every safety model x algo, resume, determinism."""
+
+import importlib.util
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from safe_marl.algorithms import DDPGSettings
+from safe_marl.training import LOGGERS, make_logger, read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "conf"
+_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
+train_script = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(train_script)
+
+TINY = [
+    "train.epochs=2", "train.steps_per_epoch=200", "train.eval_steps=60", "train.eval_envs=2",
+    "train.start_steps=40", "train.update_after=60", "train.batch_size=32", "train.buffer_size=1000",
+    "train.log_every=50", "env.num_envs=4", "env.max_steps=25", "logger=none", "progress=false",
+    "safety.pretrain.epochs=1", "safety.pretrain.steps_per_epoch=200", "safety.pretrain.eval_steps=50",
+]
+
+
+def compose_cfg(*overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def tiny_overrides(overrides):
+    """TINY plus ``overrides``, without the safety pre-training keys when there is no safety model."""
+    safety = next((o.split("=")[1] for o in overrides if o.startswith("safety=")), "none")
+    return [o for o in TINY if safety not in ("none", "magic") or not o.startswith("safety.")] + list(overrides)
+
+
+def tiny_run(tmp_path, *overrides):
+    cfg = compose_cfg(*tiny_overrides(overrides))
+    final, trainer = train_script.train(cfg, tmp_path, "test_run")
+    return final, trainer, read_metrics(tmp_path)
+
+
+GROUPS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+          for group in ("env", "safety", "algo", "collector", "logger")}
+
+
+@pytest.mark.parametrize("group, option", [(g, o) for g, opts in GROUPS.items() for o in opts])
+def test_every_config_option_composes_and_instantiates(group, option, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    cfg = compose_cfg(f"{group}={option}", "agents=1" if option == "dalal" else "agents=2")
+    if group == "algo":
+        assert isinstance(instantiate(cfg.algo), DDPGSettings)
+    elif group == "logger":
+        assert cfg.logger.kind in LOGGERS
+        logger = make_logger(cfg.logger.kind, tmp_path, "x", cfg.logger.project, "g", cfg.logger.mode)
+        assert (logger is None) == (option == "none")
+    elif group == "collector":
+        assert cfg.collector.kind in ("sync", "multisync") and cfg.collector.workers >= 1
+    elif group == "safety":
+        assert callable(instantiate(cfg.safety))
+    else:
+        instantiate(cfg.env).close()
+
+
+REQUIRED = ["train/episode_reward/agent_0", "train/episode_length", "train/violations", "train/failures",
+            "train/actor_loss/agent_0", "train/critic_loss/agent_0", "eval/episode_reward/agent_0",
+            "eval/episode_length", "eval/action_magnitude/agent_0", "eval/violations", "time/fps"]
+
+
+@pytest.mark.parametrize("agents", [1, 2])
+@pytest.mark.parametrize("algo", ["iddpg", "maddpg"])
+@pytest.mark.parametrize("safety", ["none", "rasm", "rsgsm", "rgsm"])
+def test_tiny_run(safety, algo, agents, tmp_path):
+    final, trainer, records = tiny_run(tmp_path, f"safety={safety}", f"algo={algo}", f"agents={agents}",
+                                       *(["safety.iterations=2"] if safety == "rgsm" else []))
+    names = set().union(*records)
+    required = REQUIRED + [f"train/actor_loss/agent_{agents - 1}"]
+    if safety != "none":
+        required += ["safety/correction_rate", "safety/correction_norm", "safety/pretrain/eval_loss/signal_0"]
+    assert not [m for m in required if m not in names]
+    losses = [r[k] for r in records for k in r if "_loss/" in k]
+    assert losses and all(math.isfinite(v) for v in losses)
+    assert trainer.counters["updates"] > 0 and trainer.counters["frames"] == 400
+    batch = trainer.last_batch
+    if safety != "none":
+        # the stored (executed) action is the layer's corrected one, not the proposal
+        layer_out = trainer.safety(batch.select(("agents", "action_proposed"), ("agents", "state"),
+                                                ("agents", "constraint")).rename_key_(("agents", "action_proposed"),
+                                                                                      ("agents", "action")))
+        torch.testing.assert_close(batch["agents", "action"], layer_out["agents", "action"])
+    live = ~batch["next", "done"].squeeze(-1)
+    moved = (batch["next", "agents", "state"][..., :2] - batch["agents", "state"][..., :2]) / 0.01
+    torch.testing.assert_close(moved[live], batch["agents", "action"][live].clamp(-1, 1), atol=1e-4, rtol=0)
+
+
+def _comparable(records):
+    return [{k: v for k, v in r.items() if not k.startswith("time/")} for r in records]
+
+
+def test_same_seed_same_metrics(tmp_path):
+    _, _, a = tiny_run(tmp_path / "a", "safety=rsgsm")
+    _, _, b = tiny_run(tmp_path / "b", "safety=rsgsm")
+    assert _comparable(a) == _comparable(b)
+    _, _, c = tiny_run(tmp_path / "c", "safety=rsgsm", "seed=1")
+    assert _comparable(a) != _comparable(c)
+
+
+def test_resume_continues_to_the_same_result(tmp_path):
+    _, _, full = tiny_run(tmp_path / "full", "safety=rgsm", "train.epochs=3")
+    tiny_run(tmp_path / "part", "safety=rgsm", "train.epochs=1")
+    ckpt = tmp_path / "part" / "checkpoints" / "epoch_001"
+    assert (ckpt / "state.pt").is_file()
+    _, trainer, resumed = tiny_run(tmp_path / "resumed", "safety=rgsm", "train.epochs=3", f"resume={ckpt}")
+    assert trainer.counters["epoch"] == 3
+    assert _comparable(resumed) == _comparable(full)
+
+
+def run_cli(tmp_path, *overrides):
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), f"hydra.run.dir={tmp_path / 'run'}",
+           *tiny_overrides(overrides)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["agents=0"], "error: n_agents must be an integer >= 1, got 0"),
+        (["train.steps_per_epoch=0"], "error: train.steps_per_epoch must be an integer >= 1, got 0"),
+        (["train.epochs=-2"], "error: train.epochs must be an integer >= 1, got -2"),
+        (["safety=rgsm", "safety.iterations=-1"], "error: safety.iterations must be an integer >= 1, got -1"),
+        (["safety=rsgsm", "safety.pretrain.steps_per_epoch=-5"], "safety.pretrain.steps_per_epoch must be"),
+        (["resume=/nonexistent/run"], "error: resume='/nonexistent/run' is neither a checkpoint directory"),
+    ],
+)
+def test_bad_config_is_one_line_error(overrides, message, tmp_path):
+    out = run_cli(tmp_path, *overrides)
+    assert out.returncode != 0
+    assert message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_unknown_group_option_lists_the_valid_ones(tmp_path):
+    out = run_cli(tmp_path, "safety=magic")
+    assert out.returncode != 0 and "Could not find 'safety/magic'" in out.stderr
+    assert "rsgsm" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_checkpoint_of_another_setup_is_refused(tmp_path):
+    tiny_run(tmp_path / "src", "safety=rsgsm", "train.epochs=1")
+    ckpt = tmp_path / "src" / "checkpoints" / "epoch_001"
+    out = run_cli(tmp_path, "safety=rsgsm", "agents=3", f"resume={ckpt}")
+    assert out.returncode != 0 and "was made for 2 agent(s) with safety model 'rsgsm'" in out.stderr
+    out = run_cli(tmp_path, "safety=rasm", f"resume={ckpt}")
+    assert out.returncode != 0 and "this run has 2 agent(s) with 'rasm'" in out.stderr
+    safety_file = tmp_path / "src" / "safety_model.pt"
+    out = run_cli(tmp_path, "safety=rgsm", f"safety.checkpoint={safety_file}")
+    assert out.returncode != 0 and "made for another model" in out.stderr
+    assert "Traceback" not in out.stderr
+    assert (ckpt / "state.pt").is_file()  # nothing already written is lost
+
+
+@pytest.mark.parametrize("kind", ["under_a_file", "read_only"])
+def test_unwritable_output_dir(kind, tmp_path):
+    blocker = tmp_path / "blocker"
+    if kind == "under_a_file":
+        blocker.write_text("a file, not a directory")
+    else:
+        blocker.mkdir()
+        blocker.chmod(0o500)
+        if os.access(blocker, os.W_OK):
+            pytest.skip("root can write to a read-only directory")
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), f"hydra.run.dir={blocker / 'run'}", *tiny_overrides([])]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 2
+    assert "error: output directory" in out.stderr and "cannot be created" in out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
