@@ -15,19 +15,13 @@ experiment: default    # groups runs (wandb group, output folder)
 resume: null           # a checkpoint directory (or a run directory) to continue from
 progress: true         # tqdm progress bars
 
-train:                 # see safe_marl.training.TrainSettings
+train:                 # the protocol (safe_marl.training.TrainSettings); the learner's schedule is in algo
   epochs: 10
-  steps_per_epoch: 6000
-  eval_steps: 1500
+  steps_per_epoch: 6000   # env steps per epoch, summed over the env batch
+  eval_steps: 1500        # noise-free evaluation steps after each epoch, split over eval_envs
   eval_envs: 5
-  start_steps: 500
-  update_after: 2000
-  updates_per_episode: 10
-  utd_ratio: null      # set (e.g. 0.1) to replace the thesis schedule by updates per collected transition
-  batch_size: 256
-  buffer_size: 1000000
-  checkpoint_every: 1
-  log_every: 1000      # frames between two train-metric records
+  checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
+  log_every: 1000         # frames between two train-metric records
 
 rollout:
   steps: 1200          # scripts/rollout.py: env steps of the random-policy rollout

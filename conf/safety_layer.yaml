@@ -18,5 +18,5 @@ pretrain:                  # thesis schedule: uniform random actions, fresh data
   eval_steps: 1500
   batch_size: 256
   lr: 1.0e-4
-  num_envs: 50             # envs stepped side by side while collecting (same number of transitions)
+  num_envs: 200            # envs stepped side by side while collecting (same number of transitions)
   seed: ${seed}

@@ -44,28 +44,24 @@ def run_name(cfg: DictConfig) -> str:
 
 def train(cfg: DictConfig, run_dir: Path, name: str) -> tuple[dict, Trainer]:
     """Build every part from the composed config and run the protocol; return the last eval and the trainer."""
-    train = OmegaConf.to_container(cfg.train)
-    log_every = train.pop("log_every")
-    settings = TrainSettings(**train)
-    if int(log_every) < 1:
-        raise ValueError(f"train.log_every must be >= 1, got {log_every}")
+    settings = TrainSettings(**OmegaConf.to_container(cfg.train))
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(int(cfg.threads))
     device = resolve_device(cfg.device)
 
     env = instantiate(cfg.env, device=device)
     eval_env = instantiate(cfg.env, device=device, num_envs=settings.eval_envs, seed=cfg.seed + 1)
+    algo = instantiate(cfg.algo)  # validates before the (long) pre-training below
     build_safety = instantiate(cfg.safety)
     if cfg.resume is None:
         safety, pretrain_log = build_safety(env, save_to=run_dir / "safety_model.pt", progress=cfg.progress)
     else:  # the checkpoint carries the safety model
         safety, pretrain_log = build_safety(env, checkpoint=None, pretrain=PretrainSettings(epochs=0))
-    agents = DDPGAgents(env, instantiate(cfg.algo))
+    agents = DDPGAgents(env, algo)
     logger = make_logger(cfg.logger.kind, run_dir, name, cfg.logger.project, cfg.experiment, cfg.logger.mode)
     sink = MetricsSink(run_dir, logger)
     trainer = Trainer(env, eval_env, agents, safety, settings, run_dir, sink, seed=cfg.seed,
-                      collector=cfg.collector.kind, workers=cfg.collector.workers, log_every=int(log_every),
-                      progress=cfg.progress)
+                      collector=cfg.collector.kind, workers=cfg.collector.workers, progress=cfg.progress)
     if pretrain_log is not None:
         trainer.log_pretraining(pretrain_log)
     try:

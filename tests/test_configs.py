@@ -26,11 +26,18 @@ def test_every_env_option_instantiates(option, agents):
     env.close()
 
 
+# Deliberate differences: training batches 20 envs by default, the library's constructor makes one.
+CONFIG_DEFAULTS = {"num_envs": 20}
+
+
 def test_reach_yaml_defaults_match_the_library():
     cfg = compose_cfg()
     signature = inspect.signature(ReachEnv.__init__).parameters
     for name, value in cfg.env.items():
         if name.startswith("_") or name in ("n_agents", "seed"):
+            continue
+        if name in CONFIG_DEFAULTS:
+            assert value == CONFIG_DEFAULTS[name], name
             continue
         default = signature[name].default
         default = list(default) if isinstance(default, tuple) else default

@@ -23,7 +23,7 @@ _spec.loader.exec_module(train_script)
 
 TINY = [
     "train.epochs=2", "train.steps_per_epoch=200", "train.eval_steps=60", "train.eval_envs=2",
-    "train.start_steps=40", "train.update_after=60", "train.batch_size=32", "train.buffer_size=1000",
+    "algo.start_steps=40", "algo.update_after=60", "algo.batch_size=32", "algo.buffer_size=1000",
     "train.log_every=50", "env.num_envs=4", "env.max_steps=25", "logger=none", "progress=false",
     "safety.pretrain.epochs=1", "safety.pretrain.steps_per_epoch=200", "safety.pretrain.eval_steps=50",
 ]
@@ -180,3 +180,20 @@ def test_unwritable_output_dir(kind, tmp_path):
     assert out.returncode == 2
     assert "error: output directory" in out.stderr and "cannot be created" in out.stderr
     assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_multisync_collector_runs(tmp_path):
+    final, trainer, records = tiny_run(tmp_path, "collector=multisync", "collector.workers=2", "env.num_envs=2")
+    assert trainer.counters["frames"] >= 400 and "eval/episode_length" in set().union(*records)
+
+
+def test_multirun_with_joblib_launcher(tmp_path):
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), "-m", "hydra/launcher=joblib",
+           "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}", "safety=none,rasm", "seed=0",
+           *[o for o in TINY if not o.startswith("safety.")], "++safety.pretrain.epochs=1",
+           "++safety.pretrain.steps_per_epoch=100", "++safety.pretrain.eval_steps=50"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    runs = sorted(p.parent.name for p in sweep.glob("*/metrics.jsonl"))
+    assert runs == ["0__none__iddpg__0", "1__rasm__iddpg__0"]

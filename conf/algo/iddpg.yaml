@@ -12,3 +12,9 @@ gamma: 0.99
 polyak: 0.995              # target <- polyak * target + (1 - polyak) * online
 loss_function: smooth_l1   # smooth_l1 (the original code) | l2 (the DDPG paper)
 noise_std: 0.01            # additive Gaussian exploration noise
+batch_size: 256
+buffer_size: 1000000       # replay capacity (transitions)
+start_steps: 500           # first env steps with uniform random actions (still through noise and safety layer)
+update_after: 2000         # updates start once the buffer holds this many transitions
+updates_per_episode: 10    # thesis schedule: after each finished episode, min(length, 10) updates per agent
+utd_ratio: null            # set (e.g. 0.1) to replace the thesis schedule by updates per collected transition

@@ -3,7 +3,7 @@ _target_: safe_marl.envs.ReachEnv
 _convert_: all
 n_agents: ${agents}
 backend: torch             # torch (batched, any device) | pybullet (the simulator of record, CPU); same trajectories
-num_envs: 1                # envs batched in one instance
+num_envs: 20               # envs batched in one instance (training steps are counted over all of them)
 device: cpu
 seed: ${seed}
 render_mode: null          # null | rgb_array | human (PyBullet GUI)

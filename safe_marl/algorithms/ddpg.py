@@ -32,6 +32,11 @@ class DDPGSettings:
         gamma: discount; polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
         loss_function: critic loss, ``smooth_l1`` (the original code) or ``l2`` (the DDPG paper).
         noise_std: std of the additive Gaussian exploration noise.
+        batch_size: replay batch size; buffer_size: replay capacity (transitions).
+        start_steps: first env steps taken with uniform random actions (through noise and safety layer).
+        update_after: updates start once the buffer holds this many transitions.
+        updates_per_episode: thesis schedule: after each finished episode, ``min(length, this)`` updates.
+        utd_ratio: if set, replaces the thesis schedule by this many updates per collected transition.
     """
 
     centralised: bool = False
@@ -45,8 +50,21 @@ class DDPGSettings:
     polyak: float = 0.995
     loss_function: str = "smooth_l1"
     noise_std: float = 0.01
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    start_steps: int = 500
+    update_after: int = 2000
+    updates_per_episode: int = 10
+    utd_ratio: float | None = None
 
     def __post_init__(self) -> None:
+        for name, minimum in (("batch_size", 1), ("buffer_size", 1), ("updates_per_episode", 1),
+                              ("start_steps", 0), ("update_after", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"algo.{name} must be an integer >= {minimum}, got {value!r}")
+        if self.utd_ratio is not None and not float(self.utd_ratio) > 0:
+            raise ValueError(f"algo.utd_ratio must be > 0 or null, got {self.utd_ratio!r}")
         if self.loss_function not in LOSSES:
             raise ValueError(f"unknown algo.loss_function {self.loss_function!r}; allowed: {', '.join(map(repr, LOSSES))}")
         for name in ("actor_lr", "critic_lr"):

@@ -2,7 +2,8 @@
 
 Every layer holds one weight matrix per agent, stacked on a leading agent dimension, so a batch
 ``(*batch, N, features)`` goes through all agents' networks with one batched matmul per layer (no Python loop
-over agents) while each agent's parameters, gradients and Adam moments stay its own.
+over agents) while each agent's parameters, gradients and Adam moments stay its own. Inside a network the
+activations are agent-major ``(N, M, features)``: one transpose in and one out instead of one per layer.
 """
 
 from __future__ import annotations
@@ -14,8 +15,18 @@ import torch
 from torch import Tensor, nn
 
 
+def to_agent_major(x: Tensor) -> Tensor:
+    """``(*batch, N, f) -> (N, M, f)`` with ``M = prod(batch)``."""
+    return x.reshape(-1, *x.shape[-2:]).transpose(0, 1)
+
+
+def from_agent_major(x: Tensor, batch: torch.Size) -> Tensor:
+    """``(N, M, f) -> (*batch, N, f)``."""
+    return x.transpose(0, 1).reshape(*batch, x.shape[0], x.shape[2])
+
+
 class AgentLinear(nn.Module):
-    """``N`` independent ``nn.Linear(in_dim, out_dim)``: ``(*batch, N, in_dim) -> (*batch, N, out_dim)``.
+    """``N`` independent ``nn.Linear(in_dim, out_dim)`` on agent-major input: ``(N, M, in_dim) -> (N, M, out_dim)``.
 
     Args:
         n_agents: ``N``.
@@ -30,10 +41,7 @@ class AgentLinear(nn.Module):
         self.bias = nn.Parameter(torch.empty(n_agents, out_dim).uniform_(-bound, bound))
 
     def forward(self, x: Tensor) -> Tensor:
-        batch = x.shape[:-2]
-        rows = x.reshape(-1, *x.shape[-2:]).transpose(0, 1)  # (N, M, in)
-        out = torch.baddbmm(self.bias.unsqueeze(1), rows, self.weight)  # (N, M, out)
-        return out.transpose(0, 1).reshape(*batch, *out.shape[::2])
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
 def _mlp(n_agents: int, dims: Sequence[int], last_init: float) -> nn.Sequential:
@@ -61,7 +69,7 @@ class Actor(nn.Module):
         self.net = _mlp(n_agents, [obs_dim, *hidden, act_dim], last_init)
 
     def forward(self, observation: Tensor) -> Tensor:
-        return torch.tanh(self.net(observation))
+        return from_agent_major(torch.tanh(self.net(to_agent_major(observation))), observation.shape[:-2])
 
 
 class Critic(nn.Module):
@@ -95,6 +103,6 @@ class Critic(nn.Module):
         return x.flatten(-2).unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, -1)
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
-        o = torch.relu(self.obs_branch(self._inputs(observation)))
-        a = torch.relu(self.act_branch(self._inputs(action)))
-        return self.head(torch.cat((o, a), dim=-1))
+        o = torch.relu(self.obs_branch(to_agent_major(self._inputs(observation))))
+        a = torch.relu(self.act_branch(to_agent_major(self._inputs(action))))
+        return from_agent_major(self.head(torch.cat((o, a), dim=-1)), observation.shape[:-2])

@@ -37,7 +37,7 @@ class PretrainSettings:
     eval_steps: int = 1500
     batch_size: int = 256
     lr: float = 1e-4
-    num_envs: int = 50
+    num_envs: int = 200
     seed: int = 0
 
     def __post_init__(self) -> None:

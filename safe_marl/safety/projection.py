@@ -31,6 +31,7 @@ class ExactProjection(NamedTuple):
 
 
 def _validate(mu: Tensor, g: Tensor, c: Tensor) -> None:
+    """Raise ValueError on mismatched shapes or non-finite entries."""
     if g.dim() < 2 or mu.shape != g.shape[:-2] + g.shape[-1:] or c.shape != g.shape[:-1]:
         raise ValueError(
             f"shape mismatch: mu {tuple(mu.shape)}, g {tuple(g.shape)}, c {tuple(c.shape)}; "
@@ -79,6 +80,7 @@ def closed_form_correction(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) 
 
 @lru_cache(maxsize=None)
 def _combos(n: int, r: int, device: torch.device) -> Tensor:
+    """Index rows ``(r, C(n, r))`` of the r-subsets of ``range(n)`` in lexicographic order."""
     return torch.tensor(list(combinations(range(n), r)), dtype=torch.long, device=device).reshape(-1, r).t()
 
 
@@ -271,6 +273,7 @@ def _lp_dual(gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Ten
 
 
 def _bounds(low: float | Tensor, high: float | Tensor, batch: torch.Size, ref: Tensor) -> tuple[Tensor, Tensor]:
+    """Validated bounds as ``(1, 2)`` when shared by all rows, else ``(n, 2)``."""
     out = []
     for name, value in (("low", low), ("high", high)):
         b = torch.as_tensor(value, dtype=ref.dtype, device=ref.device)

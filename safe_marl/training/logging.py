@@ -76,6 +76,15 @@ class MetricsSink:
             for name, value in clean.items():
                 self.logger.log_scalar(name, value, step=int(step))
 
+    def flush(self) -> None:
+        self._file.flush()
+
+    def restore(self, records_file: str | os.PathLike) -> None:
+        """Start with the records of an earlier run (a resumed run keeps the whole history in its file)."""
+        with open(records_file, encoding="utf-8") as f:
+            self._file.write(f.read())
+        self._file.flush()
+
     def close(self) -> None:
         self._file.close()
         experiment = getattr(self.logger, "experiment", None)

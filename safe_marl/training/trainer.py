@@ -39,7 +39,6 @@ class Trainer:
         seed: base seed (evaluation ``e`` reseeds the eval env with ``seed + 10_000 + e``).
         collector: ``"sync"`` (in process; exact resume) or ``"multisync"`` (``workers`` processes).
         workers: processes of the multisync collector.
-        log_every: frames between two train-metric records.
         progress: show a tqdm bar.
     """
 
@@ -55,14 +54,13 @@ class Trainer:
         seed: int = 0,
         collector: str = "sync",
         workers: int = 2,
-        log_every: int = 1000,
         progress: bool = True,
     ):
         if collector not in COLLECTORS:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
         self.env, self.eval_env, self.agents, self.safety = env, eval_env, agents, safety
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
-        self.log_every, self.progress = log_every, progress
+        self.log_every, self.progress = settings.log_every, progress
         self.policy = agents.policy(safety)
         if collector == "sync":
             self.collector = Collector(env, self.policy, frames_per_batch=env.num_envs, total_frames=-1,
@@ -71,8 +69,9 @@ class Trainer:
             make = env.factory()
             self.collector = MultiSyncCollector([make] * workers, self.policy, frames_per_batch=env.num_envs * workers,
                                                 total_frames=-1, auto_register_policy_transforms=False)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(settings.buffer_size), sampler=RandomSampler(),
-                                             batch_size=settings.batch_size)
+        hp = agents.settings
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(hp.buffer_size), sampler=RandomSampler(),
+                                             batch_size=hp.batch_size)
         self.tracker = EpisodeTracker(env.num_envs * (workers if collector == "multisync" else 1), env.n_agents)
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0}
         self.utd_credit = 0.0
@@ -81,14 +80,15 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------- schedule
     def _n_updates(self, lengths: torch.Tensor, frames: int) -> int:
-        if len(self.buffer) < self.settings.update_after:
+        hp = self.agents.settings
+        if len(self.buffer) < hp.update_after:
             return 0
-        if self.settings.utd_ratio is not None:
-            self.utd_credit += self.settings.utd_ratio * frames
+        if hp.utd_ratio is not None:
+            self.utd_credit += hp.utd_ratio * frames
             n = int(self.utd_credit)
             self.utd_credit -= n
             return n
-        return int(lengths.clamp(max=self.settings.updates_per_episode).sum())
+        return int(lengths.clamp(max=hp.updates_per_episode).sum())
 
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, batch, returns, lengths, losses) -> None:
@@ -153,8 +153,9 @@ class Trainer:
         for epoch in range(self.counters["epoch"], s.epochs):
             self.counters["epoch"] = epoch
             while self.counters["frames"] < (epoch + 1) * s.steps_per_epoch:
-                self.agents.start.random.fill_(self.counters["frames"] < s.start_steps)
+                self.agents.start.random.fill_(self.counters["frames"] < self.agents.settings.start_steps)
                 batch = next(iterator)
+                batch = batch.reshape(-1, batch.shape[-1])  # multisync stacks workers: (W, B, T) -> (W B, T)
                 self.counters["frames"] += batch.numel()
                 self.buffer.extend(batch.reshape(-1).select(*BUFFER_KEYS))
                 returns, lengths = self.tracker.update(batch)
@@ -204,7 +205,7 @@ class Trainer:
         carrier = getattr(self.collector, "_carrier", None)
         if carrier is None:
             return  # multisync: workers own the in-flight steps; no exact checkpoint
-        self.sink._file.flush()
+        self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
                         carrier, self.sink.path)
 
@@ -229,6 +230,4 @@ class Trainer:
             self.buffer.extend(content)
         self.collector._carrier.update(carrier)
         torch.set_rng_state(state["rng"])
-        with open(metrics, encoding="utf-8") as f:
-            self.sink._file.write(f.read())
-            self.sink._file.flush()
+        self.sink.restore(metrics)
