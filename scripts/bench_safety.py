@@ -77,7 +77,7 @@ def throughput(repeats: int, budget: float) -> dict:
     for kind, solver, iters in CASES[1:]:
         layer = SafetyLayer(ConstraintModel(kind, n, k), solver, iterations=iters)
         out[f"layer/{kind}{iters if kind == 'rgsm' else ''}/{solver}"] = rate(
-            lambda: layer.correct(mu, state, c), batch * n, repeats, budget
+            lambda layer=layer: layer.correct(mu, state, c), batch * n, repeats, budget
         )
     return out
 

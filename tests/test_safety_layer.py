@@ -9,11 +9,10 @@ from hydra.utils import instantiate
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.envs.utils import RandomPolicy
 from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.envs import ReachEnv
-from safe_marl.safety import ConstraintModel, PretrainSettings, SafetyLayer, build_safety_layer, save_constraint_model
+from safe_marl.safety import ConstraintModel, PretrainSettings, SafetyLayer, build_safety_layer
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = PretrainSettings(epochs=1, steps_per_epoch=300, eval_steps=100, num_envs=10)

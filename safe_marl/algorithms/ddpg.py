@@ -14,6 +14,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from safe_marl.algorithms.nets import Actor, Critic
 from safe_marl.envs import ReachEnv
+from safe_marl.validation import require_int, require_positive
 
 AGENTS = "agents"
 ACTION = (AGENTS, "action")
@@ -60,16 +61,13 @@ class DDPGSettings:
     def __post_init__(self) -> None:
         for name, minimum in (("batch_size", 1), ("buffer_size", 1), ("updates_per_episode", 1),
                               ("start_steps", 0), ("update_after", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-                raise ValueError(f"algo.{name} must be an integer >= {minimum}, got {value!r}")
-        if self.utd_ratio is not None and not float(self.utd_ratio) > 0:
-            raise ValueError(f"algo.utd_ratio must be > 0 or null, got {self.utd_ratio!r}")
+            require_int(f"algo.{name}", getattr(self, name), minimum)
+        if self.utd_ratio is not None:
+            require_positive("algo.utd_ratio", self.utd_ratio)
         if self.loss_function not in LOSSES:
             raise ValueError(f"unknown algo.loss_function {self.loss_function!r}; allowed: {', '.join(map(repr, LOSSES))}")
         for name in ("actor_lr", "critic_lr"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"algo.{name} must be > 0, got {getattr(self, name)!r}")
+            require_positive(f"algo.{name}", getattr(self, name))
         for name in ("gamma", "polyak"):
             if not 0.0 <= float(getattr(self, name)) < 1.0:
                 raise ValueError(f"algo.{name} must be in [0, 1), got {getattr(self, name)!r}")

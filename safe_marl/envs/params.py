@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from safe_marl.validation import require_int
+
 REWARDS = ("absolute", "delta")
 FAILURES = ("boundary", "collision", "constraint")
 ARENA = (0.0, 1.0)
@@ -63,8 +65,7 @@ class ArenaParams:
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen dataclass)
-        if isinstance(self.n_agents, bool) or not isinstance(self.n_agents, int) or self.n_agents < 1:
-            raise ValueError(f"n_agents must be an integer >= 1, got {self.n_agents!r}")
+        require_int("n_agents", self.n_agents)
         for name in ("dt", "agent_size"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -73,9 +74,7 @@ class ArenaParams:
         if not float(self.target_noise_std) >= 0:
             raise ValueError(f"target_noise_std must be >= 0, got {self.target_noise_std!r}")
         for name in ("respawn_every", "max_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            require_int(name, getattr(self, name))
         set_("safe_box", _interval("safe_box", self.safe_box, *ARENA))
         set_("target_box", _interval("target_box", self.target_box, *ARENA))
         set_("reward", _choices("reward", [self.reward], REWARDS)[0])

@@ -16,6 +16,7 @@ from tqdm.auto import tqdm
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.model import ConstraintModel
+from safe_marl.validation import require_int, require_positive
 
 
 @dataclass(frozen=True)
@@ -42,13 +43,9 @@ class PretrainSettings:
 
     def __post_init__(self) -> None:
         for name in ("steps_per_epoch", "eval_steps", "batch_size", "num_envs"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"safety.pretrain.{name} must be an integer >= 1, got {value!r}")
-        if isinstance(self.epochs, bool) or not isinstance(self.epochs, int) or self.epochs < 0:
-            raise ValueError(f"safety.pretrain.epochs must be an integer >= 0, got {self.epochs!r}")
-        if not float(self.lr) > 0:
-            raise ValueError(f"safety.pretrain.lr must be > 0, got {self.lr!r}")
+            require_int(f"safety.pretrain.{name}", getattr(self, name))
+        require_int("safety.pretrain.epochs", self.epochs, minimum=0)
+        require_positive("safety.pretrain.lr", self.lr)
 
 
 @dataclass

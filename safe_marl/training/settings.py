@@ -4,10 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
-def _positive_int(name: str, value, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+from safe_marl.validation import require_int
 
 
 @dataclass(frozen=True)
@@ -33,4 +30,4 @@ class TrainSettings:
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every"):
-            _positive_int(f"train.{name}", getattr(self, name))
+            require_int(f"train.{name}", getattr(self, name))

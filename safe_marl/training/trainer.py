@@ -92,7 +92,7 @@ class Trainer:
 
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, batch, returns, lengths, losses) -> None:
-        w, n = self._window, self.env.n_agents
+        w = self._window
         w["returns"].append(returns)
         w["lengths"].append(lengths)
         violating = (batch["next", "agents", "cost"] > 0).sum().item()
