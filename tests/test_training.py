@@ -185,6 +185,11 @@ def test_unwritable_output_dir(kind, tmp_path):
 def test_multisync_collector_runs(tmp_path):
     final, trainer, records = tiny_run(tmp_path, "collector=multisync", "collector.workers=2", "env.num_envs=2")
     assert trainer.counters["frames"] >= 400 and "eval/episode_length" in set().union(*records)
+    # the workers act with the learner's current weights (synced after updates), not with stale copies
+    batch = trainer.last_batch
+    with torch.no_grad():
+        local = trainer.agents.actor(batch.clone())["agents", "action"]
+    assert (batch["agents", "action"] - local).abs().max() < 0.1
 
 
 def test_multirun_with_joblib_launcher(tmp_path):

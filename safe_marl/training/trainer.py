@@ -62,6 +62,7 @@ class Trainer:
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
         self.log_every, self.progress = settings.log_every, progress
         self.policy = agents.policy(safety)
+        self._remote_policy = collector != "sync"
         if collector == "sync":
             self.collector = Collector(env, self.policy, frames_per_batch=env.num_envs, total_frames=-1,
                                        track_traj_ids=False, auto_register_policy_transforms=False)
@@ -161,6 +162,8 @@ class Trainer:
                 returns, lengths = self.tracker.update(batch)
                 losses = [self.agents.update(self.buffer.sample()) for _ in range(self._n_updates(lengths, batch.numel()))]
                 self.counters["updates"] += len(losses)
+                if self._remote_policy and (losses or self.counters["frames"] <= self.agents.settings.start_steps + batch.numel()):
+                    self.collector.update_policy_weights_()  # workers hold copies: send weights and the start flag
                 self._record(batch, returns, lengths, losses)
                 self.last_batch = batch
                 window_frames += batch.numel()
