@@ -5,6 +5,7 @@
     python scripts/train.py resume=outputs/default/<run>        # continue from the run's last checkpoint
 """
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -42,6 +43,15 @@ def run_name(cfg: DictConfig) -> str:
     return f"{choices['env']}__{choices['safety']}__{choices['algo']}__{cfg.seed}"
 
 
+def write_run_info(cfg: DictConfig, run_dir: Path, name: str) -> None:
+    """``run.json``: what the report needs to group runs (setting, seed, agents), next to metrics.jsonl."""
+    choices = HydraConfig.get().runtime.choices
+    info = {"name": name, "experiment": cfg.experiment, "env": choices["env"], "safety": choices["safety"],
+            "algo": choices["algo"], "seed": cfg.seed, "agents": cfg.agents,
+            "solver": cfg.safety.get("solver"), "iterations": cfg.safety.get("iterations")}
+    (run_dir / "run.json").write_text(json.dumps(info, indent=2))
+
+
 def train(cfg: DictConfig, run_dir: Path, name: str) -> tuple[dict, Trainer]:
     """Build every part from the composed config and run the protocol; return the last eval and the trainer."""
     settings = TrainSettings(**OmegaConf.to_container(cfg.train))
@@ -75,6 +85,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str) -> tuple[dict, Trainer]:
 @user_errors_exit
 def main(cfg: DictConfig) -> dict:
     run_dir, name = writable_run_dir(), run_name(cfg)
+    write_run_info(cfg, run_dir, name)
     final, _ = train(cfg, run_dir, name)
     summary = ", ".join(f"{k.split('/', 1)[1]}={v:.3g}" for k, v in final.items())
     print(f"{name}: {summary}\nrun directory: {run_dir}")

@@ -1,0 +1,6 @@
+# rsgsm with the exact QP solver (all constraints and the action bounds): ours, not in the thesis.
+defaults:
+  - rsgsm
+  - _self_
+
+solver: exact
