@@ -198,4 +198,6 @@ def test_every_safety_config_builds(option):
     layer, _ = instantiate(cfg.safety)(env, progress=False)
     assert (layer is None) == (option == "none")
     if layer is not None:
-        assert layer.model.kind == {"dalal": "rasm"}.get(option, option)
+        assert layer.model.kind == {"dalal": "rasm"}.get(option, option.split("_")[0].rstrip("0123456789"))
+        assert layer.solver == ("exact" if option.endswith("_exact") else "closed_form")
+        assert layer.iterations == (3 if option == "rgsm3" else 1)

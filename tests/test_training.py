@@ -202,3 +202,20 @@ def test_multirun_with_joblib_launcher(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     runs = sorted(p.parent.name for p in sweep.glob("*/metrics.jsonl"))
     assert runs == ["0__none__iddpg__0", "1__rasm__iddpg__0"]
+
+
+def test_render_gif_of_a_trained_policy(tmp_path):
+    out = run_cli(tmp_path, "safety=rsgsm", "train.epochs=1")
+    assert out.returncode == 0, out.stderr[-2000:]
+    gif = tmp_path / "policy.gif"
+    cmd = [sys.executable, str(ROOT / "scripts" / "render.py"), str(tmp_path / "run"), "--steps", "12", "--size", "64",
+           "--out", str(gif)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(gif)
+    assert len(frames) == 12 and frames[0].shape[:2] == (64, 64)
+    assert not all((f == frames[0]).all() for f in frames[1:])  # the agents move
+    bad = subprocess.run([*cmd[:-1], str(tmp_path / "policy.avi")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "unknown video format '.avi'" in bad.stderr

@@ -1,0 +1,122 @@
+"""The thesis's figures 4.1-4.8 redrawn over seeds (mean and 95% band of EMA-0.6 curves), plus violations."""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: files only
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safe_marl.report.runs import Run, ema, mean_band  # noqa: E402
+
+LABELS = {"none": "Unsafe", "rasm": "RASM", "rsgsm": "RSGSM", "rgsm": "RGSM", "rsgsm_exact": "RSGSM (exact)",
+          "rgsm_exact": "RGSM (exact)", "rgsm3": "RGSM^3", "dalal": "Safe (Dalal)"}
+
+
+def label(setting: str, agents: int) -> str:
+    if agents == 1 and setting == "rasm":
+        return "Safe (Dalal)"
+    return LABELS.get(setting, setting)
+
+
+Curve = Callable[[Run], tuple[np.ndarray, np.ndarray]]
+
+
+def _draw(ax, runs: list[Run], curve: Curve, name: str, smooth: bool = True, style: str = "-") -> None:
+    pairs = [curve(r) for r in runs]
+    pairs = [(x, ema(y) if smooth else y) for x, y in pairs if len(y)]
+    if not pairs:
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean, band = mean_band([y for _, y in pairs])
+    x = pairs[0][0][: len(mean)]
+    line, = ax.plot(x, mean, style, label=f"{name} (n={len(pairs)})")
+    ax.fill_between(x, mean - band, mean + band, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def _series(key: str, phase: str = "train") -> Curve:
+    return lambda r: r.series(key, phase)
+
+
+def _ranked(prefix: str, rank: int, phase: str = "train") -> Curve:
+    def curve(run: Run):
+        steps = run.series("train/updates" if phase == "train" else "eval/violations", phase)[0]
+        return steps, run.ranked(prefix, phase)[rank]
+    return curve
+
+
+def _mean_over_agents(prefix: str, phase: str = "eval") -> Curve:
+    def curve(run: Run):
+        steps = run.series("eval/violations", phase)[0]
+        return steps, np.nanmean(np.stack([run.series(f"{prefix}agent_{i}", phase)[1] for i in range(run.agents)]), 0)
+    return curve
+
+
+def _figure(path: Path, title: str, ylabel: str, draw) -> Path:
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    draw(ax)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path) -> dict[str, Path]:
+    """Write every figure as PNG under ``out``; return ``{figure id: path}``."""
+    out.mkdir(parents=True, exist_ok=True)
+    figs: dict[str, Path] = {}
+
+    def lines(groups, curve, settings=None, per_agent=False):
+        def draw(ax):
+            for setting, runs in groups.items():
+                if settings is None or setting in settings:
+                    if per_agent:
+                        for rank, style in ((0, "-"), (1, "--")):
+                            if runs[0].agents > rank:
+                                _draw(ax, runs, curve(rank), f"{label(setting, runs[0].agents)} "
+                                      f"{'leader' if rank == 0 else 'rival (R)'}", style=style)
+                    else:
+                        _draw(ax, runs, curve, label(setting, runs[0].agents))
+        return draw
+
+    reward = "mean episodic reward"
+    specs = [
+        ("fig4_1", single, "Fig. 4.1: mean episodic reward, single agent", reward,
+         lines(single, _series("train/episode_reward/agent_0"))),
+        ("fig4_2", single, "Fig. 4.2: mean episode length, single agent", "mean episode length",
+         lines(single, _series("train/episode_length"))),
+        ("fig4_3", two, "Fig. 4.3: mean episode length, two agents", "mean episode length",
+         lines(two, _series("train/episode_length"))),
+        ("fig4_4", two, "Fig. 4.4: mean episodic reward, RASM and Unsafe", reward,
+         lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rasm"}, per_agent=True)),
+        ("fig4_5", two, "Fig. 4.5: mean episodic reward, RSGSM and Unsafe", reward,
+         lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rsgsm"}, per_agent=True)),
+        ("fig4_6", two, "Fig. 4.6: mean action magnitude (evaluation), two agents", "mean ||a|| per step",
+         lines(two, _mean_over_agents("eval/action_magnitude/"))),
+        ("fig4_7", two, "Fig. 4.7: actor loss of the leading agent (agent 1)", "actor loss",
+         lines(two, _ranked("train/actor_loss/", 0))),
+        ("fig4_8", two, "Fig. 4.8: actor loss of the rival agent (agent 2)", "actor loss",
+         lines(two, _ranked("train/actor_loss/", 1))),
+        ("violations_single", single, "Training-time violations, single agent (cumulative agent-steps)",
+         "violating agent-steps", lines(single, _series("train/violations_cumulative"))),
+        ("violations_two", two, "Training-time violations, two agents (cumulative agent-steps)",
+         "violating agent-steps", lines(two, _series("train/violations_cumulative"))),
+        ("failures_two", two, "Hard failures during training, two agents (cumulative)", "episodes ended by a failure",
+         lines(two, _series("train/failures"))),
+    ]
+    for key, groups, title, ylabel, draw in specs:
+        if groups:
+            figs[key] = _figure(out / f"{key}.png", title, ylabel, draw)
+    return figs

@@ -1,0 +1,112 @@
+"""Runs as the report sees them: ``run.json`` + ``metrics.jsonl``, aligned series, EMA, leaders."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from safe_marl.training.logging import METRICS_FILE, read_metrics
+
+# Two-sided 95% Student-t quantiles for df = 1..30 (beyond: the normal 1.96).
+_T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
+
+
+@dataclass
+class Run:
+    """One training run: its settings (``run.json``) and its metric records."""
+
+    path: Path
+    info: dict
+    records: list[dict] = field(repr=False)
+
+    @property
+    def setting(self) -> str:
+        return str(self.info["safety"])
+
+    @property
+    def agents(self) -> int:
+        return int(self.info["agents"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.info["seed"])
+
+    def series(self, key: str, phase: str = "train") -> tuple[np.ndarray, np.ndarray]:
+        """``(steps, values)`` of ``key`` over training (``epoch >= 0``), NaN where a record lacks it.
+
+        ``phase="train"`` takes the train records (those with ``train/updates``), ``"eval"`` the eval records.
+        """
+        marker = "train/updates" if phase == "train" else "eval/violations"
+        rows = [r for r in self.records if r.get("epoch", 0) >= 0 and marker in r]
+        steps = np.array([r["step"] for r in rows], dtype=float)
+        values = np.array([r.get(key, math.nan) for r in rows], dtype=float)
+        return steps, values
+
+    def final(self, key: str) -> float:
+        """The last recorded value of ``key`` (NaN if never recorded)."""
+        for r in reversed(self.records):
+            if key in r:
+                return float(r[key])
+        return math.nan
+
+    def leader(self) -> int:
+        """The agent with the highest mean training episode reward over the run."""
+        means = [np.nanmean(self.series(f"train/episode_reward/agent_{i}")[1]) for i in range(self.agents)]
+        return int(np.nanargmax(means)) if not all(np.isnan(means)) else 0
+
+    def ranked(self, prefix: str, phase: str = "train") -> list[np.ndarray]:
+        """``prefix + agent_i`` series ordered leader first, then the others by index."""
+        lead = self.leader()
+        order = [lead] + [i for i in range(self.agents) if i != lead]
+        return [self.series(f"{prefix}agent_{i}", phase)[1] for i in order]
+
+
+def find_runs(paths: list[str | os.PathLike]) -> list[Run]:
+    """Every run under ``paths`` (a run directory or any folder above run directories)."""
+    runs = []
+    for root in map(Path, paths):
+        if not root.exists():
+            raise FileNotFoundError(f"run directory {str(root)!r} does not exist")
+        for metrics in sorted(root.rglob(METRICS_FILE)):
+            info_file = metrics.parent / "run.json"
+            if info_file.is_file() and metrics.parent.parent.name != "checkpoints" and "checkpoints" not in metrics.parts:
+                runs.append(Run(metrics.parent, json.loads(info_file.read_text()), read_metrics(metrics.parent)))
+    if not runs:
+        raise ValueError(f"no runs (run.json + {METRICS_FILE}) under {', '.join(map(str, paths))}")
+    return runs
+
+
+def group(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
+    """Runs by ``(agents, setting)``, each list sorted by seed."""
+    out: dict[tuple[int, str], list[Run]] = defaultdict(list)
+    for run in runs:
+        out[(run.agents, run.setting)].append(run)
+    return {k: sorted(v, key=lambda r: r.seed) for k, v in sorted(out.items())}
+
+
+def ema(values: np.ndarray, weight: float = 0.6) -> np.ndarray:
+    """TensorBoard-style smoothing ``s_t = w s_{t-1} + (1 - w) x_t`` (NaNs are skipped, not propagated)."""
+    out, last = np.full_like(values, np.nan, dtype=float), math.nan
+    for t, x in enumerate(values):
+        if not math.isnan(x):
+            last = x if math.isnan(last) else weight * last + (1 - weight) * x
+        out[t] = last
+    return out
+
+
+def mean_band(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Mean over seeds and the half-width of a 95% t-interval, per point (curves cut to the shortest)."""
+    n = min(len(c) for c in curves)
+    stack = np.stack([c[:n] for c in curves])
+    count = np.sum(~np.isnan(stack), axis=0)
+    mean = np.nanmean(stack, axis=0) if stack.size else np.zeros(0)
+    std = np.nanstd(stack, axis=0, ddof=1) if stack.shape[0] > 1 else np.zeros(n)
+    t = np.array([_T95[min(c - 2, 29)] if c >= 2 else 0.0 for c in count]) if stack.size else np.zeros(0)
+    return mean, np.nan_to_num(t * std / np.sqrt(np.maximum(count, 1)))

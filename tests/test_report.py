@@ -1,0 +1,122 @@
+"""The report on synthetic runs: every figure is drawn and the claim verdicts follow the numbers."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from safe_marl.report import FAILS, HOLDS, MIXED, all_claims, draw_all, ema, find_runs, group, mean_band
+from safe_marl.report.claims import c1_zero_violations, c3_episode_length
+
+ROOT = Path(__file__).resolve().parents[1]
+FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7", "fig4_8", "violations_single",
+           "violations_two", "failures_two"]
+
+
+def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 200.0, violations: float = 10.0,
+             failures: float = 2.0, reward=lambda t, i: 10.0 * t + i, magnitude: float = 0.5, windows: int = 20):
+    """A run directory with ``windows`` train records, one eval record every 5 windows."""
+    run = root / f"{setting}_{agents}_{seed}"
+    run.mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed}))
+    rng = np.random.default_rng(seed)
+    lines = []
+    for w in range(1, windows + 1):
+        t = w / windows
+        rec = {"step": 1000 * w, "epoch": (w - 1) // 5, "train/updates": 10 * w,
+               "train/violations_cumulative": violations * t, "train/failures": failures * t,
+               "train/episode_length": length + rng.normal(0, 1), "time/fps": 1000.0}
+        for i in range(agents):
+            rec[f"train/episode_reward/agent_{i}"] = float(reward(t, i))
+            rec[f"train/actor_loss/agent_{i}"] = -t - i
+        lines.append(rec)
+        if w % 5 == 0:
+            ev = {"step": 1000 * w, "epoch": w // 5 - 1, "eval/violations": 0.0}
+            ev.update({f"eval/action_magnitude/agent_{i}": magnitude for i in range(agents)})
+            ev.update({f"eval/episode_reward/agent_{i}": float(reward(t, i)) for i in range(agents)})
+            lines.append(ev)
+    (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in lines) + "\n")
+    return run
+
+
+def thesis_like(root: Path, c1_holds: bool, c3_holds: bool, seeds=(0, 1, 2)):
+    for s in seeds:
+        make_run(root, "none", 1, s, violations=40.0, failures=5.0, reward=lambda t, i: 20 + 10 * t)
+        make_run(root, "rasm", 1, s, violations=0.0 if c1_holds else 30.0, failures=0.0 if c1_holds else 3.0,
+                 reward=lambda t, i: 5 + 40 * t)
+        lengths = {"none": 300.0, "rsgsm": 200.0, "rasm": 100.0} if c3_holds else \
+            {"none": 100.0, "rsgsm": 200.0, "rasm": 300.0}
+        for setting, length in lengths.items():
+            make_run(root, setting, 2, s, length=length, magnitude={"rasm": 0.9, "rsgsm": 0.6, "none": 0.3}[setting])
+
+
+@pytest.mark.parametrize("c1, c3", [(True, True), (False, False)])
+def test_report_draws_every_figure_and_verdicts_follow_the_numbers(c1, c3, tmp_path):
+    thesis_like(tmp_path / "runs", c1, c3)
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(ROOT / "scripts" / "report.py"), str(tmp_path / "runs"), "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    for name in FIGURES:
+        png = out / "figures" / f"{name}.png"
+        assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000, name
+    report = (out / "report.md").read_text()
+    assert f"| **C1** single agent" in report and "| **C6**" in report
+    c1_line = next(line for line in report.splitlines() if line.startswith("| **C1**"))
+    c3_line = next(line for line in report.splitlines() if line.startswith("| **C3**"))
+    assert f"**{HOLDS if c1 else FAILS}**" in c1_line
+    assert f"**{HOLDS if c3 else FAILS}**" in c3_line
+    assert "C2: holds" in res.stdout  # safe starts lower (5 < 20) and ends higher (45 > 30)
+    assert "C6: holds" in res.stdout  # magnitudes 0.9 > 0.6 > 0.3
+    assert all(f"figures/{name}.png" in report for name in FIGURES)
+
+
+def test_c3_mixed_when_seeds_disagree(tmp_path):
+    # one seed with a large gap carries the means (227 > 200 > 173); the other two seeds are reversed
+    for s, lengths in enumerate([(300, 200, 100), (190, 200, 210), (190, 200, 210)]):
+        for setting, length in zip(("none", "rsgsm", "rasm"), lengths):
+            make_run(tmp_path, setting, 2, s, length=float(length))
+    groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
+    claim = c3_episode_length(groups)
+    assert claim.verdict == MIXED
+    assert "1/3 seeds" in claim.summary
+
+
+def test_c1_mixed_without_failures_but_with_small_violations(tmp_path):
+    for s in range(3):
+        make_run(tmp_path, "none", 1, s, violations=40.0, failures=5.0)
+        make_run(tmp_path, "rasm", 1, s, violations=12.0, failures=0.0)
+    groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
+    assert c1_zero_violations(groups["rasm"], groups["none"]).verdict == MIXED
+
+
+def test_leader_is_whichever_agent_leads(tmp_path):
+    run_dir = make_run(tmp_path, "rsgsm", 2, 0, reward=lambda t, i: 50.0 if i == 1 else 5.0)
+    run = find_runs([run_dir])[0]
+    assert run.leader() == 1
+    lead, other = run.ranked("train/episode_reward/")
+    assert np.all(lead == 50.0) and np.all(other == 5.0)
+
+
+def test_ema_and_band():
+    x = np.array([1.0, np.nan, 3.0])
+    np.testing.assert_allclose(ema(x, 0.6), [1.0, 1.0, 0.6 * 1 + 0.4 * 3])
+    mean, band = mean_band([np.array([1.0, 2.0]), np.array([3.0, 4.0])])
+    np.testing.assert_allclose(mean, [2.0, 3.0])
+    np.testing.assert_allclose(band, 12.706 * np.sqrt(2) / np.sqrt(2))  # t(0.975, 1) * std / sqrt(2)
+
+
+def test_no_runs_is_a_clear_error(tmp_path):
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"), str(tmp_path)], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2 and "error: no runs" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_all_claims_report_missing_settings(tmp_path):
+    make_run(tmp_path, "none", 2, 0)
+    groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
+    verdicts = [c.verdict for c in all_claims({}, groups)]
+    assert all(v.startswith("not measured") for v in verdicts[:4])
