@@ -125,7 +125,7 @@ def test_reward_absolute_and_delta():
         td["agents", "action"] = act
         rewards[kind] = env.step(td)["next", "agents", "reward"][0, :, 0]
     new = pos + 0.01 * act[0]
-    r = lambda p: torch.clamp(1 - 10 * ((p - target) ** 2).sum(-1), min=0)  # noqa: E731
+    r = lambda p: torch.clamp(1 - 10 * ((p - target) ** 2).sum(-1), min=0)
     torch.testing.assert_close(rewards["absolute"], r(new))
     torch.testing.assert_close(rewards["delta"], r(new) - r(pos))
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safe_marl.report import FAILS, HOLDS, MIXED, all_claims, draw_all, ema, find_runs, group, mean_band
+from safe_marl.report import FAILS, HOLDS, MIXED, all_claims, ema, find_runs, group, mean_band
 from safe_marl.report.claims import c1_zero_violations, c3_episode_length
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,7 +64,7 @@ def test_report_draws_every_figure_and_verdicts_follow_the_numbers(c1, c3, tmp_p
         png = out / "figures" / f"{name}.png"
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000, name
     report = (out / "report.md").read_text()
-    assert f"| **C1** single agent" in report and "| **C6**" in report
+    assert "| **C1** single agent" in report and "| **C6**" in report
     c1_line = next(line for line in report.splitlines() if line.startswith("| **C1**"))
     c3_line = next(line for line in report.splitlines() if line.startswith("| **C3**"))
     assert f"**{HOLDS if c1 else FAILS}**" in c1_line
