@@ -111,8 +111,9 @@ def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[s
         checks.append(all(row[a] > row[b] for a, b in zip(order, order[1:])))
     means = {name: _nanmean([measure(r) for r in groups[name]]) for name in order}
     aggregate = all(means[a] > means[b] for a, b in zip(order, order[1:]))
-    summary = " > ".join(f"{name} {means[name]:.3g}" for name in order) + \
-        f" (means over seeds); the full ordering holds in {sum(checks)}/{len(checks)} seeds"
+    summary = (f"claimed {' > '.join(order)}; measured (means over seeds) "
+               + ", ".join(f"{name} {means[name]:.3g}" for name in order)
+               + f"; the full ordering holds in {sum(checks)}/{len(checks)} seeds")
     return Claim(claim, text, _verdict(aggregate, checks), summary, per_seed)
 
 

@@ -20,7 +20,7 @@ def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], 
     lines = ["# Reproduction of the thesis's claims", "", f"Regenerate: `{command}`", ""]
     if notes:
         lines += [notes, ""]
-    lines += ["## Runs", "", "| agents | setting | seeds | final eval reward per agent (mean over seeds) |",
+    lines += ["## Runs", "", "| agents | setting | seeds | last evaluation's episode reward per agent, per seed |",
               "|---|---|---|---|"]
     for (agents, setting), runs in groups.items():
         finals = [" / ".join(_fmt(r.final(f"eval/episode_reward/agent_{i}")) for i in range(agents)) for r in runs]
