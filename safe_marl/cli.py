@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
+from pathlib import Path
 from collections.abc import Callable
 from typing import TypeVar
 
@@ -45,9 +47,6 @@ def check_output_dirs(argv: list[str], default: str = ".") -> None:
     with a traceback; checking the nearest existing ancestor first keeps the error to one line.
     """
     targets = [a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] in ("hydra.run.dir", "hydra.sweep.dir")]
-    import os
-    from pathlib import Path
-
     for target in targets or [default]:
         path = Path(target).absolute()
         ancestor = path

@@ -15,6 +15,7 @@ from torchrl.envs import EnvBase
 from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.params import ARENA, ArenaParams
+from safe_marl.validation import all_finite
 
 BACKENDS = ("pybullet", "torch")
 RENDER_MODES = (None, "rgb_array", "human")
@@ -257,8 +258,7 @@ class ReachEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         params, dev, geometry, s = self.params, self.device, self._geometry, self._s
         action = tensordict.get(("agents", "action"))
-        # A sum is non-finite if any element is (or on overflow, which the exact check below rules out).
-        if not torch.isfinite(action.sum()):
+        if not all_finite(action):
             self._raise_non_finite(action)
         vel = action.clamp(-1.0, 1.0)
         before = s.pos
@@ -293,13 +293,11 @@ class ReachEnv(EnvBase):
 
     @staticmethod
     def _raise_non_finite(action: Tensor) -> None:
-        bad = ~torch.isfinite(action)
-        if bad.any():
-            env, agent = bad.flatten(2).any(-1).nonzero()[0].tolist()
-            raise ValueError(
-                f"non-finite action for agent {agent} in env {env}: {action[env, agent].tolist()}; "
-                "actions must be finite (they are clipped to [-1, 1])"
-            )
+        env, agent = (~torch.isfinite(action)).flatten(2).any(-1).nonzero()[0].tolist()
+        raise ValueError(
+            f"non-finite action for agent {agent} in env {env}: {action[env, agent].tolist()}; "
+            "actions must be finite (they are clipped to [-1, 1])"
+        )
 
     def _output(
         self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None

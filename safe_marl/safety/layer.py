@@ -9,6 +9,7 @@ from torch import Tensor
 
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.projection import closed_form_correction, exact_correction
+from safe_marl.validation import all_finite
 
 SOLVERS = ("closed_form", "exact")
 AGENTS = "agents"
@@ -72,7 +73,7 @@ class SafetyLayer(TensorDictModuleBase):
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
         for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
-            if not torch.isfinite(x).all():
+            if not all_finite(x):
                 raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
         with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
             g, g_rival = self.model(state)

@@ -13,6 +13,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from safe_marl.validation import all_finite
+
 # torch.where / masked_fill / max-with-indices are several times slower than plain
 # arithmetic on CPU, so the hot path turns KKT sign tests into a score cap
 # min(d2, _BIG * margin) instead of masks.
@@ -38,9 +40,7 @@ def _validate(mu: Tensor, g: Tensor, c: Tensor) -> None:
             "expected (*batch, d), (*batch, K, d), (*batch, K)"
         )
     for name, x in (("mu", mu), ("g", g), ("c", c)):
-        # x * 0 is 0 for finite entries and NaN for inf/NaN: one fused pass, and
-        # unlike x.sum() it cannot overflow; ~10x cheaper than isfinite(x).all().
-        if not torch.isfinite((x.detach() * 0).sum()):
+        if not all_finite(x):
             raise ValueError(f"non-finite values in {name}")
 
 

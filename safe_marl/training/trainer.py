@@ -60,7 +60,7 @@ class Trainer:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
         self.env, self.eval_env, self.agents, self.safety = env, eval_env, agents, safety
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
-        self.log_every, self.progress = settings.log_every, progress
+        self.progress = progress
         self.policy = agents.policy(safety)
         self._remote_policy = collector != "sync"
         if collector == "sync":
@@ -168,7 +168,7 @@ class Trainer:
                 self.last_batch = batch
                 window_frames += batch.numel()
                 bar.update(batch.numel())
-                if window_frames >= self.log_every:
+                if window_frames >= s.log_every:
                     self._flush(time.perf_counter() - window_start)
                     window_start, window_frames = time.perf_counter(), 0
             self._flush(time.perf_counter() - window_start)
@@ -204,10 +204,10 @@ class Trainer:
         return state
 
     def _save(self) -> None:
-        content = self.buffer[: len(self.buffer)] if len(self.buffer) else None
         carrier = getattr(self.collector, "_carrier", None)
         if carrier is None:
             return  # multisync: workers own the in-flight steps; no exact checkpoint
+        content = self.buffer[: len(self.buffer)] if len(self.buffer) else None
         self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
                         carrier, self.sink.path)
