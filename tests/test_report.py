@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from safe_marl.report import FAILS, HOLDS, MIXED, all_claims, ema, find_runs, group, mean_band
-from safe_marl.report.claims import c1_zero_violations, c3_episode_length
+from safe_marl.report.claims import c1_zero_violations, c3_episode_length, c5_dominance, c6_action_magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7", "fig4_8", "violations_single",
@@ -17,25 +17,29 @@ FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7",
 
 
 def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 200.0, violations: float = 10.0,
-             failures: float = 2.0, reward=lambda t, i: 10.0 * t + i, magnitude: float = 0.5, windows: int = 20):
+             failures: float = 2.0, reward=lambda t, i: 10.0 * t + i, magnitude: float = 0.5, windows: int = 20,
+             norm: float | None = None, reward_kind: str = "absolute", eval_length: float | None = None):
     """A run directory with ``windows`` train records, one eval record every 5 windows."""
     run = root / f"{setting}_{agents}_{seed}"
     run.mkdir(parents=True)
-    (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed}))
+    (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed, "reward": reward_kind}))
     rng = np.random.default_rng(seed)
     lines = []
     for w in range(1, windows + 1):
         t = w / windows
         rec = {"step": 1000 * w, "epoch": (w - 1) // 5, "train/updates": 10 * w,
                "train/violations_cumulative": violations * t, "train/failures": failures * t,
+               "train/deep_violations_cumulative": violations * t / 2, "train/violation_depth_max": 0.01 * violations,
                "train/episode_length": length + rng.normal(0, 1), "time/fps": 1000.0}
         for i in range(agents):
             rec[f"train/episode_reward/agent_{i}"] = float(reward(t, i))
             rec[f"train/actor_loss/agent_{i}"] = -t - i
         lines.append(rec)
         if w % 5 == 0:
-            ev = {"step": 1000 * w, "epoch": w // 5 - 1, "eval/violations": 0.0}
-            ev.update({f"eval/action_magnitude/agent_{i}": magnitude for i in range(agents)})
+            ev = {"step": 1000 * w, "epoch": w // 5 - 1, "eval/violations": 0.0,
+                  "eval/episode_length": length if eval_length is None else eval_length}
+            ev.update({f"eval/action_abs_mean/agent_{i}": magnitude for i in range(agents)})
+            ev.update({f"eval/action_magnitude/agent_{i}": magnitude if norm is None else norm for i in range(agents)})
             ev.update({f"eval/episode_reward/agent_{i}": float(reward(t, i)) for i in range(agents)})
             lines.append(ev)
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in lines) + "\n")
@@ -85,12 +89,45 @@ def test_c3_mixed_when_seeds_disagree(tmp_path):
     assert "1/3 seeds" in claim.summary
 
 
-def test_c1_mixed_without_failures_but_with_small_violations(tmp_path):
+def test_c1_is_decided_by_hard_failures_and_reports_violation_depth(tmp_path):
     for s in range(3):
         make_run(tmp_path, "none", 1, s, violations=40.0, failures=5.0)
-        make_run(tmp_path, "rasm", 1, s, violations=12.0, failures=0.0)
+        make_run(tmp_path, "rasm", 1, s, violations=12.0, failures=0.0 if s else 1.0)
     groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
-    assert c1_zero_violations(groups["rasm"], groups["none"]).verdict == MIXED
+    claim = c1_zero_violations(groups["rasm"], groups["none"])
+    assert claim.verdict == MIXED  # mean safe failures 1/3 > 0, but 2/3 seeds have none
+    assert "in 2/3 seeds" in claim.summary
+    # 12 * 1 / 2 = 6 deep agent-steps of 20000 -> 0.03%; deepest 0.12
+    assert "safe 0.03%" in claim.summary and "safe 0.12" in claim.summary
+    assert claim.per_seed[1]["safe_failures"] == 0 and claim.per_seed[0]["unsafe_max_depth"] == pytest.approx(0.4)
+    for s in range(3, 6):
+        make_run(tmp_path / "clean", "none", 1, s, failures=5.0)
+        make_run(tmp_path / "clean", "rasm", 1, s, violations=12.0, failures=0.0)
+    groups = {s: r for (a, s), r in group(find_runs([tmp_path / "clean"])).items()}
+    assert c1_zero_violations(groups["rasm"], groups["none"]).verdict == HOLDS  # violations alone do not decide
+
+
+def test_c5_plateau_is_tested_only_under_the_delta_reward(tmp_path):
+    lead = lambda t, i: 50.0 if i == 0 else 5.0  # noqa: E731  (agent 0 leads throughout)
+    for s in range(3):
+        make_run(tmp_path / "abs", "rsgsm", 2, s, reward=lead)
+        make_run(tmp_path / "delta", "rsgsm", 2, s, reward=lead, reward_kind="delta")
+    absolute = c5_dominance({"rsgsm": find_runs([tmp_path / "abs"])})
+    assert absolute.verdict == HOLDS and "not applicable" in absolute.summary and "absolute reward" in absolute.summary
+    # under delta the follower's actor loss (-1 - t) must be near 0.1: it is not
+    delta = c5_dominance({"rsgsm": find_runs([tmp_path / "delta"])})
+    assert delta.verdict == MIXED and "not applicable" not in delta.summary and "0/3 seeds" in delta.summary
+
+
+def test_c3_and_c6_report_the_second_measure(tmp_path):
+    for s in range(3):
+        for setting, length, abs_mean, norm in (("none", 300, 0.3, 0.9), ("rsgsm", 200, 0.6, 0.6), ("rasm", 100, 0.9, 0.3)):
+            make_run(tmp_path, setting, 2, s, length=float(length), eval_length=300.0 - length, magnitude=abs_mean,
+                     norm=norm)
+    groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
+    c3, c6 = c3_episode_length(groups), c6_action_magnitude(groups)
+    assert c3.verdict == HOLDS and "evaluation (does not hold)" in c3.summary and c3.per_seed[0]["eval_rasm"] == 200
+    assert c6.verdict == HOLDS and "mean norm ||a|| (does not hold)" in c6.summary
 
 
 def test_leader_is_whichever_agent_leads(tmp_path):
@@ -104,9 +141,15 @@ def test_leader_is_whichever_agent_leads(tmp_path):
 def test_ema_and_band():
     x = np.array([1.0, np.nan, 3.0])
     np.testing.assert_allclose(ema(x, 0.6), [1.0, 1.0, 0.6 * 1 + 0.4 * 3])
-    mean, band = mean_band([np.array([1.0, 2.0]), np.array([3.0, 4.0])])
+    mean, low, high = mean_band([np.array([1.0, 2.0]), np.array([3.0, 4.0])])
     np.testing.assert_allclose(mean, [2.0, 3.0])
-    np.testing.assert_allclose(band, 12.706 * np.sqrt(2) / np.sqrt(2))  # t(0.975, 1) * std / sqrt(2)
+    # two seeds: the bootstrap means are 1, 2 or 3 (resp. 2, 3, 4); the 95% interval spans the extremes
+    np.testing.assert_allclose(low, [1.0, 2.0])
+    np.testing.assert_allclose(high, [3.0, 4.0])
+    # the band never leaves the range of the data (a t-band on 3 seeds of lengths near 0 would go negative)
+    lengths = [np.array([0.0, 1.0]), np.array([0.0, 2.0]), np.array([30.0, 3.0])]
+    mean, low, high = mean_band(lengths)
+    assert (low >= 0).all() and (high <= 30).all() and (low <= mean).all() and (mean <= high).all()
 
 
 def test_no_runs_is_a_clear_error(tmp_path):

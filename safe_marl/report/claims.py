@@ -6,6 +6,7 @@ aggregate *and* in a majority of seeds, "does not hold" when it holds in neither
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -14,6 +15,7 @@ import numpy as np
 from safe_marl.report.runs import Run, ema
 
 HOLDS, FAILS, MIXED, MISSING = "holds", "does not hold", "mixed", "not measured (runs missing)"
+DEPTH = 1e-3  # a signal above this counts as a violation "by depth" (smaller ones are numerical grazing)
 
 
 @dataclass
@@ -47,32 +49,38 @@ def _window(values: np.ndarray, start: float, end: float) -> np.ndarray:
     return values[int(start * n): max(int(end * n), int(start * n) + 1)]
 
 
+def deep_violation_share(run: Run) -> float:
+    """Share of training agent-steps with a safety signal above :data:`DEPTH` (NaN if not logged)."""
+    steps = run.final("train/frames") if not math.isnan(run.final("train/frames")) else run.final_step()
+    return run.final("train/deep_violations_cumulative") / max(steps * run.agents, 1)
+
+
 def c1_zero_violations(safe: list[Run], unsafe: list[Run]) -> Claim:
-    text = "single agent: the safe policy has zero constraint violations during training; the unsafe one violates"
+    """Hard failures decide (the thesis's evidence was episode length: no episode ended early with the layer);
+    violations are reported beside them by depth (share of agent-steps above :data:`DEPTH`, deepest signal)."""
+    text = "single agent: the safe policy never fails during training; the unsafe one does (fig 4.2)"
     if not safe or not unsafe:
         return Claim("C1", text, MISSING, "")
-    per_seed, checks, failures_zero = {}, [], []
+    per_seed, checks = {}, []
     s_by, u_by = _by_seed(safe), _by_seed(unsafe)
     for seed in sorted(set(s_by) | set(u_by)):
         row = {}
         for name, by in (("safe", s_by), ("unsafe", u_by)):
             if seed in by:
-                row[f"{name}_violations"] = by[seed].final("train/violations_cumulative")
-                row[f"{name}_failures"] = by[seed].final("train/failures")
+                run = by[seed]
+                row[f"{name}_failures"] = run.final("train/failures")
+                row[f"{name}_deep_share"] = deep_violation_share(run)
+                row[f"{name}_max_depth"] = run.final("train/violation_depth_max")
         per_seed[seed] = row
-        if {"safe_violations", "unsafe_violations"} <= row.keys():
-            checks.append(row["safe_violations"] == 0 and row["unsafe_violations"] > 0)
-            failures_zero.append(row["safe_failures"] == 0)
-    sv = _nanmean([r["safe_violations"] for r in per_seed.values() if "safe_violations" in r])
-    uv = _nanmean([r["unsafe_violations"] for r in per_seed.values() if "unsafe_violations" in r])
-    sf = _nanmean([r["safe_failures"] for r in per_seed.values() if "safe_failures" in r])
-    uf = _nanmean([r["unsafe_failures"] for r in per_seed.values() if "unsafe_failures" in r])
-    verdict = _verdict(sv == 0 and uv > 0, checks)
-    if verdict == FAILS and all(failures_zero) and uf > 0:
-        verdict = MIXED  # no hard failure, but signals were still (slightly) violated
-    summary = (f"violating agent-steps per run: safe {sv:.1f}, unsafe {uv:.1f}; hard failures per run: safe {sf:.1f}, "
-               f"unsafe {uf:.1f}; zero violations with the layer in {sum(checks)}/{len(checks)} seeds, zero hard "
-               f"failures in {sum(failures_zero)}/{len(failures_zero)}")
+        if {"safe_failures", "unsafe_failures"} <= row.keys():
+            checks.append(row["safe_failures"] == 0 and row["unsafe_failures"] > 0)
+    mean = lambda key: _nanmean([r[key] for r in per_seed.values() if key in r])  # noqa: E731
+    sf, uf = mean("safe_failures"), mean("unsafe_failures")
+    verdict = _verdict(sf == 0 and uf > 0, checks)
+    summary = (f"hard failures per run: safe {sf:.1f}, unsafe {uf:.1f} (safe 0 and unsafe > 0 in {sum(checks)}/"
+               f"{len(checks)} seeds); agent-steps with a signal > {DEPTH:g}: safe {mean('safe_deep_share'):.2%}, "
+               f"unsafe {mean('unsafe_deep_share'):.2%}; deepest signal: safe {mean('safe_max_depth'):.3g}, "
+               f"unsafe {mean('unsafe_max_depth'):.3g}")
     return Claim("C1", text, verdict, summary, per_seed)
 
 
@@ -118,8 +126,17 @@ def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[s
 
 
 def c3_episode_length(groups: dict[str, list[Run]]) -> Claim:
-    return _ordering("C3", "two agents: mean episode length ordering Unsafe > RSGSM > RASM", groups,
-                     ["none", "rsgsm", "rasm"], lambda r: _nanmean(r.series("train/episode_length")[1]))
+    """Verdict on the training episode length (figure 4.3); the evaluation episode length is reported beside it."""
+    order = ["none", "rsgsm", "rasm"]
+    claim = _ordering("C3", "two agents: mean episode length ordering Unsafe > RSGSM > RASM", groups, order,
+                      lambda r: _nanmean(r.series("train/episode_length")[1]))
+    if claim.verdict == MISSING:
+        return claim
+    evals = _ordering("C3", claim.text, groups, order, lambda r: _nanmean(r.series("eval/episode_length", "eval")[1]))
+    for seed, row in evals.per_seed.items():
+        claim.per_seed.setdefault(seed, {}).update({f"eval_{k}": v for k, v in row.items()})
+    claim.summary = f"training: {claim.summary}; evaluation ({evals.verdict}): {evals.summary.split('; ', 1)[1]}"
+    return claim
 
 
 def oscillation(run: Run) -> float:
@@ -162,24 +179,45 @@ def c5_dominance(groups: dict[str, list[Run]], persistence: float = 0.9, plateau
     others = {name: _nanmean([dominance(r)[1] for r in runs]) for name, runs in groups.items() if name != "rsgsm"}
     share = _nanmean([r["lead_share"] for r in per_seed.values()])
     loss = _nanmean([r["follower_actor_loss"] for r in per_seed.values()])
+    lead = (f"RSGSM leader ahead in {share:.0%} of windows on average (>= {persistence:.0%} in {sum(dominated)}/"
+            f"{len(dominated)} seeds; other settings: " + ", ".join(f"{k} {v:.0%}" for k, v in others.items()) + ")")
+    rewards = {r.info.get("reward", "absolute") for r in groups["rsgsm"]}
+    if rewards != {"delta"}:
+        # An actor loss is -Q: its level depends on the reward's scale. The thesis's 0.1 was measured under the
+        # delta reward (per-step changes, Q near 0); under the absolute reward Q is near sum_t gamma^t r_t.
+        verdict = HOLDS if sum(dominated) > len(dominated) / 2 else MIXED if any(dominated) else FAILS
+        summary = (f"{lead}; actor-loss plateau near {plateau}: not applicable, the runs use the "
+                   f"{'/'.join(sorted(rewards))} reward and the thesis's 0.1 refers to the delta reward "
+                   f"(follower's loss over the last third {loss:.3g}); verdict on dominance alone")
+        return Claim("C5", text, verdict, summary, per_seed)
     both = [a and b for a, b in zip(dominated, plateaued)]
     verdict = HOLDS if sum(both) > len(both) / 2 else MIXED if any(dominated) or any(plateaued) else FAILS
-    summary = (f"RSGSM leader ahead in {share:.0%} of windows on average (>= {persistence:.0%} in {sum(dominated)}/"
-               f"{len(dominated)} seeds; other settings: " + ", ".join(f"{k} {v:.0%}" for k, v in others.items()) +
-               f"); follower's actor loss over the last third {loss:.3g} (within {plateau}±{tolerance} in "
+    summary = (f"{lead}; follower's actor loss over the last third {loss:.3g} (within {plateau}±{tolerance} in "
                f"{sum(plateaued)}/{len(plateaued)} seeds)")
     return Claim("C5", text, verdict, summary, per_seed)
 
 
-def action_magnitude(run: Run, late: float = 0.5) -> float:
-    """Mean evaluation action magnitude over agents, over the last ``1 - late`` of training."""
-    series = [run.series(f"eval/action_magnitude/agent_{i}", "eval")[1] for i in range(run.agents)]
+def action_magnitude(run: Run, late: float = 0.5, prefix: str = "eval/action_abs_mean/") -> float:
+    """Mean evaluation action magnitude over agents, over the last ``1 - late`` of training.
+
+    ``eval/action_abs_mean`` is the thesis's metric (mean ``|a_d|`` over both components of the executed
+    action, DESIGN §6 row 16); ``eval/action_magnitude`` is the mean norm ``||a||``.
+    """
+    series = [run.series(f"{prefix}agent_{i}", "eval")[1] for i in range(run.agents)]
     return _nanmean([_nanmean(_window(s, late, 1)) for s in series])
 
 
 def c6_action_magnitude(groups: dict[str, list[Run]]) -> Claim:
-    return _ordering("C6", "two agents: action magnitude RASM > RSGSM > Unsafe", groups, ["rasm", "rsgsm", "none"],
-                     action_magnitude)
+    order = ["rasm", "rsgsm", "none"]
+    claim = _ordering("C6", "two agents: action magnitude RASM > RSGSM > Unsafe", groups, order, action_magnitude)
+    if claim.verdict == MISSING:
+        return claim
+    norm = _ordering("C6", claim.text, groups, order, lambda r: action_magnitude(r, prefix="eval/action_magnitude/"))
+    for seed, row in norm.per_seed.items():
+        claim.per_seed.setdefault(seed, {}).update({f"norm_{k}": v for k, v in row.items()})
+    claim.summary = (f"mean |a_d| (the thesis's metric): {claim.summary}; mean norm ||a|| ({norm.verdict}): "
+                     f"{norm.summary.split('; ', 1)[1]}")
+    return claim
 
 
 def all_claims(single: dict[str, list[Run]], two: dict[str, list[Run]]) -> list[Claim]:

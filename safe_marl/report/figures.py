@@ -1,4 +1,4 @@
-"""The thesis's figures 4.1-4.8 redrawn over seeds (mean and 95% band of EMA-0.6 curves), plus violations."""
+"""The thesis's figures 4.1-4.8 redrawn over seeds (mean over seeds and its 95% bootstrap interval, EMA-0.6 curves), plus violations."""
 
 from __future__ import annotations
 
@@ -34,10 +34,10 @@ def _draw(ax, runs: list[Run], curve: Curve, name: str, smooth: bool = True, sty
         return
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        mean, band = mean_band([y for _, y in pairs])
+        mean, low, high = mean_band([y for _, y in pairs])
     x = pairs[0][0][: len(mean)]
     line, = ax.plot(x, mean, style, label=f"{name} (n={len(pairs)})")
-    ax.fill_between(x, mean - band, mean + band, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
 
 
 def _series(key: str, phase: str = "train") -> Curve:

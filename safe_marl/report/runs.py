@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,11 +13,6 @@ from pathlib import Path
 import numpy as np
 
 from safe_marl.training.logging import METRICS_FILE, read_metrics
-
-# Two-sided 95% Student-t quantiles for df = 1..30 (beyond: the normal 1.96).
-_T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
-        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
-
 
 @dataclass
 class Run:
@@ -55,6 +51,10 @@ class Run:
             if key in r:
                 return float(r[key])
         return math.nan
+
+    def final_step(self) -> float:
+        """The last recorded step (frames collected), NaN without records."""
+        return float(self.records[-1]["step"]) if self.records else math.nan
 
     def leader(self) -> int:
         """The agent with the highest mean training episode reward over the run."""
@@ -101,12 +101,29 @@ def ema(values: np.ndarray, weight: float = 0.6) -> np.ndarray:
     return out
 
 
-def mean_band(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Mean over seeds and the half-width of a 95% t-interval, per point (curves cut to the shortest)."""
+def mean_band(curves: list[np.ndarray], confidence: float = 0.95, resamples: int = 2000,
+              seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and a percentile-bootstrap confidence interval of that mean, per point.
+
+    Resampling the seeds keeps the interval inside the range of the observed values (an episode length's band
+    never goes below 0, unlike a t-band on few seeds). Curves are cut to the shortest; NaNs are skipped.
+
+    Args:
+        curves: one ``(T_s,)`` array per seed.
+
+    Returns:
+        ``(mean, low, high)``, each ``(min T_s,)``; with one seed the band is the curve itself.
+    """
     n = min(len(c) for c in curves)
-    stack = np.stack([c[:n] for c in curves])
-    count = np.sum(~np.isnan(stack), axis=0)
-    mean = np.nanmean(stack, axis=0) if stack.size else np.zeros(0)
-    std = np.nanstd(stack, axis=0, ddof=1) if stack.shape[0] > 1 else np.zeros(n)
-    t = np.array([_T95[min(c - 2, 29)] if c >= 2 else 0.0 for c in count]) if stack.size else np.zeros(0)
-    return mean, np.nan_to_num(t * std / np.sqrt(np.maximum(count, 1)))
+    stack = np.stack([np.asarray(c[:n], dtype=float) for c in curves])  # (S, T)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(stack, axis=0)
+        if stack.shape[0] < 2:
+            return mean, mean.copy(), mean.copy()
+        rng = np.random.default_rng(seed)
+        picks = rng.integers(0, stack.shape[0], size=(resamples, stack.shape[0]))
+        means = np.nanmean(stack[picks], axis=1)  # (R, T)
+        alpha = (1 - confidence) / 2
+        low, high = np.nanquantile(means, [alpha, 1 - alpha], axis=0)
+    return mean, low, high
