@@ -6,6 +6,7 @@ defaults:
   - collector: sync
   - logger: wandb
   - _self_
+  - protocol: text     # text (the thesis as written) | code (as its original code ran it); see docs/design.md §6
 
 agents: 2              # number of agents N in the arena
 seed: 0                # seeds torch, the envs and the safety pre-training data

@@ -1,0 +1,19 @@
+# @package _global_
+# What drives each two-agent claim: start from protocol=code and flip one family of DESIGN §6 rows back to the
+# thesis text at a time (none = protocol=code itself), for Unsafe, RASM and RSGSM, 5 seeds (135 runs).
+#   python scripts/train.py -m +experiment=ablation_two hydra/launcher=joblib hydra.launcher.n_jobs=2
+defaults:
+  - override /protocol: code
+  - override /logger: none
+  - _self_
+
+experiment: ablation_two
+agents: 2
+progress: false
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      +ablation/to_text: none,reward,clipping,geometry,observation,stored_observation,init,safety_model,learner
+      safety: none,rasm,rsgsm
+      seed: 0,1,2,3,4
