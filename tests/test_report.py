@@ -8,7 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from safe_marl.report import FAILS, HOLDS, MIXED, all_claims, ema, find_runs, group, mean_band
+from safe_marl.report import (
+    FAILS, FAMILIES, HOLDS, MIXED, ablation_table, all_claims, claims_by_variant, ema, find_runs, group, mean_band,
+    side_by_side, variant,
+)
 from safe_marl.report.claims import c1_zero_violations, c3_episode_length, c5_dominance, c6_action_magnitude
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,3 +166,32 @@ def test_all_claims_report_missing_settings(tmp_path):
     groups = {s: r for (a, s), r in group(find_runs([tmp_path])).items()}
     verdicts = [c.verdict for c in all_claims({}, groups)]
     assert all(v.startswith("not measured") for v in verdicts[:4])
+
+
+def _with_protocol(run_dir: Path, **choice):
+    info = json.loads((run_dir / "run.json").read_text())
+    info["protocol"] = {f: choice.get(f, choice.get("base", "text")) for f in FAMILIES}
+    (run_dir / "run.json").write_text(json.dumps(info))
+
+
+def test_protocol_variants_side_by_side_and_ablation_table(tmp_path):
+    lengths = {"text": (300, 200, 100), "code": (100, 200, 300), "code, reward=text": (300, 200, 100)}
+    for name, (none, rsgsm, rasm) in lengths.items():
+        base, *flip = name.split(", ")
+        extra = dict(f.split("=") for f in flip)
+        for s in range(3):
+            for setting, length in (("none", none), ("rsgsm", rsgsm), ("rasm", rasm)):
+                run = make_run(tmp_path / name.replace(", ", "_"), setting, 2, s, length=float(length))
+                _with_protocol(run, base=base, **extra)
+    runs = find_runs([tmp_path])
+    assert [variant(r) for r in runs if r.path.parent.name == "code_reward=text"][0] == "code, reward=text"
+    claims = claims_by_variant(runs)
+    assert list(claims) == ["text", "code", "code, reward=text"]
+    table = side_by_side(claims)
+    c3 = next(line for line in table if line.startswith("| **C3**"))
+    assert c3.count("**holds**") == 1 and c3.count("**does not hold**") == 1 and "none 300 > rsgsm 200" in c3
+    ablation = ablation_table(claims, "code")
+    assert ablation[0].startswith("| variant | rows | C3 | C4 | C5 | C6 |")  # C1-C2 need single-agent runs
+    flipped = next(line for line in ablation if line.startswith("| code, reward=text"))
+    assert "| 1 |" in flipped and "**holds**: none 300" in flipped
+    assert ablation_table(claims, "text") == []  # no text-based ablations here

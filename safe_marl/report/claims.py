@@ -27,6 +27,7 @@ class Claim:
     verdict: str
     summary: str
     per_seed: dict[int, dict[str, float]] = field(default_factory=dict)
+    headline: str = ""  # the number behind the verdict, short enough for a table cell
 
 
 def _verdict(aggregate: bool, per_seed: list[bool]) -> str:
@@ -81,7 +82,7 @@ def c1_zero_violations(safe: list[Run], unsafe: list[Run]) -> Claim:
                f"{len(checks)} seeds); agent-steps with a signal > {DEPTH:g}: safe {mean('safe_deep_share'):.2%}, "
                f"unsafe {mean('unsafe_deep_share'):.2%}; deepest signal: safe {mean('safe_max_depth'):.3g}, "
                f"unsafe {mean('unsafe_max_depth'):.3g}")
-    return Claim("C1", text, verdict, summary, per_seed)
+    return Claim("C1", text, verdict, summary, per_seed, f"failures safe {sf:.3g} / unsafe {uf:.3g}")
 
 
 def c2_safe_overtakes(safe: list[Run], unsafe: list[Run], early: float = 0.1, late: float = 0.8) -> Claim:
@@ -104,7 +105,9 @@ def c2_safe_overtakes(safe: list[Run], unsafe: list[Run], early: float = 0.1, la
     summary = (f"first {early:.0%} of training: safe {agg['safe_early']:.1f} vs unsafe {agg['unsafe_early']:.1f}; last "
                f"{1 - late:.0%}: safe {agg['safe_late']:.1f} vs unsafe {agg['unsafe_late']:.1f} (episode reward); starts "
                f"lower in {sum(starts)}/{len(starts)} seeds, ends higher in {sum(ends)}/{len(ends)}")
-    return Claim("C2", text, verdict, summary, per_seed)
+    headline = (f"early {agg['safe_early']:.3g} vs {agg['unsafe_early']:.3g}, "
+                f"late {agg['safe_late']:.3g} vs {agg['unsafe_late']:.3g}")
+    return Claim("C2", text, verdict, summary, per_seed, headline)
 
 
 def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[str], measure) -> Claim:
@@ -122,7 +125,8 @@ def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[s
     summary = (f"claimed {' > '.join(order)}; measured (means over seeds) "
                + ", ".join(f"{name} {means[name]:.3g}" for name in order)
                + f"; the full ordering holds in {sum(checks)}/{len(checks)} seeds")
-    return Claim(claim, text, _verdict(aggregate, checks), summary, per_seed)
+    headline = " > ".join(f"{name} {means[name]:.3g}" for name in order)
+    return Claim(claim, text, _verdict(aggregate, checks), summary, per_seed, headline)
 
 
 def c3_episode_length(groups: dict[str, list[Run]]) -> Claim:
@@ -189,12 +193,12 @@ def c5_dominance(groups: dict[str, list[Run]], persistence: float = 0.9, plateau
         summary = (f"{lead}; actor-loss plateau near {plateau}: not applicable, the runs use the "
                    f"{'/'.join(sorted(rewards))} reward and the thesis's 0.1 refers to the delta reward "
                    f"(follower's loss over the last third {loss:.3g}); verdict on dominance alone")
-        return Claim("C5", text, verdict, summary, per_seed)
+        return Claim("C5", text, verdict, summary, per_seed, f"lead {share:.0%}, plateau n/a")
     both = [a and b for a, b in zip(dominated, plateaued)]
     verdict = HOLDS if sum(both) > len(both) / 2 else MIXED if any(dominated) or any(plateaued) else FAILS
     summary = (f"{lead}; follower's actor loss over the last third {loss:.3g} (within {plateau}±{tolerance} in "
                f"{sum(plateaued)}/{len(plateaued)} seeds)")
-    return Claim("C5", text, verdict, summary, per_seed)
+    return Claim("C5", text, verdict, summary, per_seed, f"lead {share:.0%}, follower loss {loss:.3g}")
 
 
 def action_magnitude(run: Run, late: float = 0.5, prefix: str = "eval/action_abs_mean/") -> float:

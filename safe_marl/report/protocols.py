@@ -1,0 +1,90 @@
+"""Runs by protocol variant: the thesis text, its original code, and ablations that flip one family of rows.
+
+A run's ``run.json`` records the choice (``text`` or ``code``) of every family of DESIGN §6 rows under
+``"protocol"`` (older runs without it count as ``text``). A variant is named by its base protocol and the families
+that differ from it: ``"code"``, ``"code, reward=text"``, ``"text, geometry=code"``.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+from safe_marl.report.claims import Claim, all_claims
+from safe_marl.report.runs import Run, group
+
+FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner")
+ROWS = {"reward": "1", "clipping": "2", "geometry": "3-6", "observation": "7", "stored_observation": "8",
+        "init": "9", "safety_model": "10-11", "learner": "12-15"}
+
+
+def families(run: Run) -> dict[str, str]:
+    """``{family: "text" | "code"}`` for every family (missing entries are ``text``, the default)."""
+    recorded = run.info.get("protocol") or {}
+    return {f: str(recorded.get(f, "text")) for f in FAMILIES}
+
+
+def variant(run: Run) -> str:
+    """The run's protocol variant: the majority protocol, then the families that differ from it."""
+    choice = families(run)
+    code = sum(v == "code" for v in choice.values())
+    base = "code" if code * 2 > len(FAMILIES) else "text"
+    flipped = [f"{f}={v}" for f, v in choice.items() if v != base]
+    return ", ".join([base, *flipped])
+
+
+def by_variant(runs: list[Run]) -> dict[str, list[Run]]:
+    """Runs grouped by :func:`variant`, ``text`` and ``code`` first, then ablations in family order."""
+    out: dict[str, list[Run]] = defaultdict(list)
+    for run in runs:
+        out[variant(run)].append(run)
+
+    def order(name: str) -> tuple:
+        base, *flipped = name.split(", ")
+        family = flipped[0].split("=")[0] if flipped else ""
+        return (len(flipped), base != "text", FAMILIES.index(family) if family in FAMILIES else len(FAMILIES), name)
+
+    return {name: out[name] for name in sorted(out, key=order)}
+
+
+def claims_by_variant(runs: list[Run]) -> dict[str, list[Claim]]:
+    """C1-C6 for every variant (single-agent runs feed C1-C2, two-agent runs C3-C6)."""
+    result = {}
+    for name, members in by_variant(runs).items():
+        groups = group(members)
+        single = {s: r for (a, s), r in groups.items() if a == 1}
+        two = {s: r for (a, s), r in groups.items() if a == 2}
+        result[name] = all_claims(single, two)
+    return result
+
+
+def _cell(claim: Claim) -> str:
+    if claim.verdict.startswith("not measured"):
+        return "–"
+    return f"**{claim.verdict}**" + (f": {claim.headline}" if claim.headline else "")
+
+
+def side_by_side(claims: dict[str, list[Claim]], variants: tuple[str, ...] = ("text", "code")) -> list[str]:
+    """Markdown table: one row per claim, one column per protocol."""
+    present = [v for v in variants if v in claims]
+    if not present:
+        return []
+    lines = ["| claim | " + " | ".join(f"protocol={v}" for v in present) + " |", "|---" * (len(present) + 1) + "|"]
+    for i, claim in enumerate(claims[present[0]]):
+        lines.append(f"| **{claim.key}** {claim.text} | " + " | ".join(_cell(claims[v][i]) for v in present) + " |")
+    return lines
+
+
+def ablation_table(claims: dict[str, list[Claim]], base: str) -> list[str]:
+    """Markdown table: one row per variant of ``base`` (itself first), one column per measured claim."""
+    rows = [v for v in claims if v == base or v.startswith(base + ", ")]
+    if len(rows) < 2:
+        return []
+    measured = [i for i in range(len(claims[rows[0]]))
+                if any(not claims[v][i].verdict.startswith("not measured") for v in rows)]
+    keys = [claims[rows[0]][i].key for i in measured]
+    lines = ["| variant | rows | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    for v in rows:
+        flipped = v.split(", ")[1:]
+        rows_cell = ", ".join(ROWS.get(f.split("=")[0], "?") for f in flipped) or "–"
+        lines.append(f"| {v} | {rows_cell} | " + " | ".join(_cell(claims[v][i]) for i in measured) + " |")
+    return lines
