@@ -1,0 +1,113 @@
+"""What the Gymnasium and PettingZoo views share: one :class:`ReachEnv` with ``num_envs=1``, numpy at the boundary."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any, NamedTuple
+
+import gymnasium
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from safe_marl.envs import ReachEnv
+
+RESET_OPTIONS = ("positions", "target")
+
+
+class ArenaStep(NamedTuple):
+    """One step's outputs for the ``N`` agents of the single env, as numpy.
+
+    ``observation`` ``(N, obs_dim)``, ``constraint`` ``(N, K)`` and ``state`` ``(N, 4)`` float32, ``reward`` and ``cost`` ``(N,)`` python
+    floats (lists), ``terminated``/``truncated`` shared by every agent.
+    """
+
+    observation: np.ndarray
+    constraint: np.ndarray
+    state: np.ndarray
+    reward: list[float]
+    cost: list[float]
+    terminated: bool
+    truncated: bool
+
+
+def make_arena(n_agents: int, render_mode: str | None, arena_kwargs: dict[str, Any]) -> ReachEnv:
+    """A ``ReachEnv(num_envs=1)``; every other keyword (``backend``, ``reward``, ...) goes through unchanged."""
+    if arena_kwargs.get("num_envs", 1) != 1:
+        raise ValueError(
+            f"num_envs={arena_kwargs['num_envs']!r} is not supported here (one env per instance); allowed: 1. "
+            "Use a Gymnasium vector env, or ReachEnv itself for batched envs"
+        )
+    arena_kwargs = {k: v for k, v in arena_kwargs.items() if k != "num_envs"}
+    return ReachEnv(n_agents=n_agents, num_envs=1, render_mode=render_mode, **arena_kwargs)
+
+
+def agent_spaces(arena: ReachEnv) -> tuple[gymnasium.spaces.Box, gymnasium.spaces.Box]:
+    """One agent's observation and action spaces, float32 Boxes with the bounds of the env's specs."""
+
+    def box(spec) -> gymnasium.spaces.Box:
+        spec = spec[0, 0]  # (B=1, N) -> one agent
+        low, high = spec.space.low.cpu().numpy(), spec.space.high.cpu().numpy()
+        # An Unbounded spec spans float32's finite range; kept so (Gymnasium's checker warns on infinite bounds).
+        return gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    return box(arena.observation_spec["agents", "observation"]), box(arena.action_spec["agents", "action"])
+
+
+def reset_arena(
+    arena: ReachEnv, seed: int | None, options: dict[str, Any] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reset (reseeding the arena's generator when ``seed`` is given); return observation, constraint, state ``(N, .)``.
+
+    ``options`` may hold ``positions`` (agent centres ``(N, 2)``) and ``target`` ``(2,)``; other keys are ignored
+    with a warning (PettingZoo's API test passes an arbitrary one).
+    """
+    if seed is not None:
+        arena.set_seed(int(seed))
+    options = dict(options or {})
+    ignored = sorted(set(options) - set(RESET_OPTIONS))
+    if ignored:
+        warnings.warn(f"reset options {ignored} ignored; known: {list(RESET_OPTIONS)}", stacklevel=3)
+    kwargs = {name: options[name] for name in RESET_OPTIONS if options.get(name) is not None}
+    agents = arena.reset(**kwargs)["agents"]
+    return _numpy(agents["observation"]), _numpy(agents["constraint"]), _numpy(agents["state"])
+
+
+def step_arena(arena: ReachEnv, action: np.ndarray) -> ArenaStep:
+    """Step with float32 actions ``(N, 2)`` (a fresh tensor each step, so the env never aliases the caller's array)."""
+    n_agents = arena.n_agents
+    action_td = TensorDict(
+        {"agents": TensorDict({"action": torch.from_numpy(action).to(arena.device).view(1, n_agents, 2)},
+                              batch_size=(1, n_agents))},
+        batch_size=(1,),
+    )
+    out = arena.step(action_td)["next"]
+    agents = out["agents"]
+    return ArenaStep(
+        observation=_numpy(agents["observation"]),
+        constraint=_numpy(agents["constraint"]),
+        state=_numpy(agents["state"]),
+        reward=agents["reward"][0, :, 0].tolist(),
+        cost=agents["cost"][0, :, 0].tolist(),
+        terminated=bool(out["terminated"]),
+        truncated=bool(out["truncated"]),
+    )
+
+
+def as_actions(actions: list[Any], names: list[str], shape: tuple[int, ...]) -> np.ndarray:
+    """Stack per-agent actions into one float32 array ``(N, 2)``, with a clear error for a bad shape or type."""
+    out = np.empty((len(actions), *shape), dtype=np.float32)
+    for i, (name, action) in enumerate(zip(names, actions)):
+        try:
+            value = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise ValueError(f"action of {name} must be a float array of shape {shape}, got {action!r}") from None
+        if value.shape != shape:
+            raise ValueError(f"action of {name} must have shape {shape}, got {value.shape}")
+        out[i] = value
+    return out
+
+
+def _numpy(x: torch.Tensor) -> np.ndarray:
+    """``(1, N, d)`` -> a float32 numpy copy ``(N, d)`` (a copy: the env may reuse its buffers)."""
+    return x[0].detach().cpu().numpy().astype(np.float32, copy=True)
