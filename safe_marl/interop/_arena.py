@@ -18,8 +18,8 @@ RESET_OPTIONS = ("positions", "target")
 class ArenaStep(NamedTuple):
     """One step's outputs for the ``N`` agents of the single env, as numpy.
 
-    ``observation`` ``(N, obs_dim)``, ``constraint`` ``(N, K)`` and ``state`` ``(N, 4)`` float32, ``reward`` and ``cost`` ``(N,)`` python
-    floats (lists), ``terminated``/``truncated`` shared by every agent.
+    ``observation`` ``(N, obs_dim)``, ``constraint`` ``(N, K)`` and ``state`` ``(N, 4)`` float32; ``reward`` and
+    ``cost`` ``(N,)`` lists of python floats; ``terminated``/``truncated`` shared by every agent.
     """
 
     observation: np.ndarray
@@ -75,22 +75,17 @@ def reset_arena(
 
 def step_arena(arena: ReachEnv, action: np.ndarray) -> ArenaStep:
     """Step with float32 actions ``(N, 2)`` (a fresh tensor each step, so the env never aliases the caller's array)."""
-    n_agents = arena.n_agents
-    action_td = TensorDict(
-        {"agents": TensorDict({"action": torch.from_numpy(action).to(arena.device).view(1, n_agents, 2)},
-                              batch_size=(1, n_agents))},
-        batch_size=(1,),
-    )
-    out = arena.step(action_td)["next"]
-    agents = out["agents"]
+    action = torch.from_numpy(action).to(arena.device).view(1, arena.n_agents, 2)
+    out = arena.step(TensorDict({("agents", "action"): action}, batch_size=(1,))).get("next")
+    agents = out.get("agents")
     return ArenaStep(
-        observation=_numpy(agents["observation"]),
-        constraint=_numpy(agents["constraint"]),
-        state=_numpy(agents["state"]),
-        reward=agents["reward"][0, :, 0].tolist(),
-        cost=agents["cost"][0, :, 0].tolist(),
-        terminated=bool(out["terminated"]),
-        truncated=bool(out["truncated"]),
+        observation=_numpy(agents.get("observation")),
+        constraint=_numpy(agents.get("constraint")),
+        state=_numpy(agents.get("state")),
+        reward=_numpy(agents.get("reward"))[:, 0].tolist(),
+        cost=_numpy(agents.get("cost"))[:, 0].tolist(),
+        terminated=out.get("terminated").item(),
+        truncated=out.get("truncated").item(),
     )
 
 
@@ -109,5 +104,5 @@ def as_actions(actions: list[Any], names: list[str], shape: tuple[int, ...]) -> 
 
 
 def _numpy(x: torch.Tensor) -> np.ndarray:
-    """``(1, N, d)`` -> a float32 numpy copy ``(N, d)`` (a copy: the env may reuse its buffers)."""
-    return x[0].detach().cpu().numpy().astype(np.float32, copy=True)
+    """``(1, N, d)`` -> a numpy copy ``(N, d)`` (a copy: the env may reuse its buffers)."""
+    return x.numpy(force=True)[0].copy()
