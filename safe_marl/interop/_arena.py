@@ -48,7 +48,7 @@ def agent_spaces(arena: ReachEnv) -> tuple[gymnasium.spaces.Box, gymnasium.space
     def box(spec) -> gymnasium.spaces.Box:
         spec = spec[0, 0]  # (B=1, N) -> one agent
         low, high = spec.space.low.cpu().numpy(), spec.space.high.cpu().numpy()
-        # An Unbounded spec spans float32's finite range; kept so (Gymnasium's checker warns on infinite bounds).
+        # An Unbounded spec spans float32's finite range; kept as is, since Gymnasium's checker warns on +-inf.
         return gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
     return box(arena.observation_spec["agents", "observation"]), box(arena.action_spec["agents", "action"])
@@ -65,7 +65,7 @@ def reset_arena(
     if seed is not None:
         arena.set_seed(int(seed))
     options = dict(options or {})
-    ignored = sorted(set(options) - set(RESET_OPTIONS))
+    ignored = [key for key in options if key not in RESET_OPTIONS]
     if ignored:
         warnings.warn(f"reset options {ignored} ignored; known: {list(RESET_OPTIONS)}", stacklevel=3)
     kwargs = {name: options[name] for name in RESET_OPTIONS if options.get(name) is not None}
