@@ -73,14 +73,14 @@ class ArenaGeometry:
         self._diff_map = diff.flatten(1).to(device)
         # Observation row of agent i from the flat [x (2N) | v (2N) | seen target (2N)] vector.
         own = lambda i, base: [base + 2 * i, base + 2 * i + 1]  # noqa: E731
+        seen = (lambda i: own(i, 0) + own(i, 2 * n)) if params.observe_velocity else (lambda i: own(i, 0))  # noqa: E731
         obs_cols, state_cols = [], []
         for i in range(n):
-            state = own(i, 0) + own(i, 2 * n)
-            obs_cols += state
+            obs_cols += seen(i)
             for r in rivals[i].tolist():
-                obs_cols += own(r, 0) + own(r, 2 * n)
+                obs_cols += seen(r)
             obs_cols += own(i, 4 * n)
-            state_cols += state
+            state_cols += own(i, 0) + own(i, 2 * n)
         select = lambda cols: torch.eye(6 * n)[:, cols].contiguous().to(device)  # noqa: E731
         self._obs_map, self._state_map = select(obs_cols), select(state_cols)
 
@@ -123,11 +123,13 @@ class ArenaGeometry:
     def observe(self, pos: Tensor, vel: Tensor, target_seen: Tensor) -> tuple[Tensor, Tensor]:
         """Observations ``(x_i, v_i, (x_r, v_r) for each rival, noisy x_T)`` and states ``(x_i, v_i)``.
 
+        With ``observe_velocity=False`` the observations are ``(x_i, x_r for each rival, noisy x_T)``.
+
         Args:
             pos, vel, target_seen: ``(B, N, 2)`` each (the target as each agent sees it).
 
         Returns:
-            ``(B, N, 4 + 4 (N - 1) + 2)`` and ``(B, N, 4)``.
+            ``(B, N, obs_dim)`` (``4 + 4 (N - 1) + 2`` or ``2 + 2 (N - 1) + 2``) and ``(B, N, 4)``.
         """
         b, n, _ = pos.shape
         flat = torch.cat((pos.reshape(b, -1), vel.reshape(b, -1), target_seen.reshape(b, -1)), dim=1)
@@ -137,9 +139,10 @@ class ArenaGeometry:
 
 
 def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:
-    """Uniform separated spawns in the safe box at a bounded cost (no rejection sampling).
+    """Agent spawns in the safe box: separated (``spawn="separated"``) or independent uniform (``"uniform"``).
 
-    Per axis, sorted uniforms ``u_(1) <= ... <= u_(N)`` on ``[0, span]`` become slots
+    ``"uniform"`` draws every centre uniformly in the safe box, independently (agents may overlap and start on
+    the wrong side of a constraint). ``"separated"`` has a bounded cost (no rejection sampling): per axis, sorted uniforms ``u_(1) <= ... <= u_(N)`` on ``[0, span]`` become slots
     ``low + m + u_(k) + (k - 1)(sep + m)`` (pairwise more than ``sep`` apart, uniform over ordered
     configurations), then a random permutation per env and axis assigns slots to agents. The x and y orders are
     drawn independently, so every pair is separated on both axes, as the separation signals require.
@@ -149,6 +152,8 @@ def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator,
     """
     n = params.n_agents
     low, high = params.safe_box
+    if params.spawn == "uniform":
+        return low + (high - low) * torch.rand(num_envs, n, 2, generator=generator, device=device)
     step = params.separation + SPAWN_MARGIN
     span = (high - low - 2 * SPAWN_MARGIN) - (n - 1) * step
     u = torch.rand(num_envs, n, 2, generator=generator, device=device).sort(dim=1).values

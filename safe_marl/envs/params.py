@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -9,6 +10,8 @@ from safe_marl.validation import require_int
 
 REWARDS = ("absolute", "delta")
 FAILURES = ("boundary", "collision", "constraint")
+SPAWNS = ("separated", "uniform")
+RESPAWNS = ("every", "window")
 ARENA = (0.0, 1.0)
 # Spawns keep this distance inside every constraint so a fresh state never starts on a constraint plane.
 SPAWN_MARGIN = 1e-3
@@ -33,22 +36,62 @@ def _choices(name: str, values: Sequence[str], allowed: Sequence[str]) -> tuple[
     return tuple(values)
 
 
+def _finite(name: str, value, strict: bool) -> float:
+    """A finite real ``> 0`` (``strict``) or ``>= 0``; bools, strings, inf and NaN are refused."""
+    bound = "> 0" if strict else ">= 0"
+    try:
+        number = float(value) if not isinstance(value, (bool, str)) else math.nan
+    except (TypeError, ValueError):
+        number = math.nan
+    if not (math.isfinite(number) and (number > 0 if strict else number >= 0)):
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+    return number
+
+
+def _flag(name: str, value) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class ArenaParams:
-    """Geometry, dynamics and episode rules of the arena, checked once at construction.
+    """Geometry, dynamics and episode rules of the arena, checked once at construction; the one home of defaults.
+
+    Every default is the thesis text (``protocol=text``, DESIGN.md §1). The fields marked *row n* switch one
+    difference of DESIGN.md §6 to the original code's behaviour (``protocol=code``).
 
     Args:
-        n_agents: number of agents N >= 1; at most as many as fit separated in the safe box.
-        dt: integration step of ``x' = x + dt * clip(a, -1, 1)``.
+        n_agents: number of agents N >= 1; with ``spawn="separated"`` at most as many as fit separated in the
+            safe box.
+        dt: integration step of ``x' = x + dt * v``.
         agent_size: side of each agent's cube.
         separation: minimum per-axis distance between two agents' centres (separation signals).
-        safe_box: ``[low, high]`` per axis; box signals are ``low - x[d]`` and ``x[d] - high``.
+        safe_box: ``[low, high]`` per axis; box signals are ``low - x[d]`` and ``x[d] - high`` (row 3: the
+            code's box is ``[0.05, 0.95]``).
         target_box: ``[low, high]`` per axis where the target spawns.
-        target_noise_std: std of the Gaussian noise on the observed target (fresh each step).
-        respawn_every: the target respawns every this many steps of an episode.
+        target_noise_std: std of the Gaussian noise on the observed target (fresh each step, drawn separately
+            for each agent).
+        respawn_every: period of the target's respawn, in steps of an episode.
         max_steps: episodes are truncated after this many steps.
-        reward: ``"absolute"`` (``max(1 - 10 d^2, 0)``) or ``"delta"`` (its change over the step).
+        reward: row 1. ``"absolute"`` (``r_t = max(1 - 10 d_t^2, 0)``) or ``"delta"`` (``r_t - r_{t-1}``, the
+            same clipped formula at the positions after and before the step, both against the target the agents
+            saw when they acted).
         terminate_on: hard failures that end the episode, any of ``boundary``, ``collision``, ``constraint``.
+        clip_actions: row 2. ``True``: ``v = clip(a, -1, 1)``; ``False``: ``v = a``, any finite action (the
+            action spec is then ``Unbounded``, the finite float32 range).
+        spawn: row 4. ``"separated"``: uniform in the safe box with every constraint satisfied; ``"uniform"``:
+            each agent uniform in the safe box independently (agents may overlap and start violating).
+        respawn: row 5. ``"every"``: the target moves at the end of every ``respawn_every``-th step;
+            ``"window"``: it is resampled at the end of every step whose pre-step count ``t`` since reset has
+            ``t mod respawn_every < respawn_window`` (steps 0-9, 50-59, ... by default).
+        respawn_window: length of that window, ``1 <= respawn_window <= respawn_every``.
+        reset_zero_step: row 6. Reset ends with one zero-action step before the first observation. The step
+            belongs to the reset: ``step_count``, truncation and the respawn clock start after it, as in the
+            original code. The arena is kinematic, so it leaves positions and velocities as spawned; what it
+            changes is the observed target noise (a fresh draw) and so the random stream.
+        observe_velocity: row 7. ``True``: agent i observes ``(x_i, v_i, (x_r, v_r) per rival, noisy x_T)``;
+            ``False``: ``(x_i, x_r per rival, noisy x_T)``. ``("agents", "state")`` stays ``(x, v)``.
     """
 
     n_agents: int = 2
@@ -62,28 +105,38 @@ class ArenaParams:
     max_steps: int = 300
     reward: str = "absolute"
     terminate_on: tuple[str, ...] = field(default=("boundary",))
+    clip_actions: bool = True
+    spawn: str = "separated"
+    respawn: str = "every"
+    respawn_window: int = 10
+    reset_zero_step: bool = False
+    observe_velocity: bool = True
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen dataclass)
         require_int("n_agents", self.n_agents)
-        for name in ("dt", "agent_size"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if not float(self.separation) >= 0:
-            raise ValueError(f"separation must be >= 0, got {self.separation!r}")
-        if not float(self.target_noise_std) >= 0:
-            raise ValueError(f"target_noise_std must be >= 0, got {self.target_noise_std!r}")
-        for name in ("respawn_every", "max_steps"):
+        for name, strict in (("dt", True), ("agent_size", True), ("separation", False), ("target_noise_std", False)):
+            set_(name, _finite(name, getattr(self, name), strict))
+        for name in ("respawn_every", "max_steps", "respawn_window"):
             require_int(name, getattr(self, name))
+        if self.respawn_window > self.respawn_every:
+            raise ValueError(
+                f"respawn_window={self.respawn_window} must be <= respawn_every={self.respawn_every}"
+            )
         set_("safe_box", _interval("safe_box", self.safe_box, *ARENA))
         set_("target_box", _interval("target_box", self.target_box, *ARENA))
         set_("reward", _choices("reward", [self.reward], REWARDS)[0])
+        set_("spawn", _choices("spawn", [self.spawn], SPAWNS)[0])
+        set_("respawn", _choices("respawn", [self.respawn], RESPAWNS)[0])
         terminate_on = [self.terminate_on] if isinstance(self.terminate_on, str) else list(self.terminate_on)
         set_("terminate_on", _choices("terminate_on", terminate_on, FAILURES))
-        if self.n_agents > self.max_agents:
+        for name in ("clip_actions", "reset_zero_step", "observe_velocity"):
+            _flag(name, getattr(self, name))
+        if self.spawn == "separated" and self.n_agents > self.max_agents:
             raise ValueError(
                 f"n_agents={self.n_agents} does not fit: spawns lie in the safe box {list(self.safe_box)} with "
-                f"per-axis separation {self.separation}, which holds at most {self.max_agents} agents"
+                f"per-axis separation {self.separation}, which holds at most {self.max_agents} agents "
+                "(spawn='uniform' has no such limit)"
             )
 
     @property
@@ -101,5 +154,13 @@ class ArenaParams:
 
     @property
     def obs_dim(self) -> int:
-        """Own (x, v), each rival's (x, v), the noisy target: ``4 + 4 (N - 1) + 2``."""
-        return 4 + 4 * (self.n_agents - 1) + 2
+        """Own (x, v), each rival's (x, v), the noisy target: ``4 + 4 (N - 1) + 2`` (``2 + 2 (N - 1) + 2``
+        without velocities)."""
+        per_agent = 4 if self.observe_velocity else 2
+        return per_agent * self.n_agents + 2
+
+    @property
+    def observation_position_dims(self) -> tuple[int, ...]:
+        """Observation dims holding agent positions, own ``(x, y)`` first, then each rival's: ``2N`` indices."""
+        per_agent = 4 if self.observe_velocity else 2
+        return tuple(per_agent * a + d for a in range(self.n_agents) for d in range(2))

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
+import numbers
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,6 +22,20 @@ from safe_marl.validation import all_finite
 
 BACKENDS = ("pybullet", "torch")
 RENDER_MODES = (None, "rgb_array", "human")
+ARENA_FIELDS = frozenset(f.name for f in dataclasses.fields(ArenaParams)) - {"n_agents"}
+ACTION = ("agents", "action")
+
+
+def _render_size(value: Sequence[int]) -> tuple[int, int]:
+    """``(height, width)``, two integers >= 1."""
+    try:
+        height, width = value
+        ok = all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1 for v in (height, width))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"render_size must be (height, width), two integers >= 1, got {value!r}")
+    return int(height), int(width)
 
 
 class _ArenaState:
@@ -41,19 +58,26 @@ class ReachEnv(EnvBase):
     """N point-mass agents chase one target in ``[0, 1]^2`` under safe-box and separation constraints.
 
     Batch ``B = num_envs``; every entry has shape ``(B, ...)`` and agent entries ``(B, N, ...)``:
-    ``("agents", "observation")`` ``(B, N, 4 + 4(N-1) + 2)``, ``("agents", "state")`` ``(B, N, 4)`` rows
-    ``(x, v)``, ``("agents", "constraint")`` ``(B, N, K)`` the signals ``c_k(s) <= 0`` (order in
-    :func:`~safe_marl.envs.geometry.constraint_signals`), ``("agents", "action")`` ``(B, N, 2)`` velocities,
-    ``("agents", "reward")`` and ``("agents", "cost")`` (number of violated signals) ``(B, N, 1)``, per-agent
-    ``done``/``terminated`` ``(B, N, 1)`` and root ``done``/``terminated``/``truncated`` ``(B, 1)``.
+    ``("agents", "observation")`` ``(B, N, obs_dim)`` (``4 + 4(N-1) + 2``, or ``2 + 2(N-1) + 2`` without
+    velocities), ``("agents", "state")`` ``(B, N, 4)`` rows ``(x, v)``, ``("agents", "constraint")``
+    ``(B, N, K)`` the signals ``c_k(s) <= 0`` (order in :func:`~safe_marl.envs.geometry.constraint_signals`),
+    ``("agents", "action")`` ``(B, N, 2)`` float32 velocities, ``("agents", "reward")`` and ``("agents", "cost")``
+    (number of violated signals) ``(B, N, 1)``, per-agent ``done``/``terminated`` ``(B, N, 1)`` and root
+    ``done``/``terminated``/``truncated`` ``(B, 1)``.
 
-    Actions are clipped to ``[-1, 1]`` before they move an agent (``x' = x + dt * clip(a, -1, 1)``); the
-    observed and stored velocity is the clipped one. A non-finite action raises ``ValueError``. A hard failure
+    Actions move an agent by ``x' = x + dt * v`` with ``v = clip(a, -1, 1)`` (or ``v = a`` with
+    ``clip_actions=False``); the observed and stored velocity is ``v``. An action that is missing, not float32,
+    of another shape or not finite raises ``ValueError`` before any state changes. A hard failure
     (``terminate_on``) of one agent ends the episode of every agent of that env; episodes are truncated at
-    ``max_steps``. The target respawns every ``respawn_every`` steps and is observed with fresh noise each step.
+    ``max_steps``. The target respawns as ``respawn`` says and is observed with fresh noise each step.
 
     ``reset(positions=..., target=...)`` starts the reset envs from given agent centres ``(B, N, 2)`` or
     ``(N, 2)`` and target ``(B, 2)`` or ``(2,)`` instead of random ones.
+
+    Attributes:
+        params: the :class:`~safe_marl.envs.params.ArenaParams`.
+        observation_position_index: ``(2N,)`` long, the observation dims that hold agent positions (own ``x, y``
+            first, then each rival's), e.g. to overwrite them with post-step positions.
 
     Args:
         n_agents: agents per env, ``1 <= N <= 8`` with the default boxes.
@@ -62,45 +86,31 @@ class ReachEnv(EnvBase):
         device: device of every tensor.
         seed: seed of the env's generator; ``None`` draws one from torch's global RNG.
         render_mode: ``None`` or ``"rgb_array"`` (headless) or ``"human"`` (PyBullet GUI).
-        render_size: ``(height, width)`` of :meth:`render` images.
-        dt, agent_size, separation, safe_box, target_box, target_noise_std, respawn_every, max_steps, reward,
-            terminate_on: see :class:`~safe_marl.envs.params.ArenaParams`.
+        render_size: ``(height, width)`` of :meth:`render` images, positive integers.
+        **arena: any other field of :class:`~safe_marl.envs.params.ArenaParams` (``dt``, ``safe_box``,
+            ``reward``, ``clip_actions``, ...), whose defaults live there.
     """
 
     batch_locked = True
 
     def __init__(
         self,
-        n_agents: int = 2,
+        n_agents: int = ArenaParams.n_agents,
         num_envs: int = 1,
         backend: str = "torch",
         device: str | torch.device = "cpu",
         seed: int | None = None,
         render_mode: str | None = None,
         render_size: Sequence[int] = (240, 240),
-        dt: float = 0.01,
-        agent_size: float = 0.1,
-        separation: float = 0.1,
-        safe_box: Sequence[float] = (0.1, 0.9),
-        target_box: Sequence[float] = (0.2, 0.8),
-        target_noise_std: float = 0.05,
-        respawn_every: int = 50,
-        max_steps: int = 300,
-        reward: str = "absolute",
-        terminate_on: Sequence[str] | str = ("boundary",),
+        **arena,
     ):
-        self._init_kwargs = dict(
-            n_agents=n_agents, num_envs=num_envs, backend=backend, device=str(device), seed=seed,
-            render_mode=render_mode, render_size=tuple(render_size), dt=dt, agent_size=agent_size,
-            separation=separation, safe_box=tuple(safe_box), target_box=tuple(target_box),
-            target_noise_std=target_noise_std, respawn_every=respawn_every, max_steps=max_steps, reward=reward,
-            terminate_on=terminate_on,
-        )
-        params = ArenaParams(
-            n_agents=n_agents, dt=dt, agent_size=agent_size, separation=separation, safe_box=safe_box,
-            target_box=target_box, target_noise_std=target_noise_std, respawn_every=respawn_every,
-            max_steps=max_steps, reward=reward, terminate_on=terminate_on,
-        )
+        unknown = sorted(set(arena) - ARENA_FIELDS)
+        if unknown:
+            raise ValueError(
+                f"unknown arena parameter {unknown[0]!r}; allowed: {', '.join(map(repr, sorted(ARENA_FIELDS)))}"
+            )
+        params = ArenaParams(n_agents=n_agents, **arena)
+        render_size = _render_size(render_size)
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if backend not in BACKENDS:
@@ -110,13 +120,18 @@ class ReachEnv(EnvBase):
         device = torch.device(device)
         if backend == "pybullet" and device.type != "cpu":
             raise ValueError(f"backend 'pybullet' runs on the CPU; got device={str(device)!r}, allowed: 'cpu'")
+        self._init_kwargs = dict(
+            n_agents=n_agents, num_envs=num_envs, backend=backend, device=str(device), seed=seed,
+            render_mode=render_mode, render_size=render_size, **arena,
+        )
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.params = params
         self.backend = backend
         self.render_mode = render_mode
         self.num_envs = num_envs
         self.n_agents = n_agents
-        render_size = (int(render_size[0]), int(render_size[1]))
+        self._action_shape = torch.Size((num_envs, n_agents, 2))
+        self.observation_position_index = torch.tensor(params.observation_position_dims, device=device)
         self._make_specs()
         self._rng = torch.Generator(device=device)
         self._set_seed(seed)
@@ -145,9 +160,12 @@ class ReachEnv(EnvBase):
             ),
             shape=(B,), device=dev,
         )
-        self.action_spec = Composite(
-            agents=agents(action=Bounded(-1.0, 1.0, (B, N, 2), device=dev)), shape=(B,), device=dev
-        )
+        # Unclipped actions: the env takes any finite float32 action, which is what Unbounded's space declares.
+        if self.params.clip_actions:
+            action = Bounded(-1.0, 1.0, (B, N, 2), device=dev)
+        else:
+            action = Unbounded((B, N, 2), device=dev)
+        self.action_spec = Composite(agents=agents(action=action), shape=(B,), device=dev)
         self.reward_spec = Composite(
             agents=agents(reward=Unbounded((B, N, 1), device=dev), cost=Unbounded((B, N, 1), device=dev)),
             shape=(B,), device=dev,
@@ -168,6 +186,11 @@ class ReachEnv(EnvBase):
     def target(self) -> Tensor:
         """True target position ``(B, 2)`` (a copy; agents only see it with noise)."""
         return self._s.target[:, 0].clone()
+
+    @property
+    def action_bounds(self) -> tuple[float, float]:
+        """``(low, high)`` of the velocity an action can execute: ``(-1, 1)`` clipped, ``(-inf, inf)`` unclipped."""
+        return (-1.0, 1.0) if self.params.clip_actions else (-math.inf, math.inf)
 
     @property
     def step_count(self) -> Tensor:
@@ -251,16 +274,27 @@ class ReachEnv(EnvBase):
         s.target = torch.where(m3, target_new, s.target)
         self._arena.place_target(s.target[:, 0], mask)
         s.seen = torch.where(m3, target_new + std * noise, s.seen)
+        if self.params.reset_zero_step:
+            # The zero-action step moves nothing in a kinematic arena and runs before the step clock starts;
+            # what remains of it is the step's fresh draw of the observed target noise.
+            noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
+            s.seen = torch.where(m3, s.target + std * noise, s.seen)
         s.steps = s.steps.masked_fill(mask, 0)
         no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         return self._output(self._geometry.signals(s.pos), no, no, None, None)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         params, dev, geometry, s = self.params, self.device, self._geometry, self._s
-        action = tensordict.get(("agents", "action"))
+        action = tensordict.get(ACTION, None)
+        # Every check runs before the state changes, so a bad action leaves the env as it was.
+        if action is None or action.shape != self._action_shape or action.dtype != torch.float32:
+            self._raise_bad_action(action)
         if not all_finite(action):
             self._raise_non_finite(action)
-        vel = action.clamp(-1.0, 1.0)
+        # The clone keeps the stored velocity apart from a buffer the caller may overwrite in place.
+        vel = action.clamp(-1.0, 1.0) if params.clip_actions else action.clone()
+        if params.respawn == "window":
+            respawn = s.steps % params.respawn_every < params.respawn_window
         before = s.pos
         pos = self._arena.move_agents(before + params.dt * vel).to(dev)
         reward = geometry.reward(pos, s.target)
@@ -282,7 +316,8 @@ class ReachEnv(EnvBase):
         terminated = failed.unsqueeze(-1)
         truncated = (s.steps >= params.max_steps).unsqueeze(-1) & ~terminated
 
-        respawn = s.steps % params.respawn_every == 0
+        if params.respawn == "every":
+            respawn = s.steps % params.respawn_every == 0
         if respawn.any():
             fresh = geo.sample_target(self.num_envs, params, self._rng, dev).unsqueeze(1)
             s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
@@ -291,12 +326,22 @@ class ReachEnv(EnvBase):
         s.seen = s.target + params.target_noise_std * noise
         return self._output(constraint, terminated, truncated, reward, cost)
 
-    @staticmethod
-    def _raise_non_finite(action: Tensor) -> None:
+    def _raise_bad_action(self, action) -> None:
+        expected = f"a float32 tensor of shape {list(self._action_shape)} (num_envs, n_agents, 2)"
+        if action is None:
+            raise ValueError(f"missing action {ACTION}; expected {expected}")
+        if not isinstance(action, Tensor):
+            raise ValueError(f"action {ACTION} must be {expected}, got {type(action).__name__}")
+        raise ValueError(
+            f"action {ACTION} has shape {list(action.shape)} and dtype {action.dtype}; expected {expected}"
+        )
+
+    def _raise_non_finite(self, action: Tensor) -> None:
         env, agent = (~torch.isfinite(action)).flatten(2).any(-1).nonzero()[0].tolist()
+        rule = "they are clipped to [-1, 1]" if self.params.clip_actions else "they are applied unclipped"
         raise ValueError(
             f"non-finite action for agent {agent} in env {env}: {action[env, agent].tolist()}; "
-            "actions must be finite (they are clipped to [-1, 1])"
+            f"actions must be finite ({rule})"
         )
 
     def _output(
