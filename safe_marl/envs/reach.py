@@ -259,14 +259,15 @@ class ReachEnv(EnvBase):
         B, N, dev, std = self.num_envs, self.params.n_agents, self.device, self.params.target_noise_std
         s = self._s
         mask = self._reset_mask(tensordict)
+        # Given values are checked before the draws, so a bad one leaves the random stream untouched too.
+        given_pos = None if positions is None else self._given("positions", positions, (B, N, 2))
+        given_target = None if target is None else self._given("target", target, (B, 2))
         # Draws are full-size whatever the mask, so the random stream depends only on the call sequence.
         spawn = geo.sample_spawn(B, self.params, self._rng, dev)
         target_new = geo.sample_target(B, self.params, self._rng, dev)
         noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
-        if positions is not None:
-            spawn = self._given("positions", positions, (B, N, 2))
-        if target is not None:
-            target_new = self._given("target", target, (B, 2))
+        spawn = spawn if given_pos is None else given_pos
+        target_new = target_new if given_target is None else given_target
         target_new = target_new.unsqueeze(1).expand(B, N, 2)
         m3 = mask.view(B, 1, 1)
         s.pos = self._arena.place_agents(torch.where(m3, spawn, s.pos).to(dev), mask)
