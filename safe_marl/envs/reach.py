@@ -60,7 +60,7 @@ class ReachEnv(EnvBase):
     Batch ``B = num_envs``; every entry has shape ``(B, ...)`` and agent entries ``(B, N, ...)``:
     ``("agents", "observation")`` ``(B, N, obs_dim)`` (``4 + 4(N-1) + 2``, or ``2 + 2(N-1) + 2`` without
     velocities), ``("agents", "state")`` ``(B, N, 4)`` rows ``(x, v)``, ``("agents", "constraint")``
-    ``(B, N, K)`` the signals ``c_k(s) <= 0`` (order in :func:`~safe_marl.envs.geometry.constraint_signals`),
+    ``(B, N, K)`` the signals ``c_k(s) <= 0`` (order in :class:`~safe_marl.envs.geometry.ArenaGeometry`),
     ``("agents", "action")`` ``(B, N, 2)`` float32 velocities, ``("agents", "reward")`` and ``("agents", "cost")``
     (number of violated signals) ``(B, N, 1)``, per-agent ``done``/``terminated`` ``(B, N, 1)`` and root
     ``done``/``terminated``/``truncated`` ``(B, 1)``.
@@ -294,8 +294,6 @@ class ReachEnv(EnvBase):
             self._raise_non_finite(action)
         # The clone keeps the stored velocity apart from a buffer the caller may overwrite in place.
         vel = action.clamp(-1.0, 1.0) if params.clip_actions else action.clone()
-        if params.respawn == "window":
-            respawn = s.steps % params.respawn_every < params.respawn_window
         before = s.pos
         pos = self._arena.move_agents(before + params.dt * vel).to(dev)
         reward = geometry.reward(pos, s.target)
@@ -317,8 +315,12 @@ class ReachEnv(EnvBase):
         terminated = failed.unsqueeze(-1)
         truncated = (s.steps >= params.max_steps).unsqueeze(-1) & ~terminated
 
+        # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
+        # step whose pre-step count t has t mod respawn_every < respawn_window.
         if params.respawn == "every":
             respawn = s.steps % params.respawn_every == 0
+        else:
+            respawn = (s.steps - 1) % params.respawn_every < params.respawn_window
         if respawn.any():
             fresh = geo.sample_target(self.num_envs, params, self._rng, dev).unsqueeze(1)
             s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
