@@ -298,7 +298,7 @@ def test_pybullet_instances_do_not_interfere_and_close():
         (dict(spawn="grid"), "unknown spawn 'grid'; allowed: 'separated', 'uniform'"),
         (dict(respawn="never"), "unknown respawn 'never'; allowed: 'every', 'window'"),
         (dict(respawn_window=0), "respawn_window must be an integer >= 1, got 0"),
-        (dict(respawn_window=60), "respawn_window=60 must be <= respawn_every=50"),
+        (dict(respawn="window", respawn_window=60), "respawn_window=60 must be <= respawn_every=50"),
         (dict(clip_actions="no"), "clip_actions must be true or false, got 'no'"),
         (dict(observe_velocity=1), "observe_velocity must be true or false, got 1"),
         (dict(spead=1.0), "unknown arena parameter 'spead'; allowed: 'agent_size', 'clip_actions'"),

@@ -85,7 +85,8 @@ class ArenaParams:
         respawn: row 5. ``"every"``: the target moves at the end of every ``respawn_every``-th step;
             ``"window"``: it is resampled at the end of every step whose pre-step count ``t`` since reset has
             ``t mod respawn_every < respawn_window`` (steps 0-9, 50-59, ... by default).
-        respawn_window: length of that window, ``1 <= respawn_window <= respawn_every``.
+        respawn_window: length of that window, ``1 <= respawn_window <= respawn_every`` (checked under
+            ``"window"`` only).
         reset_zero_step: row 6. Reset ends with one zero-action step before the first observation. The step
             belongs to the reset: ``step_count``, truncation and the respawn clock start after it, as in the
             original code. The arena is kinematic, so it leaves positions and velocities as spawned; what it
@@ -119,15 +120,16 @@ class ArenaParams:
             set_(name, _finite(name, getattr(self, name), strict))
         for name in ("respawn_every", "max_steps", "respawn_window"):
             require_int(name, getattr(self, name))
-        if self.respawn_window > self.respawn_every:
-            raise ValueError(
-                f"respawn_window={self.respawn_window} must be <= respawn_every={self.respawn_every}"
-            )
         set_("safe_box", _interval("safe_box", self.safe_box, *ARENA))
         set_("target_box", _interval("target_box", self.target_box, *ARENA))
         set_("reward", _choices("reward", [self.reward], REWARDS)[0])
         set_("spawn", _choices("spawn", [self.spawn], SPAWNS)[0])
         set_("respawn", _choices("respawn", [self.respawn], RESPAWNS)[0])
+        if self.respawn == "window" and self.respawn_window > self.respawn_every:
+            raise ValueError(
+                f"respawn_window={self.respawn_window} must be <= respawn_every={self.respawn_every} "
+                "under respawn='window'"
+            )
         terminate_on = [self.terminate_on] if isinstance(self.terminate_on, str) else list(self.terminate_on)
         set_("terminate_on", _choices("terminate_on", terminate_on, FAILURES))
         for name in ("clip_actions", "reset_zero_step", "observe_velocity"):
