@@ -1,5 +1,6 @@
 """Every config composes and instantiates; config defaults equal the library defaults."""
 
+import dataclasses
 import inspect
 from pathlib import Path
 
@@ -7,7 +8,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from safe_marl.envs import ReachEnv
+from safe_marl.envs import ArenaParams, ReachEnv
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -32,13 +33,16 @@ CONFIG_DEFAULTS = {"num_envs": 20}
 
 def test_reach_yaml_defaults_match_the_library():
     cfg = compose_cfg()
-    signature = inspect.signature(ReachEnv.__init__).parameters
+    # ReachEnv's own arguments, then the arena's, whose defaults live in ArenaParams (ReachEnv takes them as **arena)
+    defaults = {n: p.default for n, p in inspect.signature(ReachEnv.__init__).parameters.items() if n != "arena"}
+    defaults.update({f.name: f.default for f in dataclasses.fields(ArenaParams) if f.name != "n_agents"})
+    assert set(defaults) - {"self"} <= set(cfg.env), "every env parameter has a line in conf/env/reach.yaml"
     for name, value in cfg.env.items():
         if name.startswith("_") or name in ("n_agents", "seed"):
             continue
         if name in CONFIG_DEFAULTS:
             assert value == CONFIG_DEFAULTS[name], name
             continue
-        default = signature[name].default
+        default = defaults[name]
         default = list(default) if isinstance(default, tuple) else default
         assert value == default, name
