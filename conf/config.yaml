@@ -5,6 +5,7 @@ defaults:
   - algo: iddpg
   - collector: sync
   - logger: wandb
+  - override hydra/job_logging: stdout   # no <job>.log file in the run directory
   - _self_
 
 agents: 2              # number of agents N in the arena
@@ -22,15 +23,16 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
   eval_envs: 5
   checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
   log_every: 1000         # frames between two train-metric records
+  keep_checkpoints: 2     # newest checkpoints kept; only the newest keeps the replay buffer
 
-rollout:
-  steps: 1200          # scripts/rollout.py: env steps of the random-policy rollout
-
+# Run folders are <time>__<setting>__<algo>__<seed>; the setting is the safety preset plus the solver/iterations
+# where they differ from the preset (rgsm-exact-it3); sweep folders start with the zero-padded job number.
 hydra:
+  output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${hydra:runtime.choices.safety}__${hydra:runtime.choices.algo}__${seed}
+    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null}}__${hydra:runtime.choices.algo}__${seed}
   sweep:
     dir: multirun/${experiment}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}__${hydra:runtime.choices.safety}__${hydra:runtime.choices.algo}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null}}__${hydra:runtime.choices.algo}__${seed}
   job:
     chdir: false

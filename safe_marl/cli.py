@@ -5,9 +5,14 @@ from __future__ import annotations
 import functools
 import os
 import sys
-from pathlib import Path
+import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
+
+from omegaconf import OmegaConf
+
+from safe_marl.training.records import setting_name
 
 T = TypeVar("T")
 
@@ -56,3 +61,21 @@ def check_output_dirs(argv: list[str], default: str = ".") -> None:
             print(f"error: output directory {str(path)!r} cannot be created ({str(ancestor)!r} is not a writable "
                   "directory); set hydra.run.dir=PATH", file=sys.stderr)
             sys.exit(2)
+
+
+def register_resolvers() -> None:
+    """The config's resolvers (``conf/config.yaml``): ``safe_marl.setting`` names a safety setting after its preset
+    plus the solver/iterations that differ from it, ``safe_marl.zpad`` zero-pads sweep job numbers so that the
+    folders sort in job order. Registered on import: a joblib worker imports this module with the task."""
+    if not OmegaConf.has_resolver("safe_marl.setting"):
+        OmegaConf.register_new_resolver("safe_marl.setting", setting_name)
+    if not OmegaConf.has_resolver("safe_marl.zpad"):
+        OmegaConf.register_new_resolver("safe_marl.zpad", lambda n, width=3: f"{int(n):0{int(width)}d}")
+
+
+def one_line_warnings() -> None:
+    """Show warnings as ``warning: message`` on stderr, without the source line."""
+    warnings.formatwarning = lambda message, category, *args, **kwargs: f"warning: {message}\n"
+
+
+register_resolvers()

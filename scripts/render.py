@@ -7,41 +7,74 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
 import torch
-from hydra.utils import instantiate
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
-from safe_marl.algorithms import DDPGAgents
+from safe_marl.algorithms import DDPGAgents, DDPGSettings
 from safe_marl.cli import user_errors_exit
-from safe_marl.safety import PretrainSettings
-from safe_marl.training.checkpoint import STATE_FILE, resolve_checkpoint
+from safe_marl.envs import ReachEnv
+from safe_marl.safety import PretrainSettings, build_safety_layer
+from safe_marl.training.checkpoint import SETTINGS_FILE, read_checkpoint
 
 FORMATS = (".gif", ".mp4")
+# Recorded safety settings that concern pre-training, not the layer a checkpoint's weights go into.
+_PRETRAIN_ONLY = ("pretrain", "checkpoint", "finetune", "save_to")
 
 
-def load_policy(checkpoint: Path, seed: int, size: int):
-    """The env (PyBullet backend, one arena) and the trained policy of the run that wrote ``checkpoint``."""
-    run_dir = checkpoint.parent.parent
-    config = run_dir / ".hydra" / "config.yaml"
-    if not config.is_file():
-        raise FileNotFoundError(f"no run config {str(config)!r} next to checkpoint {str(checkpoint)!r}")
-    cfg = OmegaConf.load(config)
-    env = instantiate(cfg.env, backend="pybullet", num_envs=1, device="cpu", seed=seed, render_size=[size, size])
-    agents = DDPGAgents(env, instantiate(cfg.algo))
-    safety, _ = instantiate(cfg.safety)(env, checkpoint=None, pretrain=PretrainSettings(epochs=0), progress=False)
-    state = torch.load(checkpoint / STATE_FILE, map_location="cpu", weights_only=True)
-    agents.load_state_dict(state["agents"])
+def _known(fn, kwargs: dict, what: str) -> dict:
+    """``kwargs`` if ``fn`` takes every one of them; a recorded setting it does not know is refused, not run."""
+    allowed = [p for p in inspect.signature(fn).parameters if p not in ("self", "env")]
+    unknown = sorted(set(kwargs) - set(allowed))
+    if unknown:
+        raise ValueError(f"run settings: unknown {what} setting(s) {', '.join(map(repr, unknown))}; allowed: "
+                         f"{', '.join(allowed)}")
+    return kwargs
+
+
+def load_policy(checkpoint_path: Path, seed: int, size: int):
+    """The env (PyBullet backend, one arena) and the trained policy of the checkpoint at ``checkpoint_path``.
+
+    Everything is rebuilt from the typed settings the run recorded (``run.json``, JSON) by this code's own
+    constructors; nothing in the run folder names what is built, so reading it runs no code.
+    """
+    checkpoint = read_checkpoint(checkpoint_path)
+    if checkpoint.settings is None or not isinstance(checkpoint.settings.get("config"), dict):
+        raise FileNotFoundError(f"checkpoint {str(checkpoint.directory)!r} has no recorded settings ({SETTINGS_FILE})")
+    config = checkpoint.settings["config"]
+    try:
+        env_kwargs = {**dict(config["env"]), "backend": "pybullet", "num_envs": 1, "device": "cpu", "seed": seed,
+                      "render_mode": None, "render_size": [size, size]}
+        algo_kwargs, safety_kwargs = dict(config["algo"]), dict(config["safety"])
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"run settings of {str(checkpoint.directory)!r} lack env/algo/safety ({exc})") from None
+    env = ReachEnv(**_known(ReachEnv.__init__, env_kwargs, "env"))
+    agents = DDPGAgents(env, DDPGSettings(**_known(DDPGSettings, algo_kwargs, "algo")))
+    layer_kwargs = {k: v for k, v in safety_kwargs.items() if k not in _PRETRAIN_ONLY}
+    safety, _ = build_safety_layer(env, **_known(build_safety_layer, layer_kwargs, "safety"),
+                                   pretrain=PretrainSettings(epochs=0), progress=False)
+    agents.load_state_dict(checkpoint.state["agents"])
     if safety is not None:
-        safety.model.load_state_dict(state["safety_model"])
+        safety.model.load_state_dict(checkpoint.state["safety_model"])
     agents.start.random.fill_(False)
     return env, agents.policy(safety)
+
+
+def check_writer(out: Path) -> None:
+    """Fail before rendering when ``out``'s format cannot be written here."""
+    if out.suffix not in FORMATS:
+        raise ValueError(f"unknown video format {out.suffix!r}; allowed: {', '.join(FORMATS)}")
+    if out.suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError("writing .mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg (or write a .gif)") from None
 
 
 @user_errors_exit
@@ -56,11 +89,12 @@ def main(argv: list[str] | None = None) -> Path:
     args = parser.parse_args(argv)
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
-    checkpoint = resolve_checkpoint(args.checkpoint)
-    out = args.out or checkpoint.parent.parent / "policy.gif"
-    if out.suffix not in FORMATS:
-        raise ValueError(f"unknown video format {out.suffix!r}; allowed: {', '.join(FORMATS)}")
-    env, policy = load_policy(checkpoint, args.seed, args.size)
+    if args.size < 1:
+        raise ValueError(f"--size must be >= 1, got {args.size}")
+    out = args.out or (args.checkpoint / "policy.gif" if not (args.checkpoint / "state.pt").is_file()
+                       else args.checkpoint.parent.parent / "policy.gif")
+    check_writer(out)
+    env, policy = load_policy(args.checkpoint, args.seed, args.size)
     frames, td = [], env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in tqdm(range(args.steps), desc="rendering", leave=False):
@@ -71,10 +105,7 @@ def main(argv: list[str] | None = None) -> Path:
     if out.suffix == ".gif":
         imageio.mimsave(out, frames, duration=1000 / args.fps, loop=0)
     else:
-        try:
-            imageio.mimsave(out, frames, fps=args.fps)
-        except (ImportError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"writing {out.suffix} needs imageio-ffmpeg (pip install imageio-ffmpeg): {exc}") from None
+        imageio.mimsave(out, frames, fps=args.fps)
     print(f"{len(frames)} frames ({np.asarray(frames[0]).shape[1]}x{np.asarray(frames[0]).shape[0]}) -> {out}")
     return out
 

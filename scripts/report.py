@@ -1,6 +1,9 @@
 """Figures 4.1-4.8 over seeds and a markdown report of the thesis's claims C1-C6, from run directories.
 
     python scripts/report.py multirun/thesis_single multirun/thesis_two --out docs/results
+    python scripts/report.py multirun/my_sweep                  # -> outputs/report/ (not a committed folder)
+
+Two runs of the same (agents, setting, seed) are refused: pass the folders of one of them only.
 """
 
 from __future__ import annotations
@@ -11,17 +14,36 @@ import sys
 from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
-from safe_marl.report import all_claims, draw_all, find_runs, group, write_report
+from safe_marl.report import Run, all_claims, draw_all, find_runs, group, write_report
+
+DEFAULT_OUT = Path("outputs/report")
+
+
+def check_distinct(runs: list[Run]) -> None:
+    """Each (agents, setting, seed) must come from one run: averaging two of them would weigh one seed twice."""
+    seen: dict[tuple, Run] = {}
+    clashes = []
+    for run in runs:
+        key = (run.agents, run.setting, run.seed)
+        if key in seen:
+            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, setting={key[1]!r}, seed={key[2]})")
+        seen.setdefault(key, run)
+    if clashes:
+        raise ValueError(f"runs share a (agents, setting, seed): {'; '.join(clashes)}; pass the folders of one of "
+                         "each only")
 
 
 @user_errors_exit
 def main(argv: list[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories, or folders above them (e.g. a multirun sweep)")
-    parser.add_argument("--out", type=Path, default=Path("docs/results"), help="where report.md and figures/ go")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"where report.md and figures/ go "
+                        f"(default: {DEFAULT_OUT})")
     parser.add_argument("--notes", default="", help="free text for the report's head (e.g. the sweeps' wall time)")
     args = parser.parse_args(argv)
-    groups = group(find_runs(args.runs))
+    runs = find_runs(args.runs)
+    check_distinct(runs)
+    groups = group(runs)
     single = {s: r for (a, s), r in groups.items() if a == 1}
     two = {s: r for (a, s), r in groups.items() if a == 2}
     figures = draw_all(single, two, args.out / "figures")

@@ -1,4 +1,4 @@
-"""Random-policy rollout of the reach arena: prints per-agent rewards, violations and failures.
+"""Random-policy rollout of the reach arena: prints per-agent rewards, violations and failures; writes no files.
 
     python scripts/rollout.py                       # 2 agents, torch backend, 1200 steps
     python scripts/rollout.py agents=3 env.backend=pybullet env.num_envs=4 rollout.steps=600
@@ -13,7 +13,7 @@ from safe_marl.cli import user_errors_exit
 from safe_marl.envs.summary import summarise_rollout
 
 
-@hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+@hydra.main(config_path="../conf", config_name="rollout", version_base="1.3")
 @user_errors_exit
 def main(cfg: DictConfig) -> None:
     if int(cfg.rollout.steps) < 1:

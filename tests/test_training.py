@@ -201,7 +201,7 @@ def test_multirun_with_joblib_launcher(tmp_path):
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     runs = sorted(p.parent.name for p in sweep.glob("*/metrics.jsonl"))
-    assert runs == ["0__none__iddpg__0", "1__rasm__iddpg__0"]
+    assert runs == ["000__none__iddpg__0", "001__rasm__iddpg__0"]
 
 
 def test_render_gif_of_a_trained_policy(tmp_path):

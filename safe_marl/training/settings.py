@@ -19,6 +19,7 @@ class TrainSettings:
         eval_envs: envs of the evaluation batch.
         checkpoint_every: write a checkpoint every this many epochs (and always after the last).
         log_every: frames between two train-metric records.
+        keep_checkpoints: checkpoints kept on disk (the newest ones); only the newest keeps the replay buffer.
     """
 
     epochs: int = 10
@@ -27,7 +28,9 @@ class TrainSettings:
     eval_envs: int = 5
     checkpoint_every: int = 1
     log_every: int = 1000
+    keep_checkpoints: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every"):
+        for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every",
+                     "keep_checkpoints"):
             require_int(f"train.{name}", getattr(self, name))

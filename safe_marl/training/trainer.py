@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from tqdm.auto import tqdm
 from safe_marl.algorithms.ddpg import DDPGAgents
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import PretrainLog, SafetyLayer
-from safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
+from safe_marl.training.checkpoint import SETTINGS_FILE, prune_checkpoints, read_checkpoint, save_checkpoint
 from safe_marl.training.episodes import EpisodeTracker
 from safe_marl.training.evaluation import evaluate
 from safe_marl.training.logging import MetricsSink
@@ -197,6 +198,7 @@ class Trainer:
             "counters": dict(self.counters), "utd_credit": self.utd_credit, "agents": self.agents.state_dict(),
             "tracker": self.tracker.state_dict(), "env": self.env.arena_state(), "rng": torch.get_rng_state(),
             "n_agents": self.env.n_agents, "safety_model": None, "safety_config": None,
+            "buffer_len": len(self.buffer),
         }
         if self.safety is not None:
             state["safety_model"] = self.safety.model.state_dict()
@@ -210,19 +212,25 @@ class Trainer:
         content = self.buffer[: len(self.buffer)] if len(self.buffer) else None
         self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
-                        carrier, self.sink.path)
+                        carrier, self.sink.path, settings_file=self.run_dir / SETTINGS_FILE)
+        prune_checkpoints(self.run_dir, self.settings.keep_checkpoints)
 
     def _load(self, path: str | Path) -> None:
-        state, content, carrier, metrics = load_checkpoint(path)
+        checkpoint = read_checkpoint(path)
+        state, content, carrier = checkpoint.state, checkpoint.buffer, checkpoint.carrier
         config = self.safety.model.config() if self.safety is not None else None
         if state["n_agents"] != self.env.n_agents or state["safety_config"] != config:
             raise ValueError(
-                f"resume checkpoint {str(path)!r} was made for {state['n_agents']} agent(s) with safety model "
-                f"{(state['safety_config'] or {}).get('kind', 'none')!r}; this run has {self.env.n_agents} agent(s) "
-                f"with {(config or {}).get('kind', 'none')!r}"
+                f"resume checkpoint {str(checkpoint.directory)!r} was made for {state['n_agents']} agent(s) with "
+                f"safety model {(state['safety_config'] or {}).get('kind', 'none')!r}; this run has "
+                f"{self.env.n_agents} agent(s) with {(config or {}).get('kind', 'none')!r}"
             )
         if getattr(self.collector, "_carrier", None) is None:
             raise ValueError("resume needs collector=sync (the multisync workers' in-flight steps are not saved)")
+        if content is None and state.get("buffer_len", 0) > 0:
+            warnings.warn(f"checkpoint {str(checkpoint.directory)!r} has no replay buffer (only the newest checkpoint "
+                          "keeps it): training goes on with an empty buffer, not as an exact continuation",
+                          stacklevel=2)
         self.counters, self.utd_credit = dict(state["counters"]), state["utd_credit"]
         self.agents.load_state_dict(state["agents"])
         if self.safety is not None:
@@ -233,4 +241,5 @@ class Trainer:
             self.buffer.extend(content)
         self.collector._carrier.update(carrier)
         torch.set_rng_state(state["rng"])
-        self.sink.restore(metrics)
+        if self.sink.path.stat().st_size == 0:  # a sink that already holds the history (scripts/train.py) keeps it
+            self.sink.restore(checkpoint.metrics_file)

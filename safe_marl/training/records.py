@@ -1,0 +1,76 @@
+"""A run's recorded settings (``run.json``): written atomically, compared on resume, named for people.
+
+The settings are the composed config as plain JSON (no ``_target_``s): what a resumed run must match and what
+``scripts/render.py`` rebuilds the env, the learner and the safety layer from, without running anything a file
+names.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+# Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
+RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
+                     "threads", "progress", "logger", "experiment", "resume")
+# Keys that say how Hydra builds an object, not what it is.
+_HYDRA_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
+
+
+def plain_settings(config: dict) -> dict:
+    """``config`` (a resolved, plain-container config) without Hydra's build keys, recursively."""
+    if isinstance(config, dict):
+        return {k: plain_settings(v) for k, v in config.items() if k not in _HYDRA_KEYS}
+    if isinstance(config, (list, tuple)):
+        return [plain_settings(v) for v in config]
+    return config
+
+
+def flatten(settings: dict, prefix: str = "") -> dict[str, object]:
+    """Nested dicts as ``{"a.b.c": value}`` (lists stay values)."""
+    out: dict[str, object] = {}
+    for key, value in settings.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and value:
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def resume_mismatches(recorded: dict, current: dict, may_change: tuple[str, ...] = RESUME_MAY_CHANGE) -> list[str]:
+    """``"key=old (now new)"`` for every setting that differs between a checkpoint's run and this one."""
+    old, new = flatten(recorded), flatten(current)
+    free = lambda key: any(key == p or key.startswith(p + ".") for p in may_change)  # noqa: E731
+    unset = "<unset>"
+    return [f"{k}={old.get(k, unset)} (now {new.get(k, unset)})" for k in sorted(set(old) | set(new))
+            if not free(k) and old.get(k, unset) != new.get(k, unset)]
+
+
+def setting_name(preset: str, solver: str | None = None, iterations: int | None = None) -> str:
+    """A safety preset's name, plus the solver / iterations when they differ from what the name implies.
+
+    Preset names imply their values: ``rgsm3`` is 3 iterations, ``*_exact`` the exact solver, any other name
+    ``closed_form`` and 1 iteration. So ``rgsm`` with ``iterations=3 solver=exact`` is ``rgsm-exact-it3``,
+    while the preset ``rgsm3`` stays ``rgsm3``.
+    """
+    match = re.fullmatch(r"(.*?)(\d*)(?:_(exact|closed_form))?", preset)
+    implied_iterations = int(match.group(2)) if match.group(2) else 1
+    implied_solver = match.group(3) or "closed_form"
+    name = preset
+    if solver is not None and solver != implied_solver:
+        name += f"-{solver}"
+    if iterations is not None and int(iterations) != implied_iterations:
+        name += f"-it{int(iterations)}"
+    return name
+
+
+def write_json_atomic(path: str | os.PathLike, obj) -> Path:
+    """Write ``obj`` as JSON to a new file next to ``path``, then rename it over ``path`` (never a half file)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+    return path
