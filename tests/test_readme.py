@@ -1,0 +1,126 @@
+"""Every code block of README.md runs as written (with tiny protocol overrides), so the docs cannot drift.
+
+Convention (documented in the README): a block preceded by ``<!-- skip-test: reason -->`` is not run (installs,
+the test suite itself); one preceded by ``<!-- slow-test -->`` runs under ``-m slow``. ``python`` blocks are
+executed; ``bash`` blocks run each command line, ``python scripts/X.py`` with :data:`TINY` appended and
+``<placeholder>`` path parts replaced by the newest run folder there, in one scratch directory per block.
+"""
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+# Appended to each script's command line: the same commands, a tiny protocol.
+_TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "train.eval_envs=2",
+          "algo.start_steps=20", "algo.update_after=30", "algo.batch_size=16", "algo.buffer_size=200",
+          "env.num_envs=2", "env.max_steps=25", "progress=false", "++safety.pretrain.epochs=1",
+          "++safety.pretrain.steps_per_epoch=50", "++safety.pretrain.eval_steps=20"]
+TINY = {"train.py": _TRAIN, "rollout.py": ["rollout.steps=50"], "render.py": ["--steps", "3", "--size", "32"],
+        "report.py": []}
+# An experiment preset sweeps 5 seeds; two are enough to show the pipeline runs.
+EXPERIMENT_SEEDS = "hydra.sweeper.params.seed=0,1"
+
+
+def blocks(text: str) -> list[dict]:
+    """The fenced code blocks of ``text``: language, code, line number, and the marker comment before it."""
+    found, lines = [], text.splitlines()
+    i = 0
+    while i < len(lines):
+        m = re.match(r"^```(\w*)\s*$", lines[i])
+        if not m or not m.group(1):
+            i += 1
+            continue
+        start, j = i, i + 1
+        while not lines[j].startswith("```"):
+            j += 1
+        before = next((lines[k].strip() for k in range(start - 1, -1, -1) if lines[k].strip()), "")
+        marker = re.match(r"<!--\s*(skip-test|slow-test)\b:?\s*(.*?)\s*-->", before)
+        found.append({"lang": m.group(1), "code": "\n".join(lines[start + 1:j]), "line": start + 1,
+                      "marker": marker.group(1) if marker else None, "reason": marker.group(2) if marker else ""})
+        i = j + 1
+    return found
+
+
+BLOCKS = blocks(README.read_text())
+
+
+def _param(block):
+    marks = [pytest.mark.slow] if block["marker"] == "slow-test" else []
+    if block["marker"] == "skip-test":
+        marks.append(pytest.mark.skip(reason=f"README: {block['reason']}"))
+    return pytest.param(block, id=f"{block['lang']}-line{block['line']}", marks=marks)
+
+
+def _fill_placeholders(arg: str, cwd: Path) -> str:
+    """``folder/<run>`` -> the newest folder under ``cwd/folder`` that holds a run (``run.json``)."""
+    if "<" not in arg:
+        return arg
+    parent = cwd / arg.split("<", 1)[0]
+    runs = sorted((p.parent for p in parent.rglob("run.json") if "checkpoints" not in p.parts),
+                  key=lambda p: p.stat().st_mtime)
+    assert runs, f"no run under {parent} for {arg!r}"
+    return str(runs[-1])
+
+
+def commands(code: str) -> list[list[str]]:
+    """The command lines of a bash block, without comments and continuation breaks."""
+    code = code.replace("\\\n", " ")
+    return [shlex.split(line, comments=True) for line in code.splitlines() if shlex.split(line, comments=True)]
+
+
+def run_command(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    assert argv[0] == "python" and len(argv) > 1, f"README command {shlex.join(argv)!r}: not a python command"
+    script = Path(argv[1])
+    assert script.parts[0] == "scripts" and script.name in TINY, f"no tiny overrides for {argv[1]!r}"
+    args = [_fill_placeholders(a, cwd) for a in argv[2:]]
+    extra = list(TINY[script.name])
+    if any(a.startswith("+experiment=") for a in args):
+        extra.append(EXPERIMENT_SEEDS)
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "WANDB_MODE": "disabled"}
+    return subprocess.run([sys.executable, str(ROOT / script), *args, *extra], capture_output=True, text=True,
+                          timeout=900, cwd=cwd, env=env)
+
+
+def test_readme_blocks_are_found_and_marked_sparingly():
+    langs = {b["lang"] for b in BLOCKS}
+    assert {"bash", "python"} <= langs and langs <= {"bash", "python"}, langs
+    skipped = [b for b in BLOCKS if b["marker"] == "skip-test"]
+    assert all(b["reason"] for b in skipped)  # every skip says why
+    assert len(skipped) <= len(BLOCKS) // 3
+
+
+@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS if b["lang"] == "python"])
+def test_python_block_runs(block, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block["code"], f"README.md:{block['line']}", "exec"), {"__name__": "__readme__"})
+
+
+@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS if b["lang"] == "bash"])
+def test_bash_block_runs(block, tmp_path):
+    for argv in commands(block["code"]):
+        out = run_command(argv, tmp_path)
+        assert out.returncode == 0, f"README.md:{block['line']}: {shlex.join(argv)}\n{out.stderr[-3000:]}"
+
+
+def test_safety_table_lists_every_preset():
+    """The README's safety table has one row per ``conf/safety/*.yaml``, and nothing else."""
+    text = README.read_text()
+    table = text[text.index("| `safety=` |"):]
+    rows = re.findall(r"^\| `([\w-]+)` \|", table.split("\n\n", 1)[0], flags=re.M)
+    assert sorted(rows) == sorted(p.stem for p in (ROOT / "conf" / "safety").glob("*.yaml"))
+
+
+def test_readme_links_resolve_inside_the_repository():
+    text = README.read_text()
+    assert "../shared" not in text
+    for link in re.findall(r"\]\(([^)#]+)\)", text):
+        if not link.startswith("http"):
+            assert (ROOT / link).exists(), link
