@@ -222,3 +222,10 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_newest_readable_one(run_cop
     assert any("has no replay buffer" in str(w.message) for w in caught)
     records = [json.loads(line) for line in (run_copy / "metrics.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in records if "eval/violations" in r] == [0, 1, 2]  # epoch 1 redone, not doubled
+
+
+def test_eval_steps_too_short_for_an_episode_is_a_warning(tmp_path, capsys):
+    train_script.prepare(compose_cfg("train.eval_steps=10"), tmp_path / "run")
+    err = capsys.readouterr().err
+    assert "warning: train.eval_steps=10 over train.eval_envs=2 is 5 steps per env, fewer than an episode" in err
+    assert not (tmp_path / "run").exists()  # checking writes nothing
