@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import os
 import sys
 import warnings
@@ -61,6 +62,24 @@ def check_output_dirs(argv: list[str], default: str = ".") -> None:
             print(f"error: output directory {str(path)!r} cannot be created ({str(ancestor)!r} is not a writable "
                   "directory); set hydra.run.dir=PATH", file=sys.stderr)
             sys.exit(2)
+
+
+def with_recorded_overrides(argv: list[str]) -> list[str]:
+    """``argv`` with, on ``resume=PATH``, the resumed run's own command-line overrides in front (from its
+    ``run.json``), so that ``resume=PATH`` alone continues the run as it was started; the user's overrides come
+    after them and win (and must still match the checkpoint). The resumed job is a single run even if the run
+    came from a sweep (``hydra.mode=RUN``)."""
+    resume = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    if not resume or resume[-1] in ("", "null") or {"-m", "--multirun"} & set(argv):
+        return argv
+    path = Path(resume[-1]) / "run.json"  # a run directory and each of its checkpoints hold one
+    try:
+        recorded = json.loads(path.read_text()).get("overrides", [])
+    except (OSError, ValueError, AttributeError):
+        return argv  # the training script reports a missing or unreadable checkpoint
+    own = [o for o in recorded if isinstance(o, str)
+           and not o.split("=", 1)[0].lstrip("+~").startswith(("resume", "hydra"))]
+    return [*own, "hydra.mode=RUN", *argv]
 
 
 def register_resolvers() -> None:

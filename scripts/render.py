@@ -74,7 +74,8 @@ def check_writer(out: Path) -> None:
         try:
             import imageio_ffmpeg  # noqa: F401
         except ImportError:
-            raise ValueError("writing .mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg (or write a .gif)") from None
+            raise ValueError("writing .mp4 needs imageio-ffmpeg: pip install imageio-ffmpeg (or write a .gif)") \
+                from None
 
 
 @user_errors_exit

@@ -2,7 +2,8 @@
 
     python scripts/train.py safety=rsgsm agents=2              # pre-train RSGSM, 10 epochs of IDDPG, evaluations
     python scripts/train.py -m safety=none,rasm,rsgsm seed=0,1  # a sweep (add hydra/launcher=joblib for parallel)
-    python scripts/train.py resume=outputs/default/<run>        # continue from the run's last checkpoint
+    python scripts/train.py resume=outputs/default/<run>        # continue from the run's last checkpoint, with
+                                                                # the overrides the run was started with
 
 Every setting is checked (and a resume checkpoint read and compared) before anything is written, so a failed
 command leaves an existing run folder exactly as it was.
@@ -22,7 +23,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from safe_marl.algorithms import DDPGAgents, DDPGSettings
-from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit
+from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import PretrainSettings
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings, make_logger
@@ -78,7 +79,9 @@ def run_info(cfg: DictConfig, settings: dict) -> dict:
     setting = setting_name(chosen["safety"], solver, iterations) if cfg.safety.model != "none" else chosen["safety"]
     return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}__{cfg.seed}", "experiment": cfg.experiment,
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
-            "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations, "config": settings}
+            "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations, "config": settings,
+            # what `resume=` puts back in front of the resuming command line
+            "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []}
 
 
 @dataclass
@@ -205,4 +208,5 @@ def main(cfg: DictConfig) -> dict:
 
 if __name__ == "__main__":
     check_output_dirs(sys.argv[1:])
+    sys.argv[1:] = with_recorded_overrides(sys.argv[1:])
     main()

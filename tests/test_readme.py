@@ -60,14 +60,15 @@ def _param(block):
 
 
 def _fill_placeholders(arg: str, cwd: Path) -> str:
-    """``folder/<run>`` -> the newest folder under ``cwd/folder`` that holds a run (``run.json``)."""
+    """``[key=]folder/<run>`` -> the newest folder under ``cwd/folder`` that holds a run (``run.json``)."""
     if "<" not in arg:
         return arg
-    parent = cwd / arg.split("<", 1)[0]
+    key, _, path = arg.rpartition("=")
+    parent = cwd / path.split("<", 1)[0]
     runs = sorted((p.parent for p in parent.rglob("run.json") if "checkpoints" not in p.parts),
                   key=lambda p: p.stat().st_mtime)
     assert runs, f"no run under {parent} for {arg!r}"
-    return str(runs[-1])
+    return f"{key}={runs[-1]}" if key else str(runs[-1])
 
 
 def commands(code: str) -> list[list[str]]:

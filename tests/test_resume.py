@@ -202,12 +202,20 @@ def test_resume_names_every_mismatched_setting_in_one_line(base_run, tmp_path):
     assert not (tmp_path / "new").exists()
 
 
-def test_resuming_a_finished_run_says_so_and_exits_0(base_run, tmp_path):
-    before = tree_digest(base_run)
-    out = _cli(tmp_path, f"resume={base_run}", f"hydra.run.dir={tmp_path / 'new'}")
+def test_resume_alone_continues_a_run_as_started_and_a_finished_one_exits_0(tmp_path):
+    run = tmp_path / "run"
+    assert _cli(tmp_path, f"hydra.run.dir={run}", "train.epochs=1").returncode == 0
+    before = tree_digest(run)
+    # only resume=: the run's own overrides (rsgsm, the tiny protocol, train.epochs=1) come back from run.json
+    cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), f"resume={run}", f"hydra.run.dir={tmp_path / 'new'}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "has already trained 2 of train.epochs=2 epoch(s): nothing to do" in out.stdout
-    assert not (tmp_path / "new").exists() and tree_digest(base_run) == before
+    assert "has already trained 1 of train.epochs=1 epoch(s): nothing to do" in out.stdout
+    assert not (tmp_path / "new").exists() and tree_digest(run) == before
+    out = subprocess.run([*cmd[:2], f"resume={run}", f"hydra.run.dir={run}", "train.epochs=2"], capture_output=True,
+                         text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert [c.name for c in list_checkpoints(run)] == ["epoch_001", "epoch_002"]
 
 
 def test_corrupt_latest_checkpoint_falls_back_to_the_newest_readable_one(run_copy, tmp_path):
