@@ -26,7 +26,7 @@ _TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "
 TINY = {"train.py": _TRAIN, "rollout.py": ["rollout.steps=50"], "render.py": ["--steps", "3", "--size", "32"],
         "report.py": []}
 # An experiment preset sweeps 5 seeds; two are enough to show the pipeline runs.
-EXPERIMENT_SEEDS = "hydra.sweeper.params.seed=0,1"
+EXPERIMENT_SEEDS = "hydra.sweeper.params.seed='0,1'"
 
 
 def blocks(text: str) -> list[dict]:
