@@ -97,7 +97,10 @@ def _hydra_dirs(*overrides, job_num=7):
         cfg = compose(config_name="config", overrides=list(overrides), return_hydra_config=True)
     cfg.hydra.job.num = job_num
     HydraConfig.instance().set_config(cfg)
-    return Path(OmegaConf.select(cfg, "hydra.run.dir")).name, OmegaConf.select(cfg, "hydra.sweep.subdir")
+    try:
+        return Path(OmegaConf.select(cfg, "hydra.run.dir")).name, OmegaConf.select(cfg, "hydra.sweep.subdir")
+    finally:
+        HydraConfig.instance().cfg = None  # leave no Hydra run behind for the other tests of this process
 
 
 @pytest.mark.parametrize("overrides, setting", [
