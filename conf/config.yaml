@@ -5,9 +5,9 @@ defaults:
   - algo: iddpg
   - collector: sync
   - logger: wandb
-  - override hydra/job_logging: stdout   # no <job>.log file in the run directory
   - _self_
   - protocol: text     # text (the thesis as written) | code (as its original code ran it); see docs/design.md §6
+  - override hydra/job_logging: stdout   # no <job>.log file in the run directory
 
 agents: 2              # number of agents N in the arena
 seed: 0                # seeds torch, the envs and the safety pre-training data
