@@ -1,5 +1,9 @@
 # Shared body of every conf/safety/*.yaml: how the layer is built and its constraint model pre-trained.
 # The training script calls it with the env: build_safety_layer(env, ...) (DESIGN.md §2).
+defaults:
+  - /safety/pretrain@pretrain: default   # the schedule: safety/pretrain=converged picks another (conf/safety/pretrain/)
+  - _self_
+
 _target_: safe_marl.safety.build_safety_layer
 _partial_: true
 _convert_: all
@@ -11,12 +15,6 @@ hidden: [10, 10]           # hidden sizes of each per-signal MLP g_k
 checkpoint: null           # a saved constraint model to load instead of pre-training
 finetune: false            # with a checkpoint: keep pre-training it on the schedule below
 save_to: null              # where to save the trained model (a path; the training run sets one)
-pretrain:                  # thesis schedule: uniform random actions, fresh data each epoch, one pass
-  _target_: safe_marl.safety.PretrainSettings
-  epochs: 10
-  steps_per_epoch: 6000
-  eval_steps: 1500
-  batch_size: 256
-  lr: 1.0e-4
-  num_envs: 200            # envs stepped side by side while collecting (same number of transitions)
-  seed: ${seed}
+inputs: state              # state: (x, v) of each agent | positions: x only (the original code, DESIGN §6 row 10)
+init: default              # default | thesis_code: hidden weights U(0, 1), as the original code (DESIGN §6 row 9)
+label: null                # name on the pre-training progress bar (null: the model's name)

@@ -1,5 +1,7 @@
 """Constraint models: shapes, inputs per model kind, equivariance, pre-training quality, checkpoints."""
 
+import re
+
 import pytest
 import torch
 
@@ -8,11 +10,13 @@ from safe_marl.safety import (
     ConstraintModel,
     HeadBank,
     PretrainSettings,
+    collect_transitions,
     evaluate_constraint_model,
     load_constraint_model,
     pretrain_constraint_model,
     save_constraint_model,
 )
+from safe_marl.safety.pretrain import _batches, with_post_step_positions
 
 
 def test_headbank_matches_a_plain_loop_over_heads_and_groups():
@@ -134,8 +138,176 @@ def test_checkpoint_round_trip_and_mismatch(pretrained, tmp_path):
 @pytest.mark.parametrize(
     "kwargs, match",
     [(dict(epochs=-1), "epochs must be an integer >= 0"), (dict(batch_size=0), "batch_size must be"),
-     (dict(lr=0.0), "lr must be > 0"), (dict(steps_per_epoch=0), "steps_per_epoch must be")],
+     (dict(lr=0.0), "lr must be a finite number > 0, got 0.0"), (dict(steps_per_epoch=0), "steps_per_epoch must be"),
+     (dict(lr=float("inf")), "lr must be a finite number > 0, got inf"),
+     (dict(lr=float("nan")), "lr must be a finite number > 0, got nan"),
+     (dict(shuffle="no"), "shuffle must be true or false"),
+     (dict(batch_unit="row"), "unknown safety.pretrain.batch_unit 'row'; allowed: 'env_step', 'agent_step'"),
+     (dict(optimiser="sgd"), "unknown safety.pretrain.optimiser 'sgd'; allowed: 'joint', 'per_signal'"),
+     (dict(quality_steps=-1), "quality_steps must be an integer >= 0")],
 )
 def test_bad_pretrain_settings(kwargs, match):
     with pytest.raises(ValueError, match=match):
         PretrainSettings(**kwargs)
+
+
+@pytest.mark.parametrize("hidden", [[0], [-4], [10, 0], [2.5], [True], 10])
+def test_bad_hidden_sizes(hidden):
+    with pytest.raises(ValueError, match=r"safety.hidden must be a list of positive integers, got " + re.escape(str(hidden))):
+        ConstraintModel("rasm", 2, 6, hidden=hidden)
+
+
+def test_no_hidden_layer_is_a_linear_map():
+    model = ConstraintModel("rsgsm", 2, 6, hidden=[])
+    state = torch.rand(5, 2, 4)
+    assert model(state)[0].shape == (5, 2, 6, 2) and len(model.heads.weights) == 1
+
+
+# --- DESIGN §6 row 9: the original code's init of the constraint model -------------------------------------
+def test_default_init_is_unchanged():
+    torch.manual_seed(3)
+    bank = HeadBank(6, 4, 2, hidden=(10, 10), n_groups=2)
+    torch.manual_seed(3)
+    for layer, (fan_in, fan_out) in enumerate([(4, 10), (10, 10), (10, 2)]):  # the draws before the switch existed
+        bound = 3e-3 if layer == 2 else fan_in ** -0.5
+        w = torch.empty(2, 6, fan_in, fan_out).uniform_(-bound, bound)
+        b = torch.empty(2, 6, 1, fan_out).uniform_(-bound, bound)
+        assert torch.equal(bank.weights[layer], w) and torch.equal(bank.biases[layer], b)
+
+
+def test_thesis_code_init():
+    bank = ConstraintModel("rsgsm", 2, 6, init="thesis_code").heads
+    first, second, last = bank.weights
+    assert first.min() >= 0 and second.min() >= 0 and 0.4 < first.mean() < 0.6  # U(0, 1), not centred
+    assert last.abs().max() <= 3e-3
+    for b, fan_in in zip(bank.biases, (8, 10, 10)):  # PyTorch's default U(±1/sqrt(fan_in)), the last one too
+        assert b.abs().max() <= fan_in ** -0.5 and b.abs().max() > 0.5 * fan_in ** -0.5
+    with pytest.raises(ValueError, match="unknown safety.init 'odd'; allowed: 'default', 'thesis_code'"):
+        HeadBank(6, 4, 2, init="odd")
+
+
+# --- DESIGN §6 row 10: positions-only inputs ------------------------------------------------------------------
+def test_positions_inputs():
+    state = torch.rand(16, 2, 4)
+    faster = state.clone()
+    faster[..., 2:] = torch.rand(16, 2, 2)  # velocities only
+    rasm, rsgsm = ConstraintModel("rasm", 2, 6, inputs="positions"), ConstraintModel("rsgsm", 2, 6, inputs="positions")
+    torch.testing.assert_close(rasm.inputs(state), state[..., :2])  # RASM: x_i alone
+    torch.testing.assert_close(rsgsm.inputs(state)[:, 0], state[:, [0, 1], :2].flatten(-2))  # (x_i, x_rival)
+    assert rasm.heads.weights[0].shape[-2] == 2 and rsgsm.heads.weights[0].shape[-2] == 4
+    for model in (rasm, rsgsm):
+        assert torch.equal(model(state)[0], model(faster)[0])
+    assert not torch.equal(ConstraintModel("rsgsm", 2, 6)(state)[0], ConstraintModel("rsgsm", 2, 6)(faster)[0])
+    with pytest.raises(ValueError, match="unknown safety.inputs 'velocity'; allowed: 'state', 'positions'"):
+        ConstraintModel("rasm", 2, 6, inputs="velocity")
+
+
+def test_checkpoint_records_inputs(tmp_path):
+    path = save_constraint_model(ConstraintModel("rsgsm", 2, 6, inputs="positions"), tmp_path / "m.pt")
+    with pytest.raises(ValueError, match=r"inputs='positions' \(expected 'state'\)"):
+        load_constraint_model(ConstraintModel("rsgsm", 2, 6), path)
+    legacy = torch.load(path, weights_only=True)
+    legacy["config"].pop("inputs")
+    legacy["state_dict"] = ConstraintModel("rsgsm", 2, 6).state_dict()
+    torch.save(legacy, tmp_path / "old.pt")  # written before safety.inputs existed: full states
+    load_constraint_model(ConstraintModel("rsgsm", 2, 6), tmp_path / "old.pt")
+
+
+# --- DESIGN §6 row 11: the original code's pre-training data ------------------------------------------------
+@pytest.fixture(scope="module")
+def one_env_data():
+    torch.manual_seed(0)
+    return collect_transitions(ReachEnv(n_agents=2, num_envs=1, seed=0, backend="torch"), 600)
+
+
+def test_unshuffled_agent_batches_run_in_collection_order(one_env_data):
+    data = one_env_data
+    settings = PretrainSettings(shuffle=False, batch_unit="agent_step", num_envs=1)
+    rng = torch.get_rng_state()
+    batches = list(_batches(data, settings, n_agents=2))
+    assert torch.equal(rng, torch.get_rng_state())  # no shuffle drawn
+    assert [len(agent) for _, agent in batches] == [256, 256, 256, 256, 176]  # 600 steps x 2 agents
+    rows = torch.cat([batch["state"][torch.arange(len(agent)), agent] for batch, agent in batches])
+    torch.testing.assert_close(rows, data["state"].flatten(0, 1))  # time-major: (t0, a0), (t0, a1), (t1, a0), ...
+    steps = list(_batches(data, PretrainSettings(shuffle=False), n_agents=2))
+    assert all(agent is None for _, agent in steps)
+    torch.testing.assert_close(torch.cat([b["state"] for b, _ in steps]), data["state"])
+    shuffled = torch.cat([b["state"] for b, _ in _batches(data, PretrainSettings(), n_agents=2)])
+    assert not torch.equal(shuffled, data["state"])
+
+
+def test_one_adam_on_the_summed_loss_is_one_adam_per_signal():
+    torch.manual_seed(0)
+    bank = HeadBank(3, 4, 2, hidden=(5,))
+    singles = [HeadBank(1, 4, 2, hidden=(5,)) for _ in range(3)]
+    mean_bank = HeadBank(3, 4, 2, hidden=(5,))
+    with torch.no_grad():
+        for k, single in enumerate(singles):
+            for mine, theirs in zip([*single.weights, *single.biases], [*bank.weights, *bank.biases]):
+                mine.copy_(theirs[:, k : k + 1])
+        for mine, theirs in zip(mean_bank.parameters(), bank.parameters()):
+            mine.copy_(theirs)
+    joint, mean = torch.optim.Adam(bank.parameters(), lr=1e-3), torch.optim.Adam(mean_bank.parameters(), lr=1e-3)
+    per_signal = [torch.optim.Adam(s.parameters(), lr=1e-3) for s in singles]
+    for _ in range(30):
+        z, target = torch.randn(1, 64, 4), 1e-4 * torch.randn(1, 64, 3, 2)  # losses as small as the signals'
+        joint.zero_grad()
+        (bank(z) - target).square().mean(dim=(0, 1, 3)).sum().backward()
+        joint.step()
+        mean.zero_grad()
+        (mean_bank(z) - target).square().mean(dim=(0, 1, 3)).mean().backward()
+        mean.step()
+        for k, (single, opt) in enumerate(zip(singles, per_signal)):
+            opt.zero_grad()
+            (single(z)[:, :, 0] - target[:, :, k]).square().mean().backward()
+            opt.step()
+    for k, single in enumerate(singles):
+        for mine, theirs in zip([*single.weights, *single.biases], [*bank.weights, *bank.biases]):
+            torch.testing.assert_close(mine, theirs[:, k : k + 1], rtol=1e-5, atol=1e-7)
+    # the mean loss is not the same optimiser: its gradients are K times smaller, against the same Adam eps
+    assert (bank.weights[0] - mean_bank.weights[0]).abs().max() > 1e-4
+
+
+def test_code_schedule_trains():
+    torch.manual_seed(0)
+    env = ReachEnv(n_agents=2, num_envs=1, seed=0, backend="torch")
+    settings = PretrainSettings(epochs=2, steps_per_epoch=600, eval_steps=300, num_envs=1, shuffle=False,
+                                batch_unit="agent_step", optimiser="per_signal")
+    model = ConstraintModel("rsgsm", 2, 6, inputs="positions", init="thesis_code")
+    before = evaluate_constraint_model(model, env, 600)
+    log = pretrain_constraint_model(model, env, settings, progress=False)
+    assert len(log.train) == 2 and (evaluate_constraint_model(model, env, 600)[:4] < before[:4]).all()
+
+
+# --- DESIGN §6 row 8: pre-training inputs hold the post-step positions ----------------------------------------
+def test_post_step_positions(one_env_data):
+    data = one_env_data
+    moved = data["state"][..., :2] + 0.01 * data["action"]
+    torch.testing.assert_close(data["next_state"][..., :2], moved)  # next_state really is the next step's
+    bugged = with_post_step_positions(data)
+    assert torch.equal(bugged["state"][..., :2], data["next_state"][..., :2])
+    assert torch.equal(bugged["state"][..., 2:], data["state"][..., 2:])
+    assert torch.equal(data["state"], one_env_data["state"])  # the input is left alone
+    env = ReachEnv(n_agents=2, num_envs=10, seed=0, backend="torch")
+    model = ConstraintModel("rsgsm", 2, 6)
+    assert not torch.equal(evaluate_constraint_model(model, env, 100, post_step_positions=True),
+                           evaluate_constraint_model(model, env, 100))
+    logs = []
+    for flag in (False, True):
+        torch.manual_seed(0)
+        env = ReachEnv(n_agents=2, num_envs=10, seed=0, backend="torch")
+        settings = PretrainSettings(epochs=1, steps_per_epoch=500, eval_steps=100, post_step_positions=flag)
+        logs.append(pretrain_constraint_model(ConstraintModel("rsgsm", 2, 6), env, settings, progress=False))
+    assert logs[0].train != logs[1].train
+
+
+def test_progress_label(monkeypatch):
+    import safe_marl.safety.pretrain as pretrain
+
+    seen, real = [], pretrain.tqdm
+    monkeypatch.setattr(pretrain, "tqdm", lambda it, desc, **kw: seen.append(desc) or real(it, disable=True))
+    env = ReachEnv(n_agents=1, num_envs=10, seed=0)
+    settings = PretrainSettings(epochs=1, steps_per_epoch=100, eval_steps=100, num_envs=10)
+    pretrain_constraint_model(ConstraintModel("rasm", 1, 4), env, settings, label="dalal")
+    pretrain_constraint_model(ConstraintModel("rasm", 1, 4), env, settings)
+    assert seen == ["pre-training dalal", "pre-training rasm"]

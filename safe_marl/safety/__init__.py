@@ -9,14 +9,16 @@ from safe_marl.safety.pretrain import (
     collect_transitions,
     evaluate_constraint_model,
     load_constraint_model,
+    measure_quality,
     pretrain_constraint_model,
     save_constraint_model,
 )
+from safe_marl.safety.quality import ModelQuality, gradient_quality
 from safe_marl.safety.projection import ExactProjection, closed_form_correction, exact_correction
 
 __all__ = [
-    "CHOICES", "SOLVERS", "ConstraintModel", "ExactProjection", "HeadBank", "PretrainLog", "PretrainSettings",
-    "SafetyLayer", "build_safety_layer", "closed_form_correction", "collect_transitions",
-    "evaluate_constraint_model", "exact_correction", "load_constraint_model", "pretrain_constraint_model",
-    "save_constraint_model",
+    "CHOICES", "SOLVERS", "ConstraintModel", "ExactProjection", "HeadBank", "ModelQuality", "PretrainLog",
+    "PretrainSettings", "SafetyLayer", "build_safety_layer", "closed_form_correction", "collect_transitions",
+    "evaluate_constraint_model", "exact_correction", "gradient_quality", "load_constraint_model",
+    "measure_quality", "pretrain_constraint_model", "save_constraint_model",
 ]

@@ -14,6 +14,7 @@ from safe_marl.safety.pretrain import (
     PretrainSettings,
     data_env,
     load_constraint_model,
+    measure_quality,
     pretrain_constraint_model,
     save_constraint_model,
 )
@@ -33,6 +34,9 @@ def build_safety_layer(
     pretrain: PretrainSettings | None = None,
     save_to: str | os.PathLike | None = None,
     progress: bool = True,
+    inputs: str = "state",
+    init: str = "default",
+    label: str | None = None,
 ) -> tuple[SafetyLayer | None, PretrainLog | None]:
     """The safety layer of ``model`` for ``env``'s arena (``None`` for ``model="none"``).
 
@@ -51,6 +55,9 @@ def build_safety_layer(
         pretrain: the pre-training schedule (thesis defaults when ``None``).
         save_to: where to write the trained model.
         progress: show progress bars.
+        inputs: the model's input per agent, ``"state"`` ``(x, v)`` or ``"positions"`` ``x`` (DESIGN §6 row 10).
+        init: the constraint model's initialisation, ``"default"`` or ``"thesis_code"`` (DESIGN §6 row 9).
+        label: the name on the pre-training progress bar (default: ``model``).
 
     Returns:
         The layer (or ``None``) and the pre-training log (``None`` when nothing was trained).
@@ -59,14 +66,19 @@ def build_safety_layer(
         raise ValueError(f"unknown safety model {model!r}; allowed: {', '.join(map(repr, CHOICES))}")
     if model == "none":
         return None, None
-    constraint_model = ConstraintModel(model, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared)
+    constraint_model = ConstraintModel(
+        model, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init
+    )
     layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations)  # validates before training
     settings = pretrain or PretrainSettings()
     log = None
     if checkpoint is not None:
         load_constraint_model(constraint_model, checkpoint)
     if (checkpoint is None or finetune) and settings.epochs > 0:
-        log = pretrain_constraint_model(constraint_model, data_env(env, settings), settings, progress=progress)
+        source = data_env(env, settings)
+        log = pretrain_constraint_model(constraint_model, source, settings, progress=progress, label=label)
+        if settings.quality_steps > 0:
+            log.quality = measure_quality(constraint_model, source, settings.quality_steps)
     if save_to is not None:
         save_constraint_model(constraint_model, Path(save_to), log)
     constraint_model.eval()

@@ -16,22 +16,39 @@ from torch import Tensor, nn
 from safe_marl.envs.geometry import rival_index
 
 MODELS = ("rasm", "rsgsm", "rgsm")
+INPUTS = ("state", "positions")  # what z holds of each agent: (x, v), or x alone (the original code, DESIGN §6 row 10)
+INITS = ("default", "thesis_code")  # DESIGN §6 row 9
 STATE_DIM = 4  # (x, v) per agent
+POSITION_DIM = 2
 ACTION_DIM = 2
+
+
+def _check_hidden(hidden: Sequence[int]) -> tuple[int, ...]:
+    try:
+        sizes = tuple(hidden)
+    except TypeError:
+        sizes = None
+    if sizes is None or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
+        shown = list(sizes) if sizes is not None else hidden
+        raise ValueError(f"safety.hidden must be a list of positive integers, got {shown!r}")
+    return sizes
 
 
 class HeadBank(nn.Module):
     """``H`` independent MLPs ``in -> hidden... -> out`` (ReLU) evaluated together, optionally per group.
 
-    Hidden layers use ``nn.Linear``'s default initialisation; the last layer is uniform in ``±last_init``
-    (DDPG's small-output init, as in the thesis's code).
+    ``init="default"``: hidden layers use ``nn.Linear``'s default initialisation (weights and biases
+    ``U(±1/sqrt(fan_in))``); the last layer's weights and bias are uniform in ``±last_init`` (DDPG's
+    small-output init). ``init="thesis_code"`` is what the original code did (DESIGN §6 row 9): hidden weights
+    ``U(0, 1)``, last weights ``U(±last_init)``, every bias ``nn.Linear``'s default ``U(±1/sqrt(fan_in))``.
 
     Args:
         n_heads: ``H``, one MLP per safety signal.
         in_dim, out_dim: input and output sizes of each MLP.
-        hidden: hidden layer sizes.
+        hidden: hidden layer sizes (positive integers; empty: a linear map).
         n_groups: ``G`` independent copies of the bank (1 = shared by all agents, N = one per agent).
         last_init: half-width of the last layer's uniform initialisation.
+        init: ``"default"`` or ``"thesis_code"``.
     """
 
     def __init__(
@@ -42,15 +59,23 @@ class HeadBank(nn.Module):
         hidden: Sequence[int] = (10, 10),
         n_groups: int = 1,
         last_init: float = 3e-3,
+        init: str = "default",
     ):
         super().__init__()
-        dims = [in_dim, *hidden, out_dim]
+        if init not in INITS:
+            raise ValueError(f"unknown safety.init {init!r}; allowed: {', '.join(map(repr, INITS))}")
+        dims = [in_dim, *_check_hidden(hidden), out_dim]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for layer, (fan_in, fan_out) in enumerate(zip(dims[:-1], dims[1:])):
-            bound = last_init if layer == len(dims) - 2 else 1.0 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter(torch.empty(n_groups, n_heads, fan_in, fan_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n_groups, n_heads, 1, fan_out).uniform_(-bound, bound)))
+            last, default = layer == len(dims) - 2, 1.0 / math.sqrt(fan_in)
+            if last:
+                w_low, w_high = -last_init, last_init
+            else:
+                w_low, w_high = (0.0, 1.0) if init == "thesis_code" else (-default, default)
+            b_bound = last_init if last and init == "default" else default
+            self.weights.append(nn.Parameter(torch.empty(n_groups, n_heads, fan_in, fan_out).uniform_(w_low, w_high)))
+            self.biases.append(nn.Parameter(torch.empty(n_groups, n_heads, 1, fan_out).uniform_(-b_bound, b_bound)))
 
     def forward(self, z: Tensor) -> Tensor:
         """Evaluate every head on every row of its group.
@@ -82,7 +107,9 @@ class ConstraintModel(nn.Module):
     """Per-agent gradients ``g_k`` (and ``g^R_k`` for ``rgsm``) of the linearised safety signals.
 
     ``z`` is the agent's own state ``(x_i, v_i)`` for ``rasm``, and its own followed by its rivals' states (in
-    :func:`~safe_marl.envs.geometry.rival_index` order) for ``rsgsm`` and ``rgsm``.
+    :func:`~safe_marl.envs.geometry.rival_index` order) for ``rsgsm`` and ``rgsm``. With
+    ``inputs="positions"`` every state is cut to its position ``x`` (the original code, DESIGN §6 row 10:
+    ``rasm`` sees ``x_i`` alone, ``rsgsm`` ``(x_i, x_rivals)``).
 
     Args:
         kind: ``"rasm"``, ``"rsgsm"`` or ``"rgsm"``.
@@ -90,19 +117,35 @@ class ConstraintModel(nn.Module):
         n_signals: ``K`` signals per agent.
         hidden: hidden sizes of each per-signal MLP.
         shared: one set of heads for all agents (default; the arena is symmetric) or one per agent.
+        inputs: ``"state"`` (``(x, v)`` of each agent) or ``"positions"`` (``x`` only).
+        init: the heads' initialisation, ``"default"`` or ``"thesis_code"`` (see :class:`HeadBank`).
     """
 
-    def __init__(self, kind: str, n_agents: int, n_signals: int, hidden: Sequence[int] = (10, 10), shared: bool = True):
+    def __init__(
+        self,
+        kind: str,
+        n_agents: int,
+        n_signals: int,
+        hidden: Sequence[int] = (10, 10),
+        shared: bool = True,
+        inputs: str = "state",
+        init: str = "default",
+    ):
         super().__init__()
         if kind not in MODELS:
             raise ValueError(f"unknown safety model {kind!r}; allowed: {', '.join(map(repr, MODELS))}")
+        if inputs not in INPUTS:
+            raise ValueError(f"unknown safety.inputs {inputs!r}; allowed: {', '.join(map(repr, INPUTS))}")
         if n_agents < 1 or n_signals < 1:
             raise ValueError(f"n_agents and n_signals must be >= 1, got {n_agents} and {n_signals}")
         self.kind, self.n_agents, self.n_signals, self.shared = kind, n_agents, n_signals, shared
-        self.hidden = tuple(int(h) for h in hidden)
-        in_dim = STATE_DIM if kind == "rasm" else STATE_DIM * n_agents
+        self.hidden, self.input_kind = _check_hidden(hidden), inputs
+        per_agent = STATE_DIM if inputs == "state" else POSITION_DIM
+        in_dim = per_agent if kind == "rasm" else per_agent * n_agents
         self.rival_dim = ACTION_DIM * (n_agents - 1) if kind == "rgsm" else 0
-        self.heads = HeadBank(n_signals, in_dim, ACTION_DIM + self.rival_dim, self.hidden, 1 if shared else n_agents)
+        self.heads = HeadBank(
+            n_signals, in_dim, ACTION_DIM + self.rival_dim, self.hidden, 1 if shared else n_agents, init=init
+        )
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
 
     @property
@@ -111,6 +154,8 @@ class ConstraintModel(nn.Module):
 
     def inputs(self, state: Tensor) -> Tensor:
         """Model input ``z`` from all agents' states ``(*batch, N, 4)`` -> ``(*batch, N, in_dim)``."""
+        if self.input_kind == "positions":
+            state = state[..., :POSITION_DIM]
         if self.kind == "rasm":
             return state
         return torch.cat((state, state[..., self.rivals, :].flatten(-2)), dim=-1)
@@ -162,4 +207,4 @@ class ConstraintModel(nn.Module):
     def config(self) -> dict:
         """What a checkpoint must match to be loaded into this model."""
         return {"kind": self.kind, "n_agents": self.n_agents, "n_signals": self.n_signals,
-                "hidden": list(self.hidden), "shared": self.shared}
+                "hidden": list(self.hidden), "shared": self.shared, "inputs": self.input_kind}

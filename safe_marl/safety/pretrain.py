@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -16,21 +17,38 @@ from tqdm.auto import tqdm
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.model import ConstraintModel
-from safe_marl.validation import require_int, require_positive
+from safe_marl.safety.quality import ModelQuality, gradient_quality
+from safe_marl.validation import require_int
+
+BATCH_UNITS = ("env_step", "agent_step")
+OPTIMISERS = ("joint", "per_signal")
 
 
 @dataclass(frozen=True)
 class PretrainSettings:
     """The thesis schedule: fresh uniform-random data every epoch, one pass over it, then an evaluation.
 
+    The last four switches reproduce the original code (DESIGN §6 rows 8 and 11) and default to the text.
+
     Args:
         epochs: training epochs (0 skips pre-training).
-        steps_per_epoch: env steps (transitions) collected for each epoch's training pass.
+        steps_per_epoch: env steps collected for each epoch's training pass (each holds all N agents' transitions).
         eval_steps: fresh env steps collected after each epoch to measure the eval loss.
-        batch_size: transitions per Adam step.
-        lr: Adam learning rate.
+        batch_size: transitions per Adam step, counted in units of ``batch_unit``.
+        lr: Adam learning rate (finite, > 0).
         num_envs: envs stepped side by side while collecting (does not change the number of transitions).
         seed: seed of the data env.
+        quality_steps: fresh env steps on which the trained model is compared with the exact gradients
+            (:mod:`~safe_marl.safety.quality`; 0 skips it).
+        shuffle: shuffle each epoch's data (``False``: sequential batches in collection order, as the code did).
+        batch_unit: ``"env_step"`` (a batch row holds all N agents' transitions) or ``"agent_step"`` (one
+            agent's transition, as the original code's buffer held; a batch is then ``batch_size / N`` env steps).
+        optimiser: ``"joint"`` (one Adam on the mean of the per-signal losses) or ``"per_signal"`` (one Adam per
+            signal on its own loss, as the code did; the heads share no parameters and Adam is elementwise, so
+            it is run as one Adam on the *sum* of the losses, which is the same thing. It differs from
+            ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7).
+        post_step_positions: the model's input state holds the *next* state's positions (the original code's
+            stored-observation bug, DESIGN §6 row 8), in the training pass and in the per-epoch eval loss.
     """
 
     epochs: int = 10
@@ -40,28 +58,56 @@ class PretrainSettings:
     lr: float = 1e-4
     num_envs: int = 200
     seed: int = 0
+    quality_steps: int = 3000
+    shuffle: bool = True
+    batch_unit: str = "env_step"
+    optimiser: str = "joint"
+    post_step_positions: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps_per_epoch", "eval_steps", "batch_size", "num_envs"):
             require_int(f"safety.pretrain.{name}", getattr(self, name))
-        require_int("safety.pretrain.epochs", self.epochs, minimum=0)
-        require_positive("safety.pretrain.lr", self.lr)
+        for name in ("epochs", "quality_steps"):
+            require_int(f"safety.pretrain.{name}", getattr(self, name), minimum=0)
+        try:
+            lr_ok = math.isfinite(float(self.lr)) and float(self.lr) > 0
+        except (TypeError, ValueError):
+            lr_ok = False
+        if not lr_ok:
+            raise ValueError(f"safety.pretrain.lr must be a finite number > 0, got {self.lr!r}")
+        for name in ("shuffle", "post_step_positions"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"safety.pretrain.{name} must be true or false, got {getattr(self, name)!r}")
+        for name, allowed in (("batch_unit", BATCH_UNITS), ("optimiser", OPTIMISERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"unknown safety.pretrain.{name} {getattr(self, name)!r}; allowed: {', '.join(map(repr, allowed))}"
+                )
 
 
 @dataclass
 class PretrainLog:
-    """Per-epoch, per-signal mean squared errors of the linear model: ``train[epoch][k]``, ``eval[epoch][k]``."""
+    """Per-epoch, per-signal mean squared errors of the linear model: ``train[epoch][k]``, ``eval[epoch][k]``.
+
+    ``quality`` compares the trained model with the arena's exact gradients (``None`` where not measured).
+    """
 
     train: list[list[float]] = field(default_factory=list)
     eval: list[list[float]] = field(default_factory=list)
+    quality: ModelQuality | None = None
+
+    def metrics(self) -> dict[str, float]:
+        """The quality record ``safety/quality/...`` (empty when not measured); see :meth:`ModelQuality.metrics`."""
+        return self.quality.metrics() if self.quality is not None else {}
 
 
 def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     """``steps`` uniform-random transitions of ``env`` through a TorchRL collector.
 
     Returns:
-        TensorDict of batch ``(T,)`` with ``state`` ``(T, N, 4)``, ``constraint`` and ``next_constraint``
-        ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``.
+        TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and
+        ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``,
+        env-major (each env's steps in time order; one env: plain time order).
     """
     frames = -(-steps // env.num_envs) * env.num_envs  # the collector needs a multiple of the env batch
     collector = Collector(
@@ -76,6 +122,7 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
             "constraint": batch["agents", "constraint"],
             "action": batch["agents", "action"].clamp(-1.0, 1.0),
             "next_constraint": batch["next", "agents", "constraint"],
+            "next_state": batch["next", "agents", "state"],
         },
         batch_size=batch.shape,
     )
@@ -87,8 +134,27 @@ def signal_errors(model: ConstraintModel, data: TensorDict) -> torch.Tensor:
     return (pred - data["next_constraint"]).square()
 
 
+def with_post_step_positions(data: TensorDict) -> TensorDict:
+    """``data`` whose ``state`` holds the next state's positions and its own velocities (DESIGN §6 row 8)."""
+    state = torch.cat((data["next_state"][..., :2], data["state"][..., 2:]), dim=-1)
+    return data.clone(recurse=False).set("state", state)
+
+
+def _batches(data: TensorDict, settings: PretrainSettings, n_agents: int):
+    """Yield ``(rows, agent)`` per Adam step: env-step rows and ``agent=None``, or for ``batch_unit="agent_step"``
+    the env step of each agent transition (repeated per agent in the batch) and that agent's index ``(B,)``."""
+    if settings.batch_unit == "env_step":
+        order = torch.randperm(data.shape[0]) if settings.shuffle else None
+        for batch in (data[order] if order is not None else data).split(settings.batch_size):
+            yield batch, None
+        return
+    flat = torch.randperm(data.shape[0] * n_agents) if settings.shuffle else torch.arange(data.shape[0] * n_agents)
+    for idx in flat.split(settings.batch_size):  # row r = step r // N, agent r % N: time-major, as the code stored
+        yield data[idx // n_agents], idx % n_agents
+
+
 def pretrain_constraint_model(
-    model: ConstraintModel, env: ReachEnv, settings: PretrainSettings, progress: bool = True
+    model: ConstraintModel, env: ReachEnv, settings: PretrainSettings, progress: bool = True, label: str | None = None
 ) -> PretrainLog:
     """Fit ``model`` by Adam on fresh random transitions of ``env`` every epoch (loss: mean of eq. 2.4).
 
@@ -97,36 +163,60 @@ def pretrain_constraint_model(
         env: a data env of the same arena (the torch backend is fast; its trajectories equal PyBullet's).
         settings: the schedule.
         progress: show a tqdm bar.
+        label: the bar's name, ``"pre-training <label>"`` (default: the model kind).
 
     Returns:
         The per-epoch, per-signal train and eval MSE.
     """
     log = PretrainLog()
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    bar = tqdm(range(settings.epochs), desc=f"pre-training {model.kind}", disable=not progress, leave=False)
+    bar = tqdm(range(settings.epochs), desc=f"pre-training {label or model.kind}", disable=not progress, leave=False)
     for _ in bar:
         data = collect_transitions(env, settings.steps_per_epoch)
-        data = data[torch.randperm(data.shape[0])]
+        if settings.post_step_positions:
+            data = with_post_step_positions(data)
         sums, batches = torch.zeros(model.n_signals), 0
         model.train()
-        for batch in data.split(settings.batch_size):
-            per_signal = signal_errors(model, batch).mean(dim=(0, 1))  # (K,)
+        for batch, agent in _batches(data, settings, model.n_agents):
+            errors = signal_errors(model, batch)  # (B, N, K)
+            if agent is None:
+                per_signal = errors.mean(dim=(0, 1))  # (K,)
+            else:
+                per_signal = errors[torch.arange(errors.shape[0]), agent].mean(dim=0)
             optimiser.zero_grad(set_to_none=True)
-            per_signal.mean().backward()
+            (per_signal.mean() if settings.optimiser == "joint" else per_signal.sum()).backward()
             optimiser.step()
             sums += per_signal.detach()
             batches += 1
         log.train.append((sums / batches).tolist())
-        log.eval.append(evaluate_constraint_model(model, env, settings.eval_steps).tolist())
+        log.eval.append(
+            evaluate_constraint_model(model, env, settings.eval_steps, settings.post_step_positions).tolist()
+        )
         bar.set_postfix(eval_mse=f"{max(log.eval[-1]):.2e}")
     return log
 
 
 @torch.no_grad()
-def evaluate_constraint_model(model: ConstraintModel, env: ReachEnv, steps: int) -> torch.Tensor:
+def evaluate_constraint_model(
+    model: ConstraintModel, env: ReachEnv, steps: int, post_step_positions: bool = False
+) -> torch.Tensor:
     """Per-signal MSE ``(K,)`` of ``model`` on ``steps`` fresh random transitions of ``env``."""
     model.eval()
-    return signal_errors(model, collect_transitions(env, steps)).mean(dim=(0, 1))
+    data = collect_transitions(env, steps)
+    if post_step_positions:
+        data = with_post_step_positions(data)
+    return signal_errors(model, data).mean(dim=(0, 1))
+
+
+def measure_quality(model: ConstraintModel, env: ReachEnv, steps: int) -> ModelQuality:
+    """:func:`~safe_marl.safety.quality.gradient_quality` of ``model`` on ``steps`` fresh random transitions.
+
+    The global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no
+    later random draw of the run.
+    """
+    with torch.random.fork_rng(devices=[]):
+        data = collect_transitions(env, steps)
+    return gradient_quality(model, data, env.params.dt)
 
 
 def data_env(env_or_params: ReachEnv, settings: PretrainSettings) -> ReachEnv:
@@ -168,9 +258,13 @@ def load_constraint_model(model: ConstraintModel, path: str | os.PathLike) -> Pr
     except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
         raise ValueError(f"safety checkpoint {str(path)!r} is not a safe_marl constraint model ({exc})") from None
     expected = model.config()
+    config = {"inputs": "state", **config}  # checkpoints older than ``safety.inputs`` hold full states
     if config != expected:
         diff = ", ".join(f"{k}={config.get(k)!r} (expected {v!r})" for k, v in expected.items() if config.get(k) != v)
         raise ValueError(f"safety checkpoint {str(path)!r} was made for another model: {diff}")
     model.load_state_dict(state)
     log = payload.get("log")
-    return PretrainLog(**log) if log else None
+    if not log:
+        return None
+    quality = log.pop("quality", None)
+    return PretrainLog(**log, quality=ModelQuality(**quality) if quality else None)

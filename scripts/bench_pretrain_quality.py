@@ -1,0 +1,73 @@
+"""Constraint-model quality after pre-training, against the arena's exact gradients (safe_marl.safety.quality).
+
+    python scripts/bench_pretrain_quality.py                          # thesis schedule vs the converged preset
+    python scripts/bench_pretrain_quality.py --preset default --models rsgsm --set epochs=50 lr=1e-3
+
+Prints one table per (preset, model): per signal the sign accuracy, cosine, relative error, MSE beside the
+exact linearisation's, the best this kind can reach and g = 0's; writes bench_results/bench_pretrain_quality.json.
+The presets are conf/safety/pretrain/<name>.yaml, composed as the training script does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from safe_marl.envs import ReachEnv
+from safe_marl.safety import PretrainSettings, build_safety_layer
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+FIELDS = ("sign_accuracy", "cosine", "relative_error", "mse", "exact_mse", "best_mse", "zero_mse",
+          "rival_sign_accuracy", "rival_cosine")
+
+
+def settings_from(preset: str, seed: int, overrides: list[str]) -> PretrainSettings:
+    """``conf/safety/pretrain/<preset>.yaml`` as the training script composes it, with ``key=value`` overrides."""
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose("config", [f"seed={seed}", "safety=rsgsm", f"safety/pretrain={preset}",
+                                 *(f"safety.pretrain.{item}" for item in overrides)])
+    return instantiate(cfg.safety.pretrain)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", nargs="+", default=["default", "converged"])
+    parser.add_argument("--models", nargs="+", default=["rasm", "rsgsm", "rgsm"])
+    parser.add_argument("--agents", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", nargs="*", default=[], help="PretrainSettings overrides, key=value")
+    parser.add_argument("--out", type=Path, default=Path("bench_results/bench_pretrain_quality.json"))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = []
+    for preset in args.preset:
+        settings = settings_from(preset, args.seed, args.set)
+        for model in args.models:
+            torch.manual_seed(args.seed)
+            env = ReachEnv(n_agents=args.agents, num_envs=20, seed=args.seed)
+            start = time.perf_counter()
+            _, log = build_safety_layer(env, model=model, pretrain=settings, progress=False)
+            seconds = time.perf_counter() - start
+            q = log.quality
+            print(f"\n{preset} {model} N={args.agents} seed={args.seed}: {seconds:.1f} s, "
+                  f"unconverged heads {q.unconverged}  ({settings})")
+            for name in FIELDS:
+                values = getattr(q, name)
+                if values is not None:
+                    print(f"  {name:20s} " + " ".join(f"{v:9.3g}" for v in values))
+            results.append({"preset": preset, "model": model, "agents": args.agents, "seed": args.seed,
+                            "seconds": seconds, "settings": asdict(settings), "quality": asdict(q)})
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1))
+    print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
