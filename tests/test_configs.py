@@ -42,3 +42,40 @@ def test_reach_yaml_defaults_match_the_library():
         default = signature[name].default
         default = list(default) if isinstance(default, tuple) else default
         assert value == default, name
+
+
+SAFETY = sorted(p.stem for p in (CONF / "safety").glob("*.yaml"))
+PRETRAIN = sorted(p.stem for p in (CONF / "safety" / "pretrain").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("safety", SAFETY)
+@pytest.mark.parametrize("pretrain", PRETRAIN)
+def test_every_safety_preset_takes_every_pretrain_schedule(safety, pretrain):
+    from safe_marl.safety import PretrainSettings
+
+    cfg = compose_cfg(f"safety={safety}", f"safety/pretrain={pretrain}", "safety.pretrain.lr=0.003", "seed=4")
+    settings = instantiate(cfg.safety.pretrain)
+    assert isinstance(settings, PretrainSettings) and settings.lr == 0.003 and settings.seed == 4
+    assert (settings.num_envs == 1) == (pretrain == "code")
+
+
+def test_pretrain_default_matches_the_library():
+    from safe_marl.safety import PretrainSettings
+
+    settings = instantiate(compose_cfg("safety=rsgsm").safety.pretrain)
+    assert settings == PretrainSettings()
+
+
+def test_bad_pretrain_values_fail_in_one_line():
+    for override, match in (("safety.pretrain.lr=inf", "lr must be a finite number > 0, got inf"),
+                            ("safety.hidden=[0]", "positive integers, got [0]"),
+                            ("safety.hidden=[-4]", "positive integers, got [-4]")):
+        cfg = compose_cfg("safety=rsgsm", override)
+        with pytest.raises(Exception) as info:
+            instantiate(cfg.safety)(ReachEnv(n_agents=2), progress=False)
+        assert match in str(info.value)
+
+
+def test_dalal_names_its_progress_bar():
+    assert compose_cfg("safety=dalal", "agents=1").safety.label == "dalal"
+    assert compose_cfg("safety=rasm").safety.label is None

@@ -4,3 +4,4 @@ defaults:
   - _self_
 
 model: rasm
+label: dalal               # with one agent rasm is Dalal's layer: name the progress bar after it
