@@ -2,6 +2,8 @@
 
     python scripts/bench_pretrain_quality.py                          # thesis schedule vs the converged preset
     python scripts/bench_pretrain_quality.py --preset default --models rsgsm --set epochs=50 lr=1e-3
+    python scripts/bench_pretrain_quality.py --preset code --set post_step_positions=true \
+        --layer inputs=positions init=thesis_code                     # the safety model as the original code ran
 
 Prints one table per (preset, model): per signal the sign accuracy, cosine, relative error, MSE beside the
 exact linearisation's, the best this kind can reach and g = 0's; writes bench_results/bench_pretrain_quality.json.
@@ -43,6 +45,7 @@ def main() -> None:
     parser.add_argument("--agents", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", nargs="*", default=[], help="PretrainSettings overrides, key=value")
+    parser.add_argument("--layer", nargs="*", default=[], help="build_safety_layer keywords, key=value (inputs, init)")
     parser.add_argument("--out", type=Path, default=Path("bench_results/bench_pretrain_quality.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -53,17 +56,18 @@ def main() -> None:
             torch.manual_seed(args.seed)
             env = ReachEnv(n_agents=args.agents, num_envs=20, seed=args.seed)
             start = time.perf_counter()
-            _, log = build_safety_layer(env, model=model, pretrain=settings, progress=False)
+            layer_kwargs = dict(item.split("=", 1) for item in args.layer)
+            _, log = build_safety_layer(env, model=model, pretrain=settings, progress=False, **layer_kwargs)
             seconds = time.perf_counter() - start
             q = log.quality
             print(f"\n{preset} {model} N={args.agents} seed={args.seed}: {seconds:.1f} s, "
-                  f"unconverged heads {q.unconverged}  ({settings})")
+                  f"unconverged heads {q.unconverged}  ({settings}, {layer_kwargs})")
             for name in FIELDS:
                 values = getattr(q, name)
                 if values is not None:
                     print(f"  {name:20s} " + " ".join(f"{v:9.3g}" for v in values))
             results.append({"preset": preset, "model": model, "agents": args.agents, "seed": args.seed,
-                            "seconds": seconds, "settings": asdict(settings), "quality": asdict(q)})
+                            "seconds": seconds, "settings": asdict(settings), "layer": layer_kwargs, "quality": asdict(q)})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
     print(f"\nwrote {args.out}")
