@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass, fields
 
 import torch
+from tensordict import TensorDictBase
 from torch import Tensor
 
 from safe_marl.safety.analytic import exact_signal_gradients
@@ -98,7 +99,7 @@ def _agreement(g: Tensor, g_star: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return sign_accuracy, (cos * valid).sum(dim=(0, 1)) / count, (rel * valid).sum(dim=(0, 1)) / count
 
 
-def gradient_quality(model: ConstraintModel, data, dt: float) -> ModelQuality:
+def gradient_quality(model: ConstraintModel, data: TensorDictBase, dt: float) -> ModelQuality:
     """Compare ``model`` with the arena's exact gradients on uniform-random transitions ``data``.
 
     Args:
@@ -108,6 +109,10 @@ def gradient_quality(model: ConstraintModel, data, dt: float) -> ModelQuality:
         dt: the arena's integration step.
     """
     state, c, c_next, action = data["state"], data["constraint"], data["next_constraint"], data["action"]
+
+    def mse(pred: Tensor) -> list[float]:
+        return (pred - c_next).square().mean(dim=(0, 1)).tolist()
+
     was_training = model.training
     model.eval()
     with torch.no_grad():
@@ -116,7 +121,6 @@ def gradient_quality(model: ConstraintModel, data, dt: float) -> ModelQuality:
         rival_action = model.rival_actions(action)
         own = (g_star @ action.unsqueeze(-1)).squeeze(-1)
         rival = (g_rival_star @ rival_action.unsqueeze(-1)).squeeze(-1)
-        mse = lambda pred: (pred - c_next).square().mean(dim=(0, 1)).tolist()  # noqa: E731
         uses_rivals = g_rival is not None
         full = torch.cat((g, g_rival), -1) if uses_rivals else g
         full_star = torch.cat((g_star, g_rival_star), -1) if uses_rivals else g_star
