@@ -75,10 +75,9 @@ def build_safety_layer(
     if checkpoint is not None:
         load_constraint_model(constraint_model, checkpoint)
     if (checkpoint is None or finetune) and settings.epochs > 0:
-        source = data_env(env, settings)
-        log = pretrain_constraint_model(constraint_model, source, settings, progress=progress, label=label)
+        log = pretrain_constraint_model(constraint_model, data_env(env, settings), settings, progress, label)
         if settings.quality_steps > 0:
-            log.quality = measure_quality(constraint_model, source, settings.quality_steps)
+            log.quality = measure_quality(constraint_model, env, settings.quality_steps, seed=settings.seed + 1)
     if save_to is not None:
         save_constraint_model(constraint_model, Path(save_to), log)
     constraint_model.eval()

@@ -208,14 +208,19 @@ def evaluate_constraint_model(
     return signal_errors(model, data).mean(dim=(0, 1))
 
 
-def measure_quality(model: ConstraintModel, env: ReachEnv, steps: int) -> ModelQuality:
+def measure_quality(model: ConstraintModel, env: ReachEnv, steps: int, seed: int = 0) -> ModelQuality:
     """:func:`~safe_marl.safety.quality.gradient_quality` of ``model`` on ``steps`` fresh random transitions.
 
-    The global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no
-    later random draw of the run.
+    The data come from their own torch env of ``env``'s arena, with as many envs as make each run one episode
+    length (``max_steps``): whole episodes, whatever the pre-training's ``num_envs``. A collection starts from
+    a reset, so many envs would only show the first steps after a spawn, where the agents are well apart. The
+    global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no later
+    random draw of the run.
     """
+    params = dataclasses.asdict(env.params)
+    num_envs = -(-steps // env.params.max_steps)
     with torch.random.fork_rng(devices=[]):
-        data = collect_transitions(env, steps)
+        data = collect_transitions(ReachEnv(num_envs=num_envs, backend="torch", seed=seed, **params), steps)
     return gradient_quality(model, data, env.params.dt)
 
 
