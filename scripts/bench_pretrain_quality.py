@@ -38,6 +38,20 @@ def settings_from(preset: str, seed: int, overrides: list[str]) -> PretrainSetti
     return instantiate(cfg.safety.pretrain)
 
 
+def markdown(results: list[dict]) -> str:
+    """One row per (preset, model): box rows' worst, then each separation row's sign accuracy and cosine."""
+    lines = ["| schedule | model | box sign acc. (min) | sep. sign acc. | sep. cosine | sep. MSE / best / g=0 (x1e-5) "
+             "| unconverged |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        q, sep = r["quality"], slice(4, None)
+        fmt = lambda xs: " / ".join(f"{x:.3f}" for x in xs)  # noqa: E731
+        mse = " / ".join(f"{sum(q[k][sep]) / len(q[k][sep]) * 1e5:.2f}" for k in ("mse", "best_mse", "zero_mse"))
+        unconverged = [k for k, (i, c) in enumerate(zip(q["identifiable"], q["converged"])) if i and not c]
+        lines.append(f"| {r['preset']} | {r['model']} | {min(q['sign_accuracy'][:4]):.3f} | {fmt(q['sign_accuracy'][sep])} "
+                     f"| {fmt(q['cosine'][sep])} | {mse} | {unconverged or '-'} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", nargs="+", default=["default", "converged"])
@@ -68,6 +82,7 @@ def main() -> None:
                     print(f"  {name:20s} " + " ".join(f"{v:9.3g}" for v in values))
             results.append({"preset": preset, "model": model, "agents": args.agents, "seed": args.seed,
                             "seconds": seconds, "settings": asdict(settings), "layer": layer_kwargs, "quality": asdict(q)})
+    print("\n" + markdown(results))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1))
     print(f"\nwrote {args.out}")

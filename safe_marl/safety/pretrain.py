@@ -36,7 +36,10 @@ class PretrainSettings:
         eval_steps: fresh env steps collected after each epoch to measure the eval loss.
         batch_size: transitions per Adam step, counted in units of ``batch_unit``.
         lr: Adam learning rate (finite, > 0).
-        num_envs: envs stepped side by side while collecting (does not change the number of transitions).
+        num_envs: envs stepped side by side while collecting. The number of transitions stays the same, but
+            every collection starts from a reset, so each env gives the first ``steps_per_epoch / num_envs``
+            steps after a spawn (200 envs: 30 steps each, the agents still well apart; 20 envs: 300 steps
+            each, whole episodes, as one env gives).
         seed: seed of the data env.
         quality_steps: fresh env steps on which the trained model is compared with the exact gradients
             (:mod:`~safe_marl.safety.quality`; 0 skips it).

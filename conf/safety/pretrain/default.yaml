@@ -5,7 +5,7 @@ steps_per_epoch: 6000
 eval_steps: 1500
 batch_size: 256
 lr: 1.0e-4
-num_envs: 200              # envs stepped side by side while collecting (same number of transitions)
+num_envs: 200              # envs stepped side by side; each collection resets, so 200 envs give 30 steps after a spawn each
 seed: ${seed}
 quality_steps: 3000        # fresh steps to compare the model with the exact gradients (safety/quality/...; 0: skip)
 shuffle: true              # false: sequential batches in collection order (the original code, DESIGN §6 row 11)
