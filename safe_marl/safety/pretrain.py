@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite
 from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
@@ -22,6 +23,8 @@ from safe_marl.validation import require_int
 
 BATCH_UNITS = ("env_step", "agent_step")
 OPTIMISERS = ("joint", "per_signal")
+
+ACTION = ("agents", "action")
 
 
 @dataclass(frozen=True)
@@ -113,8 +116,13 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
         env-major (each env's steps in time order; one env: plain time order).
     """
     frames = -(-steps // env.num_envs) * env.num_envs  # the collector needs a multiple of the env batch
+    # Uniform in [-1, 1] whatever the env accepts: with clip_actions=false the action spec is unbounded, and
+    # sampling it would draw normals instead of the thesis's uniform random actions.
+    shape = env.full_action_spec[ACTION].shape
+    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape, device=env.device), shape=shape[:-1]),
+                        shape=env.batch_size)
     collector = Collector(
-        env, RandomPolicy(env.full_action_spec), frames_per_batch=frames, total_frames=frames,
+        env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
         auto_register_policy_transforms=False,
     )
     batch = next(iter(collector)).reshape(-1)
