@@ -4,6 +4,7 @@ _target_: safe_marl.safety.build_safety_layer
 _partial_: true
 _convert_: all
 model: rsgsm
+signal_model: learned     # learned (pre-trained MLPs g) | analytic (the arena's exact linearisation, no pre-training)
 solver: closed_form        # closed_form (thesis eq. 2.8-2.9, one active constraint) | exact (QP with action bounds)
 iterations: 1              # rgsm only: simultaneous correction rounds n of RGSM^n
 shared: true               # one set of heads for all agents (the arena is symmetric) | false: one per agent

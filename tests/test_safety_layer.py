@@ -12,7 +12,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.envs import ReachEnv
-from safe_marl.safety import ConstraintModel, PretrainSettings, SafetyLayer, build_safety_layer
+from safe_marl.safety import AnalyticSignalModel, ConstraintModel, PretrainSettings, SafetyLayer, build_safety_layer
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = PretrainSettings(epochs=1, steps_per_epoch=300, eval_steps=100, num_envs=10)
@@ -183,8 +183,10 @@ def test_build_none_and_checkpoint_reuse(tmp_path):
     assert tunelog is not None and not torch.allclose(tuned.model(state)[0], layer.model(state)[0])
     with pytest.raises(ValueError, match="made for another model"):
         build_safety_layer(env, "rgsm", checkpoint=path, progress=False)
-    with pytest.raises(ValueError, match="unknown safety model 'foo'; allowed: 'none', 'rasm', 'rsgsm', 'rgsm'"):
+    with pytest.raises(ValueError, match="unknown safety model 'foo'; allowed: 'none', 'rasm', 'rsgsm', 'rgsm', 'joint'"):
         build_safety_layer(env, "foo")
+    with pytest.raises(ValueError, match="unknown signal model 'oracle'; allowed: 'learned', 'analytic'"):
+        build_safety_layer(env, "rasm", signal_model="oracle")
 
 
 @pytest.mark.parametrize("option", sorted(p.stem for p in (CONF / "safety").glob("*.yaml")))
@@ -198,6 +200,27 @@ def test_every_safety_config_builds(option):
     layer, _ = instantiate(cfg.safety)(env, progress=False)
     assert (layer is None) == (option == "none")
     if layer is not None:
-        assert layer.model.kind == {"dalal": "rasm"}.get(option, option.split("_")[0].rstrip("0123456789"))
-        assert layer.solver == ("exact" if option.endswith("_exact") else "closed_form")
+        kind = {"dalal": "rasm", "joint": "rgsm"}.get(option, option.split("_")[0].rstrip("0123456789"))
+        assert layer.model.kind == kind
+        solver = "joint" if option == "joint" else "exact" if option.endswith("_exact") else "closed_form"
+        assert layer.solver == solver
         assert layer.iterations == (3 if option == "rgsm3" else 1)
+
+
+@pytest.mark.parametrize("option", sorted(p.stem for p in (CONF / "safety").glob("*.yaml") if p.stem != "none"))
+def test_every_safety_config_builds_with_the_analytic_signal_model(option, tmp_path):
+    agents = 1 if option == "dalal" else 3
+    overrides = [f"safety={option}", f"agents={agents}", "safety.signal_model=analytic"]
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    env = instantiate(cfg.env, num_envs=4)
+    layer, log = instantiate(cfg.safety)(env, save_to=tmp_path / "model.pt", progress=False)
+    assert isinstance(layer.model, AnalyticSignalModel) and log is None and not (tmp_path / "model.pt").exists()
+    td = env.reset()
+    td["agents", "action"] = torch.rand(4, agents, 2) * 2 - 1
+    out = layer(td)
+    assert (out["agents", "action"].abs() <= 1).all()
+    predicted = layer.model.predict(td["agents", "state"], td["agents", "constraint"], out["agents", "action"])
+    feasible = ~out["agents", "safety", "infeasible"].squeeze(-1)
+    if layer.solver in ("exact", "joint") and option not in ("rasm", "rsgsm", "rsgsm_exact", "dalal"):
+        assert (predicted[feasible] <= 1e-5).all()  # the rows it solved for hold under the exact model

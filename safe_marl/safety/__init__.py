@@ -1,6 +1,9 @@
 """Safety layers: learned linear safety-signal models (RASM, RSGSM, RGSM^n) and the action corrections."""
 
-from safe_marl.safety.build import CHOICES, build_safety_layer
+from safe_marl.safety.analytic import AnalyticSignalModel, exact_signal_gradients
+from safe_marl.safety.build import CHOICES, SIGNAL_MODELS, build_safety_layer
+from safe_marl.safety.joint import JointProjection, joint_projection
+from safe_marl.safety.joint_layer import JointSafetyLayer
 from safe_marl.safety.layer import SOLVERS, SafetyLayer
 from safe_marl.safety.model import ConstraintModel, HeadBank
 from safe_marl.safety.pretrain import (
@@ -15,8 +18,8 @@ from safe_marl.safety.pretrain import (
 from safe_marl.safety.projection import ExactProjection, closed_form_correction, exact_correction
 
 __all__ = [
-    "CHOICES", "SOLVERS", "ConstraintModel", "ExactProjection", "HeadBank", "PretrainLog", "PretrainSettings",
+    "CHOICES", "SIGNAL_MODELS", "SOLVERS", "AnalyticSignalModel", "JointProjection", "JointSafetyLayer", "ConstraintModel", "ExactProjection", "HeadBank", "PretrainLog", "PretrainSettings",
     "SafetyLayer", "build_safety_layer", "closed_form_correction", "collect_transitions",
     "evaluate_constraint_model", "exact_correction", "load_constraint_model", "pretrain_constraint_model",
-    "save_constraint_model",
+    "save_constraint_model", "exact_signal_gradients", "joint_projection",
 ]

@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from safe_marl.envs import ReachEnv
+from safe_marl.safety.analytic import AnalyticSignalModel
+from safe_marl.safety.joint_layer import JointSafetyLayer
 from safe_marl.safety.layer import SafetyLayer
 from safe_marl.safety.model import MODELS, ConstraintModel
 from safe_marl.safety.pretrain import (
@@ -18,7 +20,8 @@ from safe_marl.safety.pretrain import (
     save_constraint_model,
 )
 
-CHOICES = ("none", *MODELS)
+CHOICES = ("none", *MODELS, "joint")
+SIGNAL_MODELS = ("learned", "analytic")
 
 
 def build_safety_layer(
@@ -33,7 +36,8 @@ def build_safety_layer(
     pretrain: PretrainSettings | None = None,
     save_to: str | os.PathLike | None = None,
     progress: bool = True,
-) -> tuple[SafetyLayer | None, PretrainLog | None]:
+    signal_model: str = "learned",
+) -> tuple[SafetyLayer | JointSafetyLayer | None, PretrainLog | None]:
     """The safety layer of ``model`` for ``env``'s arena (``None`` for ``model="none"``).
 
     The constraint model is pre-trained on uniform-random data of the same arena, or loaded from
@@ -41,8 +45,9 @@ def build_safety_layer(
 
     Args:
         env: the env the layer will act in (its arena parameters define the data env).
-        model: ``"none"``, ``"rasm"``, ``"rsgsm"`` or ``"rgsm"``.
-        solver: ``"closed_form"`` or ``"exact"``.
+        model: ``"none"``, ``"rasm"``, ``"rsgsm"``, ``"rgsm"`` or ``"joint"`` (one projection of all agents'
+            actions over ``rgsm``'s terms: :class:`~safe_marl.safety.joint_layer.JointSafetyLayer`).
+        solver: ``"closed_form"`` or ``"exact"`` (ignored by ``joint``).
         iterations: rival-gnostic rounds (``rgsm``).
         shared: one set of heads for all agents.
         hidden: hidden sizes of each per-signal MLP.
@@ -51,16 +56,29 @@ def build_safety_layer(
         pretrain: the pre-training schedule (thesis defaults when ``None``).
         save_to: where to write the trained model.
         progress: show progress bars.
+        signal_model: ``"learned"`` (pre-trained MLPs) or ``"analytic"`` (the arena's exact linearisation,
+            :class:`~safe_marl.safety.analytic.AnalyticSignalModel`: nothing is pre-trained, loaded or saved).
 
     Returns:
         The layer (or ``None``) and the pre-training log (``None`` when nothing was trained).
     """
     if model not in CHOICES:
         raise ValueError(f"unknown safety model {model!r}; allowed: {', '.join(map(repr, CHOICES))}")
+    if signal_model not in SIGNAL_MODELS:
+        raise ValueError(f"unknown signal model {signal_model!r}; allowed: {', '.join(map(repr, SIGNAL_MODELS))}")
     if model == "none":
         return None, None
-    constraint_model = ConstraintModel(model, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared)
-    layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations)  # validates before training
+    kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
+    if signal_model == "analytic":
+        analytic = AnalyticSignalModel(kind, env.n_agents, env.params.dt)
+        if model == "joint":  # both copies of a pair's separation row are the same row here
+            return JointSafetyLayer(analytic, dedupe=True).to(env.device), None
+        return SafetyLayer(analytic, solver=solver, iterations=iterations).to(env.device), None
+    constraint_model = ConstraintModel(kind, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared)
+    if model == "joint":
+        layer = JointSafetyLayer(constraint_model)
+    else:
+        layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations)  # validates before training
     settings = pretrain or PretrainSettings()
     log = None
     if checkpoint is not None:

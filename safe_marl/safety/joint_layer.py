@@ -1,0 +1,164 @@
+"""The joint safety layer: one projection of all agents' proposed actions at once (:mod:`safe_marl.safety.joint`)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor, nn
+
+from safe_marl.envs.geometry import rival_index
+from safe_marl.safety.analytic import AnalyticSignalModel
+from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection
+from safe_marl.validation import all_finite
+
+AGENTS = "agents"
+N_BOX = 4  # the first four signals of every agent are its safe-box rows
+
+
+class JointSafetyLayer(TensorDictModuleBase):
+    """Correct all agents' proposals together: the nearest joint action that the signal model predicts safe.
+
+    With ``g, g^R = model(s)`` (a rival-gnostic model: ``rgsm``'s heads, or the analytic model) and the observed
+    signals ``c(s)``, every agent's every signal is a row in the joint action ``a = (a_1, ..., a_N)``:
+
+        ``c_{i,k}(s) + g_{i,k}^T a_i + g^R_{i,k}^T a^R_i <= 0``
+
+    and the layer solves ``min sum_i ||a_i - mu_i||^2 / 2`` over these rows and ``low <= a <= high``
+    (:func:`~safe_marl.safety.joint.joint_projection`). A pair's separation signal is a row of both agents; with
+    ``dedupe`` (exact for the analytic model, whose two copies are the same row) only the copy of the
+    lower-indexed agent is kept. Where the rows admit no action, the soft problem is solved: the box rows (hard
+    failures) weigh ``hard_weight``, the separation rows ``soft_weight``; such envs are counted as infeasible.
+
+    Reads and writes the keys of :class:`~safe_marl.safety.layer.SafetyLayer`: ``("agents", "action")``
+    ``(*B, N, 2)`` (corrected), ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``:
+    ``multiplier`` ``(*B, N, K)`` (each row's multiplier, shared by both copies of a deduplicated row),
+    ``correction`` ``||a*_i - mu_i||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` (the env's, per agent).
+
+    Args:
+        model: a signal model whose forward returns ``g`` ``(*B, N, K, 2)`` and ``g^R`` ``(*B, N, K, 2 (N - 1))``
+            (``None`` only for one agent).
+        low, high: action bounds.
+        dedupe: keep one copy of each pair's separation rows (use only when both copies are equal).
+        hard_weight, soft_weight: soft-problem weights of the box and the separation rows.
+    """
+
+    solver = "joint"
+    iterations = 1
+
+    def __init__(
+        self,
+        model: nn.Module,
+        low: float = -1.0,
+        high: float = 1.0,
+        dedupe: bool = False,
+        hard_weight: float = HARD_WEIGHT,
+        soft_weight: float = SOFT_WEIGHT,
+    ):
+        super().__init__()
+        n = model.n_agents
+        if n > 1 and not model.uses_rival_actions:
+            raise ValueError(f"the joint layer needs a rival-gnostic model (kind 'rgsm'), got {model.kind!r}")
+        self.model, self.low, self.high = model, float(low), float(high)
+        self.hard_weight, self.soft_weight = float(hard_weight), float(soft_weight)
+        k = model.n_signals
+        rivals = rival_index(n)
+        # slot[i, j]: where agent j's action sits in agent i's [own, rivals...] gradient columns
+        slot = torch.zeros(n, n, dtype=torch.long)
+        for i in range(n):
+            for s, r in enumerate(rivals[i].tolist(), start=1):
+                slot[i, r] = s
+        self.register_buffer("slot", slot.view(n, 1, n, 1), persistent=False)
+        # rows kept, and for every (agent, signal) the kept row holding it
+        keep, row_of = [], torch.empty(n * k, dtype=torch.long)
+        first = {}
+        for i in range(n):
+            for s in range(k):
+                if s >= N_BOX and dedupe:
+                    r, d = rivals[i, (s - N_BOX) // 2].item(), (s - N_BOX) % 2
+                    pair = (min(i, r), max(i, r), d)
+                    if pair in first:
+                        row_of[i * k + s] = first[pair]
+                        continue
+                    first[pair] = len(keep)
+                row_of[i * k + s] = len(keep)
+                keep.append(i * k + s)
+        self.register_buffer("keep", torch.tensor(keep, dtype=torch.long), persistent=False)
+        self.register_buffer("row_of", row_of, persistent=False)
+        self.register_buffer("priority", (self.keep % k) < N_BOX, persistent=False)
+        # The analytic model's rows in closed form: a fixed +-dt pattern, times sign(x_i[d] - x_r[d]) on the
+        # separation rows (sign(0) as in exact_signal_gradients); skips building the (N K, 2N) gradients.
+        agent, sig = self.keep // k, self.keep % k
+        sep = sig >= N_BOX
+        rival = rivals[agent, ((sig - N_BOX) // 2).clamp_min(0)] if n > 1 else agent
+        axis = torch.where(sep, (sig - N_BOX) % 2, sig % 2)
+        pattern = torch.zeros(len(keep), 2 * n)
+        rows = torch.arange(len(keep))
+        pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0)
+        pattern[rows[sep], (2 * rival + axis)[sep]] = 1.0
+        self.register_buffer("pattern", pattern, persistent=False)
+        self.register_buffer("sep_own", (2 * agent + axis)[sep], persistent=False)
+        self.register_buffer("sep_rival", (2 * rival + axis)[sep], persistent=False)
+        self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
+        self.register_buffer("sep_rows", rows[sep], persistent=False)
+        self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
+        self.out_keys = [
+            (AGENTS, "action"), (AGENTS, "action_proposed"),
+            (AGENTS, "safety", "multiplier"), (AGENTS, "safety", "correction"), (AGENTS, "safety", "infeasible"),
+        ]
+
+    def rows(self, g: Tensor, g_rival: Tensor | None, constraint: Tensor) -> tuple[Tensor, Tensor]:
+        """Joint rows ``G`` ``(*B, m, 2N)`` and ``c`` ``(*B, m)`` from per-agent gradients and signals."""
+        *batch, n, k, d = g.shape
+        cols = g.unsqueeze(-2)
+        if g_rival is not None:
+            cols = torch.cat((cols, g_rival.reshape(*batch, n, k, n - 1, d)), dim=-2)  # (*B, N, K, N slots, 2)
+        full = cols.gather(-2, self.slot.expand(*batch, n, k, n, d))  # slots -> agents
+        big = full.reshape(*batch, n * k, n * d).index_select(-2, self.keep)
+        return big, constraint.reshape(*batch, n * k).index_select(-1, self.keep)
+
+    def analytic_rows(self, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``."""
+        pos = state[..., :2].flatten(-2)
+        delta = pos.index_select(-1, self.sep_own) - pos.index_select(-1, self.sep_rival)
+        sign = torch.where(delta == 0, self.sep_tie, torch.sign(delta))
+        scale = torch.ones(*pos.shape[:-1], self.keep.numel(), dtype=pos.dtype, device=pos.device)
+        scale[..., self.sep_rows] = sign
+        big = (self.model.dt * scale).unsqueeze(-1) * self.pattern
+        return big, constraint.flatten(-2).index_select(-1, self.keep)
+
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The batched correction behind :meth:`forward`.
+
+        Args:
+            mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+
+        Returns:
+            actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
+        """
+        for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
+            if not all_finite(x):
+                raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
+        with torch.no_grad():
+            if isinstance(self.model, AnalyticSignalModel):
+                big, c = self.analytic_rows(state, constraint)
+            else:
+                big, c = self.rows(*self.model(state), constraint)
+            out = joint_projection(
+                mu.flatten(-2), big, c, self.priority, self.low, self.high, self.hard_weight, self.soft_weight
+            )
+        multiplier = out.multiplier.index_select(-1, self.row_of).view(constraint.shape)
+        infeasible = (~out.feasible).unsqueeze(-1).expand(*mu.shape[:-1])
+        return out.action.view(mu.shape), multiplier, infeasible
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        mu = tensordict.get((AGENTS, "action"))
+        action, multiplier, infeasible = self.correct(
+            mu, tensordict.get((AGENTS, "state")), tensordict.get((AGENTS, "constraint"))
+        )
+        tensordict.set((AGENTS, "action_proposed"), mu)
+        tensordict.set((AGENTS, "action"), action)
+        tensordict.set((AGENTS, "safety", "multiplier"), multiplier)
+        tensordict.set((AGENTS, "safety", "correction"), (action - mu).norm(dim=-1, keepdim=True))
+        tensordict.set((AGENTS, "safety", "infeasible"), infeasible.unsqueeze(-1))
+        return tensordict

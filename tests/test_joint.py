@@ -1,0 +1,267 @@
+"""The joint projection against a reference QP solver (OSQP), and the joint safety layer."""
+
+import contextlib
+import os
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+from torchrl.envs.utils import RandomPolicy
+
+from safe_marl.envs import ReachEnv
+from safe_marl.envs.geometry import ArenaGeometry
+from safe_marl.envs.params import ArenaParams
+from safe_marl.safety import AnalyticSignalModel, ConstraintModel, JointSafetyLayer, joint_projection
+from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT
+
+osqp = pytest.importorskip("osqp")
+sparse = pytest.importorskip("scipy.sparse")
+
+
+@contextlib.contextmanager
+def _quiet():
+    """OSQP's C code prints 'Polishing not needed' to fd 1 whatever its verbosity."""
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def _osqp(p, q, a, lo, hi, eps):
+    solver = osqp.OSQP()
+    solver.setup(sparse.csc_matrix(p), q, sparse.csc_matrix(a), lo, hi, verbose=False, eps_abs=eps, eps_rel=eps,
+                 eps_prim_inf=1e-9, max_iter=400_000, polishing=True)
+    return solver.solve()
+
+
+def reference(mu, g, c, priority, low=-1.0, high=1.0):
+    """The problem joint_projection defines, solved by OSQP (float64, one problem at a time).
+
+    Rows whose gradient norm is below 1e-9 of the largest cannot be acted on and are left out. If the other rows
+    and the bounds admit an action, the answer is the hard projection ``argmin |a - mu|^2 / 2 s.t. c + G a <= 0,
+    low <= a <= high`` (feasible unless a left-out row has ``c > 0``). Otherwise it is the soft problem in slack
+    form: ``min |a - mu|^2 / 2 + sum_k w_k s_k^2 / 2  s.t. (c_k + G_k a) / |G_k| <= s_k, low <= a <= high``, with
+    ``w_k = HARD_WEIGHT`` on priority rows and ``SOFT_WEIGHT`` on the others; infeasible.
+
+    Returns ``(x, feasible, unsolved)``: ``unsolved`` holds the soft problem's normalised rows and weights where
+    OSQP stopped short of its tolerance (a few ill-conditioned soft problems); ``x`` is then only a good point.
+    """
+    n = mu.shape[0]
+    norm = np.linalg.norm(g, axis=1)
+    live = norm > 1e-9 * norm.max()
+    dead_violated = bool(((~live) & (c > 0)).any())
+    gl, cl, k = g[live], c[live], int(live.sum())
+    with _quiet():
+        res = _osqp(np.eye(n), -mu, np.vstack([gl, np.eye(n)]), np.r_[np.full(k, -np.inf), np.full(n, low)],
+                    np.r_[-cl, np.full(n, high)], 1e-11)
+        if res.info.status_val in (1, 2):  # solved (to the tolerance)
+            return res.x, not dead_violated, None
+        gn, cn = gl / norm[live, None], cl / norm[live]
+        w = np.where(priority[live], HARD_WEIGHT, SOFT_WEIGHT)
+        # slack t = sqrt(w) s keeps OSQP's problem well scaled (with s itself it stalls at w = 1e8)
+        a = np.block([[gn, -np.diag(1.0 / np.sqrt(w))], [np.eye(n), np.zeros((n, k))]])
+        res = _osqp(np.eye(n + k), np.r_[-mu, np.zeros(k)], a, np.r_[np.full(k, -np.inf), np.full(n, low)],
+                    np.r_[-cn, np.full(n, high)], 1e-10)
+    x = _soft_piece(res.x[:n], mu, gn, cn, w, low, high)
+    return x, False, (gn, cn, w) if res.info.status_val not in (1, 2) else None
+
+
+def _soft_piece(x, mu, g, c, w, low, high):
+    """Finish OSQP's soft solution exactly: the objective is quadratic on the piece (rows violated, bounds held)
+    that ``x`` lies on; solve that piece's stationarity, keep it while the objective falls, until it settles."""
+    def objective(z):
+        return 0.5 * np.sum((z - mu) ** 2) + 0.5 * np.sum(w * np.maximum(c + g @ z, 0.0) ** 2)
+
+    x = np.clip(x, low, high)  # OSQP's bounds hold only to its tolerance
+    for _ in range(20):
+        act = (c + g @ x > 0).astype(float)
+        grad = x - mu + g.T @ (w * act * (c + g @ x))
+        held = ((x <= low) & (grad > 0)) | ((x >= high) & (grad < 0))
+        f = ~held
+        h = np.eye(len(x)) + (g.T * (w * act)) @ g
+        rhs = mu - g.T @ (w * act * c)
+        new = x.copy()
+        new[f] = np.linalg.solve(h[np.ix_(f, f)], rhs[f] - h[np.ix_(f, held)] @ x[held])
+        new = np.clip(new, low, high)
+        if objective(new) > objective(x) or np.abs(new - x).max() < 1e-14:
+            break
+        x = new
+    return x
+
+
+def joint_rows(n_agents, batch, gen):
+    """Arena problems: the analytic model's rows at random (also overlapping) positions, uniform proposals."""
+    layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01))
+    pos = torch.rand(batch, n_agents, 2, generator=gen, dtype=torch.float64) * 0.9 + 0.05
+    state = torch.cat((pos, torch.zeros_like(pos)), -1)
+    signals = ArenaGeometry(ArenaParams(n_agents=n_agents)).signals(pos.float()).double()
+    g, c = layer.rows(*layer.model(state), signals)
+    mu = torch.rand(batch, 2 * n_agents, generator=gen, dtype=torch.float64) * 2.4 - 1.2
+    return mu, g, c, layer.priority
+
+
+def random_rows(n_agents, batch, gen):
+    """Learned-like problems: dense, sparse or zero rows coupling all coordinates, signals near the boundary."""
+    n, m = 2 * n_agents, 4 * n_agents + 2 * n_agents * (n_agents - 1)
+    mask = torch.rand(batch, m, n, generator=gen, dtype=torch.float64) < 0.6
+    g = torch.randn(batch, m, n, generator=gen, dtype=torch.float64) * 0.01 * mask
+    c = torch.rand(batch, m, generator=gen, dtype=torch.float64) * 0.025 - 0.02
+    mu = (torch.rand(batch, n, generator=gen, dtype=torch.float64) * 2 - 1) * 1.5
+    priority = torch.zeros(m, dtype=torch.bool)
+    priority[: 4 * n_agents] = True
+    return mu, g, c, priority
+
+
+def check_against_reference(cases, seed):
+    gen = torch.Generator().manual_seed(seed)
+    counts = {True: 0, False: 0, "unsolved": 0}
+    for make, n_agents, batch in cases:
+        mu, g, c, priority = make(n_agents, batch, gen)
+        out = joint_projection(mu, g, c, priority)
+        assert (out.action.abs() <= 1.0).all()
+        for p in range(batch):
+            mu_p, ours = mu[p].numpy(), out.action[p].numpy()
+            x, feasible, unsolved = reference(mu_p, g[p].numpy(), c[p].numpy(), priority.numpy())
+            assert bool(out.feasible[p]) == feasible, (make.__name__, n_agents, p)
+            counts[feasible] += 1
+            if unsolved is None:
+                np.testing.assert_allclose(ours, x, atol=1e-5, rtol=0, err_msg=f"{make.__name__} {n_agents} {p}")
+            else:  # the reference stalled: ours must be at least as good on the soft objective
+                gn, cn, w = unsolved
+                obj = lambda z: 0.5 * np.sum((z - mu_p) ** 2) + 0.5 * np.sum(w * np.maximum(cn + gn @ z, 0) ** 2)  # noqa: E731
+                assert obj(ours) <= obj(x) * (1 + 1e-9) + 1e-12, (make.__name__, n_agents, p)
+                counts["unsolved"] += 1
+    total = counts[True] + counts[False]
+    assert min(counts[True], counts[False]) > 0.1 * total, counts  # both kinds are really tested
+    assert counts["unsolved"] < 0.02 * total, counts
+    return counts
+
+
+def test_matches_reference_solver_on_feasible_and_infeasible_problems():
+    cases = [(make, n, 50) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4)]
+    check_against_reference(cases, seed=0)
+
+
+@pytest.mark.slow
+def test_matches_reference_solver_on_ten_thousand_problems():
+    cases = [(make, n, 700) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4, 5, 6, 8)]
+    check_against_reference(cases, seed=1)
+
+
+def test_hard_solution_is_feasible_optimal_and_keeps_safe_proposals():
+    gen = torch.Generator().manual_seed(3)
+    mu, g, c, priority = joint_rows(3, 200, gen)
+    out = joint_projection(mu, g, c, priority)
+    ok = out.feasible
+    assert ok.any() and (~ok).any()
+    r = c + (g @ out.action.unsqueeze(-1)).squeeze(-1)
+    assert (r[ok] <= 1e-9).all()
+    # KKT stationarity with the reported multipliers on the free coordinates
+    grad = out.action - mu + (g.transpose(1, 2) @ out.multiplier.unsqueeze(-1)).squeeze(-1)
+    free = (out.action.abs() < 1 - 1e-9) & ok.unsqueeze(-1)
+    assert grad[free].abs().max() < 1e-7 and (out.multiplier >= 0).all()
+    safe = torch.full_like(c, -1.0)
+    again = joint_projection(mu.clamp(-1, 1), g, safe, priority)
+    assert torch.equal(again.action, mu.clamp(-1, 1)) and again.feasible.all() and (again.multiplier == 0).all()
+
+
+def test_box_rows_win_over_separation_when_infeasible():
+    # one axis, two agents: agent 0 must go right (box: x0 >= 0.5) and left (separation: x0 <= -0.5 + x1, x1 fixed)
+    mu = torch.zeros(1, 2, dtype=torch.float64)
+    g = torch.tensor([[[-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]], dtype=torch.float64)
+    c = torch.tensor([[0.5, 0.5, 0.0, 0.0]], dtype=torch.float64)  # x0 >= 0.5; x0 <= -0.5; x1 = 0
+    priority = torch.tensor([True, False, False, False])
+    out = joint_projection(mu, g, c, priority)
+    assert not out.feasible.item()
+    assert abs(out.action[0, 0].item() - 0.5) < 1e-3  # the box row holds (within soft/hard weight = 1e-4)
+    swapped = joint_projection(mu, g, c, ~priority)
+    assert abs(swapped.action[0, 0].item() + 0.5) < 1e-3
+
+
+def test_bad_inputs_raise():
+    mu, g, c = torch.zeros(2, 4), torch.zeros(2, 6, 4), torch.zeros(2, 6)
+    with pytest.raises(ValueError, match="shape mismatch"):
+        joint_projection(mu, g, c[:, :5])
+    with pytest.raises(ValueError, match="non-finite values in g"):
+        joint_projection(mu, g.fill_(float("nan")), c)
+    with pytest.raises(ValueError, match="priority must have shape"):
+        joint_projection(mu, torch.ones(2, 6, 4), torch.ones(2, 6), torch.zeros(5, dtype=torch.bool))
+    with pytest.raises(ValueError, match="soft_weight"):
+        joint_projection(mu, torch.zeros(2, 6, 4), c, soft_weight=0.0)
+
+
+@pytest.mark.parametrize("n_agents", [1, 2, 3, 5, 8])
+def test_analytic_rows_equal_the_generic_assembly(n_agents):
+    state = torch.rand(6, n_agents, 4)
+    state[0, :, 0] = 0.5  # ties: sign(0) conventions must agree
+    constraint = torch.rand(6, n_agents, 4 + 2 * (n_agents - 1))
+    for dedupe in (False, True):
+        layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01), dedupe=dedupe)
+        fast, generic = layer.analytic_rows(state, constraint), layer.rows(*layer.model(state), constraint)
+        assert fast[0].shape == (6, layer.keep.numel(), 2 * n_agents)
+        torch.testing.assert_close(fast, generic, rtol=0, atol=0)
+    # each agent's copy of a pair's separation row is the same joint row
+    full = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01))
+    g_all, _ = full.rows(*full.model(state), constraint)
+    dedup = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01), dedupe=True)
+    torch.testing.assert_close(g_all, g_all[:, dedup.keep][:, dedup.row_of])
+
+
+def test_layer_keys_learned_model_and_validation():
+    n, k = 3, 8
+    layer = JointSafetyLayer(ConstraintModel("rgsm", n, k))
+    td = TensorDict({"agents": {"action": torch.rand(5, 7, n, 2) * 2 - 1, "state": torch.rand(5, 7, n, 4),
+                                "constraint": torch.rand(5, 7, n, k) * 0.02 - 0.015}}, batch_size=(5, 7))
+    mu = td["agents", "action"].clone()
+    out = layer(td)
+    assert out["agents", "action"].shape == mu.shape and torch.equal(out["agents", "action_proposed"], mu)
+    assert out["agents", "safety", "multiplier"].shape == (5, 7, n, k)
+    assert out["agents", "safety", "infeasible"].shape == (5, 7, n, 1)
+    inf = out["agents", "safety", "infeasible"]
+    assert (inf == inf[..., :1, :]).all()  # the env's flag on every agent
+    torch.testing.assert_close(out["agents", "safety", "correction"], (out["agents", "action"] - mu).norm(dim=-1,
+                                                                                                          keepdim=True))
+    with pytest.raises(ValueError, match="rival-gnostic model"):
+        JointSafetyLayer(ConstraintModel("rsgsm", n, k))
+    td["agents", "state"][0, 0, 0, 0] = float("inf")
+    with pytest.raises(ValueError, match="non-finite"):
+        layer(td)
+
+
+def test_agent_permutation_equivariance():
+    n = 3
+    layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n, 0.01), dedupe=True)
+    pos = torch.rand(50, n, 2) * 0.8 + 0.1
+    state = torch.cat((pos, torch.zeros_like(pos)), -1)
+    signals = ArenaGeometry(ArenaParams(n_agents=n)).signals(pos)
+    mu = torch.rand(50, n, 2) * 2 - 1
+    a, _, inf = layer.correct(mu, state, signals)
+    perm = torch.tensor([2, 0, 1])
+    pa, _, pinf = layer.correct(mu[:, perm], state[:, perm], ArenaGeometry(ArenaParams(n_agents=n)).signals(pos[:, perm]))
+    torch.testing.assert_close(pa, a[:, perm], atol=1e-5, rtol=0)
+    assert torch.equal(pinf, inf[:, perm])
+
+
+@pytest.mark.parametrize("n_agents", [2, 4])
+def test_analytic_joint_layer_keeps_a_random_actor_safe(n_agents):
+    env = ReachEnv(n_agents=n_agents, num_envs=32, seed=0)
+    layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, env.params.dt), dedupe=True)
+    data = env.rollout(60, TensorDictSequential(RandomPolicy(env.full_action_spec), layer), break_when_any_done=False)
+    assert int(data["next", "terminated"].sum()) == 0
+    assert data["next", "agents", "constraint"].max() < 1e-3
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_same_result_on_gpu():
+    gen = torch.Generator().manual_seed(5)
+    mu, g, c, priority = joint_rows(4, 300, gen)
+    cpu = joint_projection(mu, g, c, priority)
+    gpu = joint_projection(mu.cuda(), g.cuda(), c.cuda(), priority.cuda())
+    torch.testing.assert_close(gpu.action.cpu(), cpu.action, atol=1e-7, rtol=0)
+    assert torch.equal(gpu.feasible.cpu(), cpu.feasible)
