@@ -134,7 +134,10 @@ def check_against_reference(cases, seed):
                 np.testing.assert_allclose(ours, x, atol=1e-5, rtol=0, err_msg=f"{make.__name__} {n_agents} {p}")
             else:  # the reference stalled: ours must be at least as good on the soft objective
                 gn, cn, w = unsolved
-                obj = lambda z: 0.5 * np.sum((z - mu_p) ** 2) + 0.5 * np.sum(w * np.maximum(cn + gn @ z, 0) ** 2)  # noqa: E731
+
+                def obj(z, mu_p=mu_p, gn=gn, cn=cn, w=w):
+                    return 0.5 * np.sum((z - mu_p) ** 2) + 0.5 * np.sum(w * np.maximum(cn + gn @ z, 0) ** 2)
+
                 assert obj(ours) <= obj(x) * (1 + 1e-9) + 1e-12, (make.__name__, n_agents, p)
                 counts["unsolved"] += 1
     total = counts[True] + counts[False]
@@ -150,7 +153,7 @@ def test_matches_reference_solver_on_feasible_and_infeasible_problems():
 
 @pytest.mark.slow
 def test_matches_reference_solver_on_ten_thousand_problems():
-    cases = [(make, n, 700) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4, 5, 6, 8)]
+    cases = [(make, n, 750) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4, 5, 6, 8)]  # 10,500
     check_against_reference(cases, seed=1)
 
 
@@ -243,7 +246,8 @@ def test_agent_permutation_equivariance():
     mu = torch.rand(50, n, 2) * 2 - 1
     a, _, inf = layer.correct(mu, state, signals)
     perm = torch.tensor([2, 0, 1])
-    pa, _, pinf = layer.correct(mu[:, perm], state[:, perm], ArenaGeometry(ArenaParams(n_agents=n)).signals(pos[:, perm]))
+    signals_p = ArenaGeometry(ArenaParams(n_agents=n)).signals(pos[:, perm])
+    pa, _, pinf = layer.correct(mu[:, perm], state[:, perm], signals_p)
     torch.testing.assert_close(pa, a[:, perm], atol=1e-5, rtol=0)
     assert torch.equal(pinf, inf[:, perm])
 

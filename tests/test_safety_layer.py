@@ -183,7 +183,8 @@ def test_build_none_and_checkpoint_reuse(tmp_path):
     assert tunelog is not None and not torch.allclose(tuned.model(state)[0], layer.model(state)[0])
     with pytest.raises(ValueError, match="made for another model"):
         build_safety_layer(env, "rgsm", checkpoint=path, progress=False)
-    with pytest.raises(ValueError, match="unknown safety model 'foo'; allowed: 'none', 'rasm', 'rsgsm', 'rgsm', 'joint'"):
+    allowed = "'none', 'rasm', 'rsgsm', 'rgsm', 'joint'"
+    with pytest.raises(ValueError, match=f"unknown safety model 'foo'; allowed: {allowed}"):
         build_safety_layer(env, "foo")
     with pytest.raises(ValueError, match="unknown signal model 'oracle'; allowed: 'learned', 'analytic'"):
         build_safety_layer(env, "rasm", signal_model="oracle")

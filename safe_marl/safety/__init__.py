@@ -18,7 +18,8 @@ from safe_marl.safety.pretrain import (
 from safe_marl.safety.projection import ExactProjection, closed_form_correction, exact_correction
 
 __all__ = [
-    "CHOICES", "SIGNAL_MODELS", "SOLVERS", "AnalyticSignalModel", "JointProjection", "JointSafetyLayer", "ConstraintModel", "ExactProjection", "HeadBank", "PretrainLog", "PretrainSettings",
+    "CHOICES", "SIGNAL_MODELS", "SOLVERS", "AnalyticSignalModel", "JointProjection", "JointSafetyLayer",
+    "ConstraintModel", "ExactProjection", "HeadBank", "PretrainLog", "PretrainSettings",
     "SafetyLayer", "build_safety_layer", "closed_form_correction", "collect_transitions",
     "evaluate_constraint_model", "exact_correction", "load_constraint_model", "pretrain_constraint_model",
     "save_constraint_model", "exact_signal_gradients", "joint_projection",

@@ -18,13 +18,21 @@ feasibility). The bounds stay hard in both problems, so the result is always exe
 Method, batched over ``*batch`` with no loop over it:
 
 1. ``clip(mu)`` settles every problem it satisfies (it is then the projection).
-2. The soft problem of the rest is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
-   along the projection arc; the objective is piecewise quadratic, so Newton ends on the exact minimiser.
-3. Polish: the rows violated at ``a_soft`` and the bounds it touches form the active set of the hard problem; its
-   equality-constrained projection is solved and kept if it meets the hard KKT conditions (primal feasible,
-   multipliers >= 0) within ``tol``. Otherwise the problem is reported infeasible and ``a_soft`` is returned.
-   A feasible problem can fail to polish only when it is degenerate at the tolerance; then ``a_soft`` is within
-   ``|lambda| / soft_weight`` of ``a*`` and the case is counted as infeasible.
+2. Guessed active sets: the rows ``clip(mu)`` violates and the bounds ``mu`` crosses are held as equalities and
+   the projection onto them solved; rows and bounds it still violates are added, up to three rounds. A guess is
+   kept only if it meets the hard KKT conditions (primal feasible, multipliers >= 0) within ``tol``, so it is
+   then ``a*`` exactly. Most problems end here.
+3. The rest: the soft problem is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
+   along the projection arc, with the weights raised in stages (continuation); the objective is piecewise
+   quadratic, so Newton ends on its exact minimiser ``a_soft``.
+4. Polish: the rows violated at ``a_soft`` and the bounds it touches are the active set of the hard problem; its
+   projection is kept if it meets the hard KKT conditions. Otherwise the problem is reported infeasible and
+   ``a_soft`` is returned. A feasible problem fails to polish only when it is degenerate at the tolerance; then
+   ``a_soft`` is within ``|lambda| / soft_weight`` of ``a*`` and the case is counted as infeasible.
+
+With the analytic signal model (:mod:`safe_marl.safety.analytic`) the rows are exact only for actions inside the
+bounds (the env clips), which is why the bounds are hard constraints here and every returned action lies inside
+them. Tested against OSQP on the same problems (``tests/test_joint.py``).
 
 All maths runs in float64 (the weights make the Newton systems ill-conditioned in float32).
 """
@@ -117,8 +125,8 @@ def _project(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Projection onto the rows ``act`` held as equalities with the variables ``fix`` held at ``val``.
 
-    Returns ``(x, multiplier, ok)`` (``x`` not clipped to the bounds); ``ok`` where ``x`` meets the hard KKT conditions within ``tol``: then it
-    is the hard problem's solution. ``act (P, m)`` and ``fix (P, n)`` are 0/1 floats.
+    Returns ``(x, multiplier, ok)`` (``x`` not clipped to the bounds); ``ok`` where ``x`` meets the hard KKT
+    conditions within ``tol``: then it is the hard problem's solution. ``act (P, m)`` and ``fix (P, n)`` are 0/1 floats.
     """
     free = 1.0 - fix
     gf = g * free.unsqueeze(-2)
@@ -148,7 +156,9 @@ def _polish(
     return torch.minimum(torch.maximum(x, lo), hi), lam, ok
 
 
-def _guess(mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor):
+def _guess(
+    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor
+) -> Tensor:
     """Hard projections on guessed active sets; writes the solved rows of ``x_out``, ``lam_out``, returns them.
 
     The first guess holds the rows that ``clip(mu)`` violates and the bounds ``mu`` crosses; each next one adds
