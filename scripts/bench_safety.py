@@ -50,6 +50,9 @@ AGENT_COUNTS = (1, 2, 4, 8)
 SHORT_PRETRAIN = dict(epochs=3, steps_per_epoch=3000, eval_steps=500)
 
 
+STAT = statistics.median  # --best: max over repeats, for a shared machine whose load only ever slows a repeat
+
+
 def rate(fn, corrections: int, repeats: int, budget: float) -> float:
     fn()
     t0 = time.perf_counter()
@@ -61,7 +64,7 @@ def rate(fn, corrections: int, repeats: int, budget: float) -> float:
         for _ in range(n):
             fn()
         rates.append(corrections * n / (time.perf_counter() - t0))
-    return statistics.median(rates)
+    return STAT(rates)
 
 
 @torch.no_grad()
@@ -167,15 +170,20 @@ def main() -> None:
     parser.add_argument("--thesis-pretrain", action="store_true", help="pre-train learned models on the thesis "
                         "schedule (10 x 6000 steps) instead of the short default (3 x 3000)")
     parser.add_argument("--skip-throughput", action="store_true")
+    parser.add_argument("--skip-random-actor", action="store_true")
+    parser.add_argument("--best", action="store_true", help="throughput: best repeat instead of the median")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("bench_results/bench_safety.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
+    global STAT
+    STAT = max if args.best else statistics.median
 
     speed = {} if args.skip_throughput else throughput(args.repeats, args.budget)
     if speed:
-        print("agent-corrections/s at batch 4096 (2 agents x K=6 unless named; median, 1 thread)")
+        stat = "best" if args.best else "median"
+        print(f"agent-corrections/s at batch 4096 (2 agents x K=6 unless named; {stat} of repeats, 1 thread)")
     for name, value in speed.items():
         solver = "joint" if "/joint/" in name and name.endswith("2 agents") else name.rsplit("/", 1)[-1]
         target = f"  target >= {TARGETS[solver]:,.0f}: {'met' if value >= TARGETS[solver] else 'MISSED'}" \
@@ -186,7 +194,7 @@ def main() -> None:
     rows, models = [], {}
     cases = [(n, signal, *case) for n in args.agents for case in CASES
              for signal in (("-",) if case[0] == "none" else ("learned", "analytic"))]
-    bar = tqdm(cases, desc="random actor")
+    bar = tqdm([] if args.skip_random_actor else cases, desc="random actor")
     for n_agents, signal, kind, solver, iters in bar:
         bar.set_postfix(case=f"{n_agents}ag {kind} {signal} {solver} n={iters}")
         layer, base = None, "rgsm" if kind == "joint" else kind
@@ -213,8 +221,10 @@ def main() -> None:
               f"{str(r['solver'] or '-'):>11} | {r['failures']:>8} | {r['violation_1e-3']:>7.2%} | "
               f"{r['violation_1e-2']:>7.2%} | {r['max_violation']:>7.4f} | {r.get('infeasible_share', 0):>10.2%} | "
               f"{r.get('correction_rate', 0):>9.2%} | {r.get('corrections_per_s', 0):>10,.0f}")
+    if args.skip_random_actor and args.out.exists():  # keep the table of an earlier run
+        rows = json.loads(args.out.read_text()).get("random_actor", [])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"steps": args.steps, "num_envs": args.num_envs, "pretrain": {"epochs": settings.epochs,
+    meta = {"throughput_stat": "best" if args.best else "median", "steps": args.steps, "num_envs": args.num_envs, "pretrain": {"epochs": settings.epochs,
             "steps_per_epoch": settings.steps_per_epoch}, "threads": 1}
     args.out.write_text(json.dumps({"meta": meta, "throughput": speed, "random_actor": rows}, indent=2))
     print(f"written {args.out}")

@@ -41,6 +41,8 @@ class JointSafetyLayer(TensorDictModuleBase):
         low, high: action bounds.
         dedupe: keep one copy of each pair's separation rows (use only when both copies are equal).
         hard_weight, soft_weight: soft-problem weights of the box and the separation rows.
+        margin: every row is tightened to ``<= -margin``, so that the float32 rounding of the executed step
+            (about 1e-8) does not leave a signal the model predicts at 0 slightly positive.
     """
 
     solver = "joint"
@@ -54,13 +56,16 @@ class JointSafetyLayer(TensorDictModuleBase):
         dedupe: bool = False,
         hard_weight: float = HARD_WEIGHT,
         soft_weight: float = SOFT_WEIGHT,
+        margin: float = 1e-6,
     ):
         super().__init__()
         n = model.n_agents
         if n > 1 and not model.uses_rival_actions:
             raise ValueError(f"the joint layer needs a rival-gnostic model (kind 'rgsm'), got {model.kind!r}")
         self.model, self.low, self.high = model, float(low), float(high)
-        self.hard_weight, self.soft_weight = float(hard_weight), float(soft_weight)
+        self.hard_weight, self.soft_weight, self.margin = float(hard_weight), float(soft_weight), float(margin)
+        if not self.margin >= 0:
+            raise ValueError(f"margin must be >= 0, got {margin!r}")
         k = model.n_signals
         rivals = rival_index(n)
         # slot[i, j]: where agent j's action sits in agent i's [own, rivals...] gradient columns
@@ -145,7 +150,7 @@ class JointSafetyLayer(TensorDictModuleBase):
             else:
                 big, c = self.rows(*self.model(state), constraint)
             out = joint_projection(
-                mu.flatten(-2), big, c, self.priority, self.low, self.high, self.hard_weight, self.soft_weight
+                mu.flatten(-2), big, c + self.margin, self.priority, self.low, self.high, self.hard_weight, self.soft_weight
             )
         multiplier = out.multiplier.index_select(-1, self.row_of).view(constraint.shape)
         infeasible = (~out.feasible).unsqueeze(-1).expand(*mu.shape[:-1])
