@@ -157,17 +157,23 @@ def _polish(
 
 
 def _guess(
-    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor
+    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor,
+    start: Tensor | None = None,
 ) -> Tensor:
     """Hard projections on guessed active sets; writes the solved rows of ``x_out``, ``lam_out``, returns them.
 
-    The first guess holds the rows that ``clip(mu)`` violates and the bounds ``mu`` crosses; each next one adds
-    the rows and bounds that the last projection still violates (nothing is dropped), for the rows not solved.
+    The first guess holds the rows that ``clip(mu)`` violates and the bounds ``mu`` crosses (or, from a point
+    ``start`` inside the bounds, the rows it violates and the bounds it touches); each next one adds the rows and
+    bounds that the last projection still violates (nothing is dropped), for the rows not solved.
     """
     solved = torch.zeros(mu.shape[0], dtype=torch.bool, device=mu.device)
     idx = torch.arange(mu.shape[0], device=mu.device)
-    x = torch.minimum(torch.maximum(mu, lo), hi)
-    act, fix, val = torch.zeros_like(c), ((mu < lo) | (mu > hi)).to(mu.dtype), x
+    if start is None:
+        x = torch.minimum(torch.maximum(mu, lo), hi)
+        act, fix, val = torch.zeros_like(c), ((mu < lo) | (mu > hi)).to(mu.dtype), x
+    else:
+        x = start
+        act, fix, val = torch.zeros_like(c), ((x <= lo) | (x >= hi)).to(mu.dtype), x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
     for _ in range(_GUESSES):
         r = c_ + (g_ @ x.unsqueeze(-1)).squeeze(-1)
@@ -274,6 +280,15 @@ def joint_projection(
             take_r = lambda t: t if t.shape[0] == 1 else t[rest]  # noqa: E731
             soft = _soft_newton(mu_p[rest], gn[rest], cn[rest], w[rest], take_r(lo_p), take_r(hi_p))
             h_, l_, ok_ = _polish(soft, mu_p[rest], gn[rest], cn[rest], take_r(lo_p), take_r(hi_p), tol)
+            # a feasible problem whose soft solution missed some of the hard active set: grow that set from it
+            again = (~ok_).nonzero().squeeze(-1)
+            if again.numel():
+                take_a = lambda t: t if t.shape[0] == 1 else t[again]  # noqa: E731
+                r_ = rest[again]
+                x2, l2 = torch.empty_like(soft[again]), torch.empty_like(l_[again])
+                ok2 = _guess(mu_p[r_], gn[r_], cn[r_], take_a(take_r(lo_p)), take_a(take_r(hi_p)), tol, x2, l2,
+                             start=soft[again])
+                h_[again[ok2]], l_[again[ok2]], ok_[again[ok2]] = x2[ok2], l2[ok2], True
             soft_lam = w[rest] * (cn[rest] + (gn[rest] @ soft.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
             hard[rest] = torch.where(ok_.unsqueeze(-1), h_, soft)
             lam[rest] = torch.where(ok_.unsqueeze(-1), l_, soft_lam)
