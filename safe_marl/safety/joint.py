@@ -23,8 +23,10 @@ Method, batched over ``*batch`` with no loop over it:
    kept only if it meets the hard KKT conditions (primal feasible, multipliers >= 0) within ``tol``, so it is
    then ``a*`` exactly. Most problems end here.
 3. The rest: the soft problem is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
-   along the projection arc, with the weights raised in stages (continuation); the objective is piecewise
-   quadratic, so Newton ends on its exact minimiser ``a_soft``.
+   along the projection arc, with the weights raised in stages (continuation), at most 40 iterations a stage;
+   the objective is piecewise quadratic, so Newton normally ends on its exact minimiser ``a_soft``. Known
+   limitation: on rare ill-conditioned learned-like rows it stalls short of it (1 case in the first ~6,900 of
+   the slow reference test); a feasible problem is then reported infeasible, its action ~4e-3 from ``a*``.
 4. Polish: the rows violated at ``a_soft`` and the bounds it touches are the active set of the hard problem; its
    projection is kept if it meets the hard KKT conditions. Otherwise the problem is reported infeasible and
    ``a_soft`` is returned. A feasible problem fails to polish only when it is degenerate at the tolerance; then
