@@ -7,6 +7,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from safe_marl.envs import ReachEnv
+from safe_marl.safety.analytic import AnalyticSignalModel
+from safe_marl.safety.joint_layer import JointSafetyLayer
 from safe_marl.safety.layer import SafetyLayer
 from safe_marl.safety.model import MODELS, ConstraintModel
 from safe_marl.safety.pretrain import (
@@ -19,7 +21,8 @@ from safe_marl.safety.pretrain import (
     save_constraint_model,
 )
 
-CHOICES = ("none", *MODELS)
+CHOICES = ("none", *MODELS, "joint")
+SIGNAL_MODELS = ("learned", "analytic")
 
 
 def build_safety_layer(
@@ -37,7 +40,8 @@ def build_safety_layer(
     inputs: str = "state",
     init: str = "default",
     label: str | None = None,
-) -> tuple[SafetyLayer | None, PretrainLog | None]:
+    signal_model: str = "learned",
+) -> tuple[SafetyLayer | JointSafetyLayer | None, PretrainLog | None]:
     """The safety layer of ``model`` for ``env``'s arena (``None`` for ``model="none"``).
 
     The constraint model is pre-trained on uniform-random data of the same arena, or loaded from
@@ -45,8 +49,9 @@ def build_safety_layer(
 
     Args:
         env: the env the layer will act in (its arena parameters define the data env).
-        model: ``"none"``, ``"rasm"``, ``"rsgsm"`` or ``"rgsm"``.
-        solver: ``"closed_form"`` or ``"exact"``.
+        model: ``"none"``, ``"rasm"``, ``"rsgsm"``, ``"rgsm"`` or ``"joint"`` (one projection of all agents'
+            actions over ``rgsm``'s terms: :class:`~safe_marl.safety.joint_layer.JointSafetyLayer`).
+        solver: ``"closed_form"`` or ``"exact"`` (ignored by ``joint``).
         iterations: rival-gnostic rounds (``rgsm``).
         shared: one set of heads for all agents.
         hidden: hidden sizes of each per-signal MLP.
@@ -58,18 +63,32 @@ def build_safety_layer(
         inputs: the model's input per agent, ``"state"`` ``(x, v)`` or ``"positions"`` ``x`` (DESIGN §6 row 10).
         init: the constraint model's initialisation, ``"default"`` or ``"thesis_code"`` (DESIGN §6 row 9).
         label: the name on the pre-training progress bar (default: ``model``).
+        signal_model: ``"learned"`` (pre-trained MLPs) or ``"analytic"`` (the arena's exact linearisation,
+            :class:`~safe_marl.safety.analytic.AnalyticSignalModel`: nothing is pre-trained, loaded or saved).
 
     Returns:
         The layer (or ``None``) and the pre-training log (``None`` when nothing was trained).
     """
     if model not in CHOICES:
         raise ValueError(f"unknown safety model {model!r}; allowed: {', '.join(map(repr, CHOICES))}")
+    if signal_model not in SIGNAL_MODELS:
+        raise ValueError(f"unknown signal model {signal_model!r}; allowed: {', '.join(map(repr, SIGNAL_MODELS))}")
     if model == "none":
         return None, None
+    kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
+    low, high = env.action_bounds  # what the env executes: (-1, 1) when it clips, unbounded when it does not
+    if signal_model == "analytic":
+        analytic = AnalyticSignalModel(kind, env.n_agents, env.params.dt)
+        if model == "joint":  # both copies of a pair's separation row are the same row here
+            return JointSafetyLayer(analytic, dedupe=True, low=low, high=high).to(env.device), None
+        return SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high).to(env.device), None
     constraint_model = ConstraintModel(
-        model, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init
+        kind, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init
     )
-    layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations)  # validates before training
+    if model == "joint":
+        layer = JointSafetyLayer(constraint_model, low=low, high=high)
+    else:  # validates before training
+        layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations, low=low, high=high)
     settings = pretrain or PretrainSettings()
     log = None
     if checkpoint is not None:
