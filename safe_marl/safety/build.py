@@ -21,6 +21,8 @@ from safe_marl.safety.pretrain import (
     save_constraint_model,
 )
 
+# A velocity of 1000 crosses the arena 10 times in one step (dt = 0.01): no correction of a bounded proposal gets there.
+UNCLIPPED_BOUND = 1e3
 CHOICES = ("none", *MODELS, "joint")
 SIGNAL_MODELS = ("learned", "analytic")
 
@@ -76,7 +78,10 @@ def build_safety_layer(
     if model == "none":
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
-    low, high = env.action_bounds  # what the env executes: (-1, 1) when it clips, unbounded when it does not
+    # The bounds the env executes: (-1, 1) when it clips. An unclipped env executes any finite action, but the
+    # exact and joint solvers need finite bounds: they get +-UNCLIPPED_BOUND, far beyond any correction they make.
+    low, high = (max(bound, -UNCLIPPED_BOUND) if i == 0 else min(bound, UNCLIPPED_BOUND)
+                 for i, bound in enumerate(env.action_bounds))
     if signal_model == "analytic":
         analytic = AnalyticSignalModel(kind, env.n_agents, env.params.dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
