@@ -14,7 +14,11 @@ loss_function: smooth_l1   # smooth_l1 (the original code) | l2 (the DDPG paper)
 noise_std: 0.01            # additive Gaussian exploration noise
 batch_size: 256
 buffer_size: 1000000       # replay capacity (transitions)
-start_steps: 500           # first env steps with uniform random actions (still through noise and safety layer)
+start_steps: 500           # first env steps with uniform random actions (see random_start)
 update_after: 2000         # updates start once the buffer holds this many transitions
 updates_per_episode: 10    # thesis schedule: after each finished episode, min(length, 10) updates per agent
 utd_ratio: null            # set (e.g. 0.1) to replace the thesis schedule by updates per collected transition
+update_order: critic_first # critic_first: actor loss on the just-updated critic (original code) | simultaneous: both on the old critic (TorchRL DDPGLoss)
+init: default              # default (DDPG paper) | thesis_code: the original code's odd init, on purpose (DESIGN §6 row 9)
+random_start: through_policy  # through_policy: start actions pass noise and safety layer | direct: executed as drawn (§6 row 12)
+replay: shared             # shared: one joint transition per sample | per_agent: each agent samples its own (§6 row 14; iddpg only)

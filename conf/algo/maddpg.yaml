@@ -4,3 +4,4 @@ defaults:
   - _self_
 
 centralised: true
+# replay must stay shared: the centralised critic reads one joint transition (per_agent raises an error)

@@ -1,9 +1,19 @@
-"""Actor and critic networks of N independent agents, evaluated for all agents in one pass.
+"""Actor and critic networks of N agents, evaluated for all agents in one pass.
 
-Every layer holds one weight matrix per agent, stacked on a leading agent dimension, so a batch
-``(*batch, N, features)`` goes through all agents' networks with one batched matmul per layer (no Python loop
-over agents) while each agent's parameters, gradients and Adam moments stay its own. Inside a network the
+Every layer holds one weight matrix per agent, stacked on a leading agent dimension (``weight (N, in, out)``,
+``bias (N, 1, out)``), so a batch goes through all agents' networks with one ``baddbmm`` per layer (no Python
+loop over agents) while each agent's parameters, gradients and Adam moments stay its own. Inside a network the
 activations are agent-major ``(N, M, features)``: one transpose in and one out instead of one per layer.
+
+The pure functions :func:`actor_forward` and :func:`critic_forward` take the layers' tensors as a flat list
+``[w_0, b_0, w_1, b_1, ...]``, so the fused update can run them on parameters, on target copies, or on
+gradient-free aliases of the same weights.
+
+Init (``init``): ``default`` is the DDPG paper's: hidden weights and biases ``U(±1/sqrt(in_features))``
+(PyTorch's ``nn.Linear`` default), the output layer's weights and biases ``U(±3e-3)``. ``thesis_code``
+reproduces the original code's init *on purpose* (DESIGN.md §6 row 9), including its slip: hidden weights
+``U(±1/sqrt(out_features))`` (its ``fanin_init`` read ``weight.size()[0]``, which is the *output* size of an
+``nn.Linear``), output weights ``U(±3e-3)``, and every bias at PyTorch's default ``U(±1/sqrt(in_features))``.
 """
 
 from __future__ import annotations
@@ -14,9 +24,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+INITS = ("default", "thesis_code")
+LAST_BOUND = 3e-3
+
 
 def to_agent_major(x: Tensor) -> Tensor:
-    """``(*batch, N, f) -> (N, M, f)`` with ``M = prod(batch)``."""
+    """``(*batch, N, f) -> (N, M, f)`` with ``M = prod(batch)`` (a view when it can be)."""
     return x.reshape(-1, *x.shape[-2:]).transpose(0, 1)
 
 
@@ -25,33 +38,75 @@ def from_agent_major(x: Tensor, batch: torch.Size) -> Tensor:
     return x.transpose(0, 1).reshape(*batch, x.shape[0], x.shape[2])
 
 
+def init_bounds(init: str, in_dim: int, out_dim: int, last: bool) -> tuple[float, float]:
+    """Half-widths ``(weight, bias)`` of the uniform init of one layer (see the module docstring)."""
+    if init not in INITS:
+        raise ValueError(f"unknown algo.init {init!r}; allowed: {', '.join(map(repr, INITS))}")
+    default = 1.0 / math.sqrt(in_dim)
+    if init == "default":
+        return (LAST_BOUND, LAST_BOUND) if last else (default, default)
+    return (LAST_BOUND if last else 1.0 / math.sqrt(out_dim)), default
+
+
+def _uniform(*shape: int, bound: float) -> Tensor:
+    return torch.empty(*shape).uniform_(-bound, bound)
+
+
 class AgentLinear(nn.Module):
     """``N`` independent ``nn.Linear(in_dim, out_dim)`` on agent-major input: ``(N, M, in_dim) -> (N, M, out_dim)``.
 
     Args:
         n_agents: ``N``.
         in_dim, out_dim: feature sizes.
-        init: half-width of a uniform init of weights and biases; ``None`` is ``nn.Linear``'s default.
+        bounds: half-widths ``(weight, bias)`` of the uniform init (the weight is drawn first).
     """
 
-    def __init__(self, n_agents: int, in_dim: int, out_dim: int, init: float | None = None):
+    def __init__(self, n_agents: int, in_dim: int, out_dim: int, bounds: tuple[float, float]):
         super().__init__()
-        bound = 1.0 / math.sqrt(in_dim) if init is None else init
-        self.weight = nn.Parameter(torch.empty(n_agents, in_dim, out_dim).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(n_agents, out_dim).uniform_(-bound, bound))
+        self.weight = nn.Parameter(_uniform(n_agents, in_dim, out_dim, bound=bounds[0]))
+        self.bias = nn.Parameter(_uniform(n_agents, 1, out_dim, bound=bounds[1]))
+
+    @classmethod
+    def of(cls, weight: Tensor, bias: Tensor) -> AgentLinear:
+        """The layer with these initial ``weight (N, in, out)`` and ``bias (N, 1, out)`` (no random draw)."""
+        layer = cls.__new__(cls)
+        nn.Module.__init__(layer)
+        layer.weight, layer.bias = nn.Parameter(weight), nn.Parameter(bias)
+        return layer
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
-def _mlp(n_agents: int, dims: Sequence[int], last_init: float) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-        last = i == len(dims) - 2
-        layers.append(AgentLinear(n_agents, a, b, init=last_init if last else None))
-        if not last:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+def _mlp(n_agents: int, dims: Sequence[int], init: str) -> list[AgentLinear]:
+    return [AgentLinear(n_agents, a, b, init_bounds(init, a, b, last=i == len(dims) - 2))
+            for i, (a, b) in enumerate(zip(dims[:-1], dims[1:]))]
+
+
+def _flat(layers: Sequence[nn.Module]) -> list[Tensor]:
+    return [t for layer in layers for t in (layer.weight, layer.bias)]
+
+
+def actor_forward(params: Sequence[Tensor], obs: Tensor) -> Tensor:
+    """``tanh(MLP(obs))`` with ReLU hidden layers: agent-major ``(N, M, obs_dim) -> (N, M, act_dim)``."""
+    x, last = obs, len(params) // 2 - 1
+    for i in range(last):
+        x = torch.baddbmm(params[2 * i + 1], x, params[2 * i]).relu_()
+    return torch.baddbmm(params[-1], x, params[-2]).tanh_()
+
+
+def critic_forward(params: Sequence[Tensor], x: Tensor, block_mask: Tensor | None = None) -> Tensor:
+    """The critic on ``x = [obs_in, act_in]`` agent-major ``(N, M, obs_in + act_in) -> (N, M, 1)``.
+
+    The first layer is the block-diagonal fusion of the observation and action branches (their ReLU outputs
+    side by side are the concatenation the head reads). ``block_mask`` multiplies its weight where gradients
+    flow to it, so the off-diagonal blocks get exactly zero gradient and stay zero.
+    """
+    last = len(params) // 2 - 1
+    for i in range(last):
+        w = params[0] * block_mask if i == 0 and block_mask is not None else params[2 * i]
+        x = torch.baddbmm(params[2 * i + 1], x, w).relu_()
+    return torch.baddbmm(params[-1], x, params[-2])
 
 
 class Actor(nn.Module):
@@ -60,49 +115,80 @@ class Actor(nn.Module):
     Args:
         n_agents, obs_dim, act_dim: sizes.
         hidden: hidden layer sizes (thesis: ``[128, 64]``), ReLU.
-        last_init: uniform init of the last layer (DDPG's ``3e-3``).
+        init: ``default`` or ``thesis_code`` (module docstring).
     """
 
     def __init__(self, n_agents: int, obs_dim: int, act_dim: int = 2, hidden: Sequence[int] = (128, 64),
-                 last_init: float = 3e-3):
+                 init: str = "default"):
         super().__init__()
-        self.net = _mlp(n_agents, [obs_dim, *hidden, act_dim], last_init)
+        self.layers = nn.ModuleList(_mlp(n_agents, [obs_dim, *hidden, act_dim], init))
+
+    def flat_params(self) -> list[Tensor]:
+        """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`actor_forward` reads."""
+        return _flat(self.layers)
 
     def forward(self, observation: Tensor) -> Tensor:
-        return from_agent_major(torch.tanh(self.net(to_agent_major(observation))), observation.shape[:-2])
+        out = actor_forward(self.flat_params(), to_agent_major(observation))
+        return from_agent_major(out, observation.shape[:-2])
 
 
 class Critic(nn.Module):
-    """Q-functions ``Q_i(o, a)``: observation and action each through a 64-unit layer, concatenated, then an MLP.
+    """Q-functions ``Q_i(o, a)``: observation and action each through a 64-unit ReLU layer, concatenated, then an MLP.
 
     ``centralised=False`` (independent DDPG): ``Q_i`` sees agent i's own observation and action.
     ``centralised=True`` (MADDPG): every ``Q_i`` sees all agents' observations and actions.
+
+    The two branches are stored as one block-diagonal layer ``[[W_o, 0], [0, W_a]]`` on ``[obs_in, act_in]``
+    (one matmul instead of two plus a concatenation). The forward multiplies that weight by its block mask, so
+    the off-diagonal blocks get exactly zero gradient: under Adam they stay exactly zero, and the network is
+    the two-branch one however it is trained.
 
     Args:
         n_agents, obs_dim, act_dim: per-agent sizes.
         obs_hidden, act_hidden: widths of the observation and action branches (thesis: 64, 64).
         hidden: sizes after the concatenation (thesis: ``[128, 32]``), then one output.
         centralised: MADDPG critic.
-        last_init: uniform init of the output layer.
+        init: ``default`` or ``thesis_code`` (module docstring); the branches are hidden layers.
 
     Shapes: ``observation (*batch, N, obs_dim)``, ``action (*batch, N, act_dim)`` -> ``(*batch, N, 1)``.
     """
 
     def __init__(self, n_agents: int, obs_dim: int, act_dim: int = 2, obs_hidden: int = 64, act_hidden: int = 64,
-                 hidden: Sequence[int] = (128, 32), centralised: bool = False, last_init: float = 3e-3):
+                 hidden: Sequence[int] = (128, 32), centralised: bool = False, init: str = "default"):
         super().__init__()
         self.n_agents, self.centralised = n_agents, centralised
         scale = n_agents if centralised else 1
-        self.obs_branch = AgentLinear(n_agents, obs_dim * scale, obs_hidden)
-        self.act_branch = AgentLinear(n_agents, act_dim * scale, act_hidden)
-        self.head = _mlp(n_agents, [obs_hidden + act_hidden, *hidden, 1], last_init)
+        self.obs_in, self.act_in = obs_dim * scale, act_dim * scale
+        self.obs_hidden, self.act_hidden = obs_hidden, act_hidden
+        # drawn in the order of two separate branch layers (weight, bias, weight, bias)
+        obs = AgentLinear(n_agents, self.obs_in, obs_hidden, init_bounds(init, self.obs_in, obs_hidden, False))
+        act = AgentLinear(n_agents, self.act_in, act_hidden, init_bounds(init, self.act_in, act_hidden, False))
+        weight = torch.zeros(n_agents, self.obs_in + self.act_in, obs_hidden + act_hidden)
+        weight[:, : self.obs_in, :obs_hidden] = obs.weight.data
+        weight[:, self.obs_in:, obs_hidden:] = act.weight.data
+        self.branches = AgentLinear.of(weight, torch.cat((obs.bias.data, act.bias.data), dim=-1))
+        mask = torch.zeros_like(weight[:1])
+        mask[:, : self.obs_in, :obs_hidden] = 1
+        mask[:, self.obs_in:, obs_hidden:] = 1
+        self.register_buffer("block_mask", mask, persistent=False)
+        self.head = nn.ModuleList(_mlp(n_agents, [obs_hidden + act_hidden, *hidden, 1], init))
 
-    def _inputs(self, x: Tensor) -> Tensor:
-        if not self.centralised:
-            return x
-        return x.flatten(-2).unsqueeze(-2).expand(*x.shape[:-2], self.n_agents, -1)
+    def flat_params(self) -> list[Tensor]:
+        """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`critic_forward` reads."""
+        return _flat([self.branches, *self.head])
+
+    def branch_weights(self) -> tuple[Tensor, Tensor]:
+        """The observation branch's ``(N, obs_in, obs_hidden)`` and the action branch's ``(N, act_in, act_hidden)``."""
+        w = self.branches.weight
+        return w[:, : self.obs_in, : self.obs_hidden], w[:, self.obs_in:, self.obs_hidden:]
+
+    def inputs(self, observation: Tensor, action: Tensor) -> Tensor:
+        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (N, M, obs_in + act_in)``, what :func:`critic_forward` reads."""
+        if self.centralised:
+            joint = torch.cat((observation.flatten(-2), action.flatten(-2)), dim=-1).reshape(-1, 1, self.obs_in + self.act_in)
+            return joint.transpose(0, 1).expand(self.n_agents, -1, -1)
+        return to_agent_major(torch.cat((observation, action), dim=-1))
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
-        o = torch.relu(self.obs_branch(to_agent_major(self._inputs(observation))))
-        a = torch.relu(self.act_branch(to_agent_major(self._inputs(action))))
-        return from_agent_major(self.head(torch.cat((o, a), dim=-1)), observation.shape[:-2])
+        out = critic_forward(self.flat_params(), self.inputs(observation, action), self.block_mask)
+        return from_agent_major(out, observation.shape[:-2])

@@ -1,0 +1,92 @@
+"""The TensorDict modules of the collector's policy: the actor's key wrapper and the start-step switches."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+
+AGENTS = "agents"
+ACTION = (AGENTS, "action")
+PROPOSED = (AGENTS, "action_proposed")
+
+
+class KeyModule(TensorDictModuleBase):
+    """``tensordict[out_key] = module(*tensordict[in_keys])``, like ``TensorDictModule`` minus its output cast.
+
+    ``TensorDictModule`` passes every output through ``TensorDict.from_any``, which looks for pandas on disk at
+    each call (~0.15 ms here).
+    """
+
+    def __init__(self, module: torch.nn.Module, in_keys: list, out_key):
+        super().__init__()
+        self.module, self.in_keys, self.out_keys = module, list(in_keys), [out_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(self.out_keys[0], self.module(*(tensordict.get(k) for k in self.in_keys)))
+
+
+def uniform_actions(reference: Tensor, low: float, high: float) -> Tensor:
+    """Uniform actions in ``[low, high]``, ``(*batch, N, 2)`` for a reference ``(*batch, N, f)``."""
+    return low + (high - low) * torch.rand((*reference.shape[:-1], 2), device=reference.device)
+
+
+class UniformStart(TensorDictModuleBase):
+    """The actor, or uniform random actions in the bounds while ``random`` is set (the thesis's start steps).
+
+    With ``random_start=through_policy`` the random actions still go through the noise and safety modules
+    that follow, so exploration is safe from the first step; with ``direct`` a :class:`DirectStart` at the end
+    of the policy replaces them.
+    """
+
+    def __init__(self, actor: TensorDictModuleBase, low: float = -1.0, high: float = 1.0):
+        super().__init__()
+        self.actor, self.low, self.high = actor, low, high
+        self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
+        # A buffer, not a bool, so that collectors that copy the policy to workers sync it with the weights.
+        self.register_buffer("random", torch.ones((), dtype=torch.bool))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.random:
+            return self.actor(tensordict)
+        action = uniform_actions(tensordict.get(self.in_keys[0]), self.low, self.high)
+        return tensordict.set(self.out_keys[0], action)
+
+
+class DirectStart(TensorDictModuleBase):
+    """While ``random`` is set, execute fresh uniform random actions as drawn: no noise, no safety layer.
+
+    The original code's start steps (DESIGN.md §6 row 12). It sits last in the policy, so the keys the safety
+    layer writes stay present on every step; while random they are rewritten to say what happened: the
+    proposal ``("agents", "action_proposed")`` is the executed action and every other layer output (correction,
+    multiplier, infeasible flag) is zero.
+
+    Args:
+        random: the flag tensor shared with :class:`UniformStart` (one switch for both).
+        layer_keys: the out_keys of the safety layer before it (none without a layer).
+        reference_key: a ``(*batch, N, f)`` entry that gives the batch shape.
+    """
+
+    def __init__(self, random: Tensor, layer_keys: Sequence = (), reference_key=(AGENTS, "observation"),
+                 low: float = -1.0, high: float = 1.0):
+        super().__init__()
+        self.register_buffer("random", random)
+        self.low, self.high = low, high
+        self.zero_keys = [k for k in layer_keys if k not in (ACTION, PROPOSED)]
+        self.proposed = PROPOSED in list(layer_keys)
+        self.in_keys = [reference_key]
+        self.out_keys = [ACTION, *([PROPOSED] if self.proposed else []), *self.zero_keys]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.random:
+            return tensordict
+        action = uniform_actions(tensordict.get(self.in_keys[0]), self.low, self.high)
+        tensordict.set(ACTION, action)
+        if self.proposed:
+            tensordict.set(PROPOSED, action)
+        for key in self.zero_keys:
+            tensordict.set(key, torch.zeros_like(tensordict.get(key)))
+        return tensordict

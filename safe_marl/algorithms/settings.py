@@ -1,0 +1,92 @@
+"""Hyperparameters and protocol switches of the DDPG learners (one home for their defaults)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from safe_marl.algorithms.nets import INITS
+from safe_marl.validation import require_int, require_positive
+
+LOSSES = ("l2", "smooth_l1")
+UPDATE_ORDERS = ("critic_first", "simultaneous")
+RANDOM_STARTS = ("through_policy", "direct")
+REPLAYS = ("shared", "per_agent")
+
+
+def _choice(name: str, value, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"unknown algo.{name} {value!r}; allowed: {', '.join(map(repr, allowed))}")
+
+
+@dataclass(frozen=True)
+class DDPGSettings:
+    """Hyperparameters of the thesis (§4) as defaults, and the switches of DESIGN.md §6 rows 9, 12 and 14.
+
+    Args:
+        centralised: MADDPG (each critic sees every agent's observation and action) instead of independent DDPG.
+        actor_hidden: actor MLP sizes (ReLU, tanh output).
+        critic_obs_hidden, critic_act_hidden, critic_hidden: critic branch widths and the sizes after them.
+        actor_lr, critic_lr: Adam learning rates.
+        gamma: discount; polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
+        loss_function: critic loss, ``smooth_l1`` (the original code) or ``l2`` (the DDPG paper).
+        noise_std: std of the additive Gaussian exploration noise.
+        batch_size: replay batch size; buffer_size: replay capacity (transitions).
+        start_steps: first env steps taken with uniform random actions.
+        update_after: updates start once the buffer holds this many transitions.
+        updates_per_episode: thesis schedule: after each finished episode, ``min(length, this)`` updates.
+        utd_ratio: if set, replaces the thesis schedule by this many updates per collected transition.
+        update_order: ``critic_first`` (the critic steps, then the actor loss reads the *updated* critic: the
+            original code and most DDPG implementations) or ``simultaneous`` (both losses on the pre-update
+            critic, as TorchRL's ``DDPGLoss``).
+        init: network init, ``default`` (DDPG paper) or ``thesis_code`` (the original code's odd init, reproduced
+            on purpose: see :mod:`safe_marl.algorithms.nets`).
+        random_start: ``through_policy`` (the start steps' random actions still pass the noise and the safety
+            layer) or ``direct`` (the original code: they are executed as drawn, no noise, no layer).
+        replay: ``shared`` (one buffer; every agent's row of a sample is the same transition) or ``per_agent``
+            (each agent samples its own transitions, as the original code's one buffer per agent). The update
+            treats agents' rows independently, so ``per_agent`` needs independent learners: MADDPG's critic
+            reads every agent's part of one joint transition.
+    """
+
+    centralised: bool = False
+    actor_hidden: Sequence[int] = (128, 64)
+    critic_obs_hidden: int = 64
+    critic_act_hidden: int = 64
+    critic_hidden: Sequence[int] = (128, 32)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    polyak: float = 0.995
+    loss_function: str = "smooth_l1"
+    noise_std: float = 0.01
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    start_steps: int = 500
+    update_after: int = 2000
+    updates_per_episode: int = 10
+    utd_ratio: float | None = None
+    update_order: str = "critic_first"
+    init: str = "default"
+    random_start: str = "through_policy"
+    replay: str = "shared"
+
+    def __post_init__(self) -> None:
+        for name, minimum in (("batch_size", 1), ("buffer_size", 1), ("updates_per_episode", 1),
+                              ("start_steps", 0), ("update_after", 0)):
+            require_int(f"algo.{name}", getattr(self, name), minimum)
+        if self.utd_ratio is not None:
+            require_positive("algo.utd_ratio", self.utd_ratio)
+        for name, allowed in (("loss_function", LOSSES), ("update_order", UPDATE_ORDERS), ("init", INITS),
+                              ("random_start", RANDOM_STARTS), ("replay", REPLAYS)):
+            _choice(name, getattr(self, name), allowed)
+        for name in ("actor_lr", "critic_lr"):
+            require_positive(f"algo.{name}", getattr(self, name))
+        for name in ("gamma", "polyak"):
+            if not 0.0 <= float(getattr(self, name)) < 1.0:
+                raise ValueError(f"algo.{name} must be in [0, 1), got {getattr(self, name)!r}")
+        if not float(self.noise_std) >= 0:
+            raise ValueError(f"algo.noise_std must be >= 0, got {self.noise_std!r}")
+        if self.centralised and self.replay == "per_agent":
+            raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
+                             "agent's part of one joint transition; use algo.replay='shared'")

@@ -1,0 +1,99 @@
+"""The DDPG / MADDPG losses of every agent at once, as pure functions on stacked weights.
+
+Batches are batch-major as sampled, ``(M, N, f)``; networks run agent-major ``(N, M, f)`` (see
+:mod:`safe_marl.algorithms.nets`). Every function returns one value per agent, ``(N,)``, so the sum over agents
+gives each agent's parameters exactly its own gradient. With agent ``i``'s rows ``(o_i, a_i, r_i, o'_i, d_i)``:
+
+- TD target: ``y_i = r_i + gamma (1 - d_i) Q'_i(x', mu'(o'))`` with the target networks, no gradient.
+- Critic: ``L_i = mean_batch loss(Q_i(x, a), y_i)`` (smooth L1 or squared error).
+- Actor: ``J_i = -mean_batch Q_i(x, a_1, .., mu_i(o_i), .., a_N)``: agent i's *own* critic only; the rivals'
+  actions are the batch's (MADDPG, Lowe et al. 2017). For independent DDPG ``Q_i`` reads ``(o_i, mu_i(o_i))``.
+
+Here ``x`` is ``o_i`` (independent) or every agent's observation (centralised). Independent learners never mix
+agents' rows, so each agent's row may come from another transition (per-agent replay); the centralised critic
+reads a joint transition. The actor loss is taken through gradient-free aliases of the critic weights
+(``critic_frozen``), so its backward computes no critic weight gradients.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from safe_marl.algorithms.nets import actor_forward, critic_forward
+
+DISTANCES = {"smooth_l1": F.smooth_l1_loss, "l2": F.mse_loss}
+
+
+def critic_inputs(obs: Tensor, action: Tensor, centralised: bool) -> Tensor:
+    """The critics' input ``[obs_in, act_in]``, agent-major.
+
+    Args:
+        obs: ``(M, N, obs_dim)`` batch-major.
+        action: ``(N, M, act_dim)`` agent-major.
+        centralised: every critic reads the joint ``(o_1..o_N, a_1..a_N)``.
+
+    Returns:
+        ``(N, M, obs_dim + act_dim)``, or ``(N, M, N (obs_dim + act_dim))`` (one joint row, shared) if centralised.
+    """
+    if not centralised:
+        return torch.cat((obs.transpose(0, 1), action), dim=-1)
+    joint = torch.cat((obs.flatten(1), action.transpose(0, 1).flatten(1)), dim=-1)
+    return joint.expand(action.shape[0], -1, -1)
+
+
+def own_action_inputs(obs: Tensor, action: Tensor, mu: Tensor, centralised: bool) -> Tensor:
+    """The actor-loss input of critic ``i``: agent i's action replaced by ``mu_i(o_i)``, the rivals' from the batch.
+
+    Args:
+        obs: ``(M, N, obs_dim)``; action: the batch's ``(M, N, act_dim)``; mu: ``(N, M, act_dim)`` agent-major.
+
+    Returns:
+        as :func:`critic_inputs`; centralised rows differ per critic here.
+    """
+    if not centralised:
+        return torch.cat((obs.transpose(0, 1), mu), dim=-1)
+    n = mu.shape[0]
+    own = torch.eye(n, dtype=torch.bool, device=mu.device).view(n, 1, n, 1)
+    joint = torch.where(own, mu.transpose(0, 1).unsqueeze(0), action.detach().unsqueeze(0))  # (N, M, N, act_dim)
+    return torch.cat((obs.flatten(1).expand(n, -1, -1), joint.flatten(2)), dim=-1)
+
+
+@torch.no_grad()
+def td_target(actor_target: Sequence[Tensor], critic_target: Sequence[Tensor], reward: Tensor, next_obs: Tensor,
+              terminated: Tensor, gamma: float, centralised: bool) -> Tensor:
+    """``y = r + gamma (1 - terminated) Q'(x', mu'(o'))`` agent-major ``(N, M, 1)``.
+
+    Args:
+        reward: ``(M, N, 1)``; next_obs: ``(M, N, obs_dim)``; terminated: ``(M, N, 1)`` bool.
+    """
+    next_action = actor_forward(actor_target, next_obs.transpose(0, 1))
+    next_q = critic_forward(critic_target, critic_inputs(next_obs, next_action, centralised))
+    discount = torch.where(terminated.transpose(0, 1), 0.0, gamma)
+    return torch.addcmul(reward.transpose(0, 1), discount, next_q)
+
+
+def critic_loss(critic: Sequence[Tensor], block_mask: Tensor, obs: Tensor, action: Tensor, target: Tensor,
+                loss_function: str, centralised: bool) -> Tensor:
+    """``L_i = mean_batch loss(Q_i(x, a), y_i)`` ``(N,)``; ``target`` ``(N, M, 1)`` from :func:`td_target`.
+
+    ``block_mask``: the critic's (see :class:`~safe_marl.algorithms.nets.Critic`).
+    """
+    q = critic_forward(critic, critic_inputs(obs, action.transpose(0, 1), centralised), block_mask)
+    return DISTANCES[loss_function](q, target, reduction="none").mean((1, 2))
+
+
+def actor_loss(actor: Sequence[Tensor], critic_frozen: Sequence[Tensor], obs: Tensor, action: Tensor,
+               centralised: bool) -> Tensor:
+    """``J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i))`` ``(N,)``; ``action`` ``(M, N, act_dim)`` gives the rivals'."""
+    mu = actor_forward(actor, obs.transpose(0, 1))
+    return critic_forward(critic_frozen, own_action_inputs(obs, action, mu, centralised)).mean((1, 2)).neg()
+
+
+@torch.no_grad()
+def polyak_update(target: list[Tensor], online: list[Tensor], polyak: float) -> None:
+    """``theta' <- polyak theta' + (1 - polyak) theta`` for every tensor, in one foreach call."""
+    torch._foreach_lerp_(target, online, 1.0 - polyak)

@@ -1,0 +1,130 @@
+"""Time of one learner update (every agent, batch 256, thesis networks), single thread.
+
+    python scripts/bench_update.py            # full grid, writes bench_results/bench_update.json
+    python scripts/bench_update.py --quick    # fewer repeats, for a smoke run
+
+Rows: iddpg and maddpg, update_order critic_first and simultaneous, N = 2, 4, 8 agents, with the fused update
+(Adam fused=True, the default) and, for N = 2, Adam foreach=True beside it. The reference row is the former
+implementation on the same machine and batch: TorchRL's DDPGLoss + SoftUpdate + foreach Adam (iddpg,
+simultaneous, which is what DDPGLoss computes). Each cell: median and min over repeats of wall ms per update,
+and the thread's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+
+from safe_marl.algorithms import DDPGAgents, DDPGSettings, KeyModule
+from safe_marl.envs import ReachEnv
+
+BATCH = 256
+TARGET_MS = 3.0
+
+
+def make_batch(env: ReachEnv, m: int) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(0)
+    n, d = env.n_agents, env.full_observation_spec_unbatched["agents", "observation"].shape[-1]
+    return (torch.rand(m, n, d, generator=g), torch.rand(m, n, 2, generator=g) * 2 - 1,
+            torch.rand(m, n, 1, generator=g), torch.rand(m, n, d, generator=g),
+            torch.rand(m, n, 1, generator=g) < 0.01)
+
+
+def timed(step, updates: int, repeats: int) -> dict:
+    for _ in range(max(updates // 5, 10)):
+        step()
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        for _ in range(updates):
+            step()
+        wall.append((time.perf_counter() - t0) / updates * 1e3)
+        cpu.append((time.thread_time() - c0) / updates * 1e3)
+    return {"ms_median": statistics.median(wall), "ms_min": min(wall), "cpu_ms_median": statistics.median(cpu)}
+
+
+def fused_cell(n_agents: int, algo: str, order: str, adam: str, updates: int, repeats: int) -> dict:
+    env = ReachEnv(n_agents=n_agents, num_envs=1, seed=0)
+    settings = DDPGSettings(centralised=algo == "maddpg", update_order=order, batch_size=BATCH)
+    agents = DDPGAgents(env, settings)
+    if adam == "foreach":
+        agents.actor_optimiser = torch.optim.Adam(agents._actor_params, lr=settings.actor_lr, foreach=True)
+        agents.critic_optimiser = torch.optim.Adam(agents._critic_params, lr=settings.critic_lr, foreach=True)
+    data = make_batch(env, BATCH)
+    return timed(lambda: agents.update_tensors(*data), updates, repeats)
+
+
+def ddpgloss_cell(n_agents: int, updates: int, repeats: int) -> dict:
+    """The former update: DDPGLoss on the group's nested keys, one backward of the summed losses."""
+    env = ReachEnv(n_agents=n_agents, num_envs=1, seed=0)
+    agents = DDPGAgents(env, DDPGSettings(batch_size=BATCH))
+    loss = DDPGLoss(agents.actor, agents.critic, loss_function="smooth_l1", delay_actor=True, delay_value=True,
+                    reduction="none")
+    loss.set_keys(reward=("agents", "reward"), done=("agents", "done"), terminated=("agents", "terminated"),
+                  state_action_value=("agents", "state_action_value"))
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
+    updater = SoftUpdate(loss, eps=0.995)
+    actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=1e-3, foreach=True)
+    critic_opt = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=1e-3, foreach=True)
+    obs, action, reward, next_obs, terminated = make_batch(env, BATCH)
+    td = TensorDict({"agents": {"observation": obs, "action": action}, "next": {"agents": {
+        "observation": next_obs, "reward": reward, "terminated": terminated, "done": terminated}}}, batch_size=[BATCH])
+
+    def step():
+        out = loss(td)
+        actor_opt.zero_grad(set_to_none=True)
+        critic_opt.zero_grad(set_to_none=True)
+        (out["loss_actor"].sum() + out["loss_value"].sum()).backward()
+        actor_opt.step()
+        critic_opt.step()
+        updater.step()
+
+    return timed(step, updates, repeats)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer updates and repeats")
+    parser.add_argument("--out", type=Path, default=Path("bench_results/bench_update.json"))
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    updates, repeats = (20, 3) if args.quick else (100, 7)
+    rows = []
+    print(f"{'impl':<24}{'algo':<8}{'order':<14}{'N':>3}{'ms med':>9}{'ms min':>9}{'cpu ms':>9}")
+
+    def record(impl, algo, order, n, cell):
+        rows.append({"impl": impl, "algo": algo, "update_order": order, "n_agents": n, **cell})
+        print(f"{impl:<24}{algo:<8}{order:<14}{n:>3}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
+              f"{cell['cpu_ms_median']:>9.2f}", flush=True)
+
+    record("torchrl_ddpgloss", "iddpg", "simultaneous", 2, ddpgloss_cell(2, updates, repeats))
+    for n in (2, 4, 8):
+        for algo in ("iddpg", "maddpg"):
+            for order in ("critic_first", "simultaneous"):
+                for adam in ("fused", "foreach") if n == 2 else ("fused",):
+                    record(f"fused_update/adam_{adam}", algo, order, n, fused_cell(n, algo, order, adam, updates, repeats))
+    default = next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2
+                   and r["algo"] == "iddpg" and r["update_order"] == "critic_first")
+    reference = rows[0]
+    summary = {"target_ms": TARGET_MS, "default_ms_median": default["ms_median"],
+               "meets_target": default["ms_median"] <= TARGET_MS,
+               "speedup_vs_ddpgloss": reference["ms_median"] / default["ms_median"]}
+    print(f"two agents, iddpg, critic_first: {default['ms_median']:.2f} ms per update (target <= {TARGET_MS} ms), "
+          f"{summary['speedup_vs_ddpgloss']:.1f}x the DDPGLoss update on this machine")
+    result = {"batch_size": BATCH, "threads": 1, "machine": platform.processor() or platform.machine(),
+              "torch": torch.__version__, "rows": rows, "summary": summary}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
