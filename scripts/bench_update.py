@@ -4,9 +4,9 @@
     python scripts/bench_update.py --quick    # fewer repeats, for a smoke run
 
 Rows: iddpg and maddpg, update_order critic_first and simultaneous, N = 2, 4, 8 agents, with the fused update
-(Adam fused=True, the default) and, for N = 2, Adam foreach=True beside it. The reference row is the former
+(hand-written backward, Adam fused=True: the default) and, for N = 2, Adam foreach=True beside it. The reference row is the former
 implementation on the same machine and batch: TorchRL's DDPGLoss + SoftUpdate + foreach Adam (iddpg,
-simultaneous, which is what DDPGLoss computes). Each cell: median and min over repeats of wall ms per update,
+simultaneous, which is what DDPGLoss computes); ``autograd_fused`` is the same stacked losses through autograd. Each cell: median and min over repeats of wall ms per update,
 and the thread's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
 """
 
@@ -23,7 +23,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from safe_marl.algorithms import DDPGAgents, DDPGSettings, KeyModule
+from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms.update import actor_loss, critic_loss, polyak_update, td_target
 from safe_marl.envs import ReachEnv
 
 BATCH = 256
@@ -56,10 +57,34 @@ def fused_cell(n_agents: int, algo: str, order: str, adam: str, updates: int, re
     settings = DDPGSettings(centralised=algo == "maddpg", update_order=order, batch_size=BATCH)
     agents = DDPGAgents(env, settings)
     if adam == "foreach":
-        agents.actor_optimiser = torch.optim.Adam(agents._actor_params, lr=settings.actor_lr, foreach=True)
-        agents.critic_optimiser = torch.optim.Adam(agents._critic_params, lr=settings.critic_lr, foreach=True)
+        agents.actor_optimiser = torch.optim.Adam([agents._online[0]], lr=settings.actor_lr, foreach=True)
+        agents.critic_optimiser = torch.optim.Adam([agents._online[1]], lr=settings.critic_lr, foreach=True)
     data = make_batch(env, BATCH)
     return timed(lambda: agents.update_tensors(*data), updates, repeats)
+
+
+def autograd_cell(n_agents: int, updates: int, repeats: int) -> dict:
+    """The same losses (``safe_marl.algorithms.update``) through autograd: the hand-written backward's baseline."""
+    env = ReachEnv(n_agents=n_agents, num_envs=1, seed=0)
+    agents = DDPGAgents(env, DDPGSettings(batch_size=BATCH))
+    actor, critic = agents._actor_params, agents._critic_params
+    mask = agents.critic.module.block_mask
+    actor_opt = torch.optim.Adam(actor, lr=1e-3, fused=True)
+    critic_opt = torch.optim.Adam(critic, lr=1e-3, fused=True)
+    obs, action, reward, next_obs, terminated = make_batch(env, BATCH)
+
+    def step():
+        for p in actor + critic:
+            p.grad = None
+        target = td_target(agents.actor_target.flat_params(), agents.critic_target.flat_params(), reward, next_obs,
+                           terminated, 0.99, False)
+        critic_loss(critic, mask, obs, action, target, "smooth_l1", False).sum().backward()
+        critic_opt.step()
+        actor_loss(actor, [p.detach() for p in critic], obs, action, False).sum().backward()
+        actor_opt.step()
+        polyak_update(agents._targets, agents._online, 0.995)
+
+    return timed(step, updates, repeats)
 
 
 def ddpgloss_cell(n_agents: int, updates: int, repeats: int) -> dict:
@@ -96,16 +121,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, default=Path("bench_results/bench_update.json"))
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    updates, repeats = (20, 3) if args.quick else (100, 7)
+    updates, repeats = (20, 3) if args.quick else (50, 5)
     rows = []
-    print(f"{'impl':<24}{'algo':<8}{'order':<14}{'N':>3}{'ms med':>9}{'ms min':>9}{'cpu ms':>9}")
+    print(f"{'impl':<28}{'algo':<8}{'order':<14}{'N':>3}{'ms med':>9}{'ms min':>9}{'cpu ms':>9}")
 
     def record(impl, algo, order, n, cell):
         rows.append({"impl": impl, "algo": algo, "update_order": order, "n_agents": n, **cell})
-        print(f"{impl:<24}{algo:<8}{order:<14}{n:>3}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
+        print(f"{impl:<28}{algo:<8}{order:<14}{n:>3}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
               f"{cell['cpu_ms_median']:>9.2f}", flush=True)
 
     record("torchrl_ddpgloss", "iddpg", "simultaneous", 2, ddpgloss_cell(2, updates, repeats))
+    record("autograd_fused", "iddpg", "critic_first", 2, autograd_cell(2, updates, repeats))
     for n in (2, 4, 8):
         for algo in ("iddpg", "maddpg"):
             for order in ("critic_first", "simultaneous"):

@@ -14,7 +14,7 @@ from torch import nn
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_marl.algorithms import Actor, Critic, DDPGAgents, DDPGSettings, KeyModule
-from safe_marl.algorithms.update import actor_loss, td_target
+from safe_marl.algorithms.update import actor_loss, critic_loss, td_target
 from safe_marl.envs import ReachEnv
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -243,6 +243,29 @@ def test_actor_loss_of_agent_i_has_zero_gradient_on_agent_j(centralised):
             assert (norm > 0) if i == j else (norm == 0), (i, j, float(norm))
 
 
+@pytest.mark.parametrize("centralised", [False, True])
+@pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
+def test_hand_written_backward_equals_autograd_critic_first(centralised, loss_function):
+    """The update's gradients are autograd's on the loss definitions; the actor's on the updated critic."""
+    env, a = make(centralised=centralised, loss_function=loss_function)
+    warm(a, env)
+    _, b = make(centralised=centralised, loss_function=loss_function)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    obs, action, reward, next_obs, terminated = data = batch(env, seed=17)
+    a.update_tensors(*data)
+    critic = [p.detach().clone().requires_grad_() for p in b._critic_params]
+    target = td_target(b.actor_target.flat_params(), b.critic_target.flat_params(), reward, next_obs, terminated,
+                       b.settings.gamma, centralised)
+    value = critic_loss(critic, b.critic.module.block_mask, obs, action, target, loss_function, centralised)
+    for got, ref in zip(a._critic_grads, torch.autograd.grad(value.sum(), critic)):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7)
+    actor = [p.detach().clone().requires_grad_() for p in b._actor_params]
+    updated_critic = [p.detach() for p in a._critic_params]
+    for got, ref in zip(a._actor_grads, torch.autograd.grad(actor_loss(actor, updated_critic, obs, action,
+                                                                       centralised).sum(), actor)):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7)
+
+
 @pytest.mark.parametrize("order", ["critic_first", "simultaneous"])
 def test_update_order_decides_which_critic_the_actor_loss_reads(order):
     env, agents = make(update_order=order)
@@ -261,7 +284,8 @@ def test_independent_agents_read_only_their_own_rows():
     """Per-agent replay: replacing agent 1's rows by other transitions leaves agent 0's update unchanged."""
     env, a = make()
     warm(a, env)
-    b = copy.deepcopy(a)
+    _, b = make()
+    b.load_state_dict(copy.deepcopy(a.state_dict()))  # a copy: Adam's load keeps the moment tensors it is given
     data, other = batch(env, seed=13), batch(env, seed=14)
     mixed = [torch.stack((x[:, 0], y[:, 1]), dim=1) for x, y in zip(data, other)]
     la, lb = a.update_tensors(*data), b.update_tensors(*mixed)
@@ -283,6 +307,12 @@ def test_state_dict_resumes_bit_identically(tmp_path):
         assert all(torch.equal(x, y) for x, y in zip(la, lb))
     for x, y in zip(a.state_dict()["critic"].values(), b.state_dict()["critic"].values()):
         assert torch.equal(x, y)
+
+
+def test_deepcopy_is_refused_with_the_way_out():
+    _, agents = make()
+    with pytest.raises(TypeError, match="load_state_dict"):
+        copy.deepcopy(agents)
 
 
 def test_same_seed_same_update_and_update_reads_the_td():
@@ -377,3 +407,27 @@ def test_algo_yaml_defaults_match_the_library(algo):
             assert (list(got) if isinstance(got, (list, tuple)) else got) == (
                 list(want) if isinstance(want, (list, tuple)) else want), name
     assert settings.centralised == (algo == "maddpg")
+
+
+def test_protocol_switches_run_through_the_trainer(tmp_path):
+    """The code-protocol learner switches compose, and the direct start keeps the collector's keys stable."""
+    import importlib.util
+
+    from safe_marl.algorithms import DirectStart
+    from safe_marl.training import read_metrics
+
+    spec = importlib.util.spec_from_file_location("train_script", CONF.parent / "scripts" / "train.py")
+    train_script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train_script)
+    overrides = ["safety=rsgsm", "algo.random_start=direct", "algo.init=thesis_code", "algo.update_order=simultaneous",
+                 "train.epochs=1", "train.steps_per_epoch=200", "train.eval_steps=30", "train.eval_envs=2",
+                 "algo.start_steps=80", "algo.update_after=60", "algo.batch_size=32", "algo.buffer_size=1000",
+                 "train.log_every=50", "env.num_envs=4", "env.max_steps=25", "logger=none", "progress=false",
+                 "safety.pretrain.epochs=1", "safety.pretrain.steps_per_epoch=200", "safety.pretrain.eval_steps=50"]
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    _, trainer = train_script.train(cfg, tmp_path, "switches")
+    assert isinstance(trainer.policy[-1], DirectStart) and trainer.counters["updates"] > 0
+    records = read_metrics(tmp_path)
+    rates = [r["safety/correction_rate"] for r in records if "safety/correction_rate" in r]
+    assert rates and rates[0] == 0  # the first window is all direct random steps: nothing was corrected

@@ -10,10 +10,11 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
 from torchrl.modules import AdditiveGaussianModule
 
+from safe_marl.algorithms import backprop
 from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
 from safe_marl.algorithms.nets import Actor, Critic
 from safe_marl.algorithms.settings import DDPGSettings
-from safe_marl.algorithms.update import actor_loss, critic_loss, polyak_update, td_target
+from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
 from safe_marl.envs import ReachEnv
 
 OBSERVATION = (AGENTS, "observation")
@@ -24,12 +25,11 @@ class DDPGAgents:
 
     Every network holds one weight set per agent stacked on a leading agent dimension
     (:mod:`~safe_marl.algorithms.nets`); one update runs the losses of :mod:`~safe_marl.algorithms.update` for
-    all agents with a handful of batched matmuls, one backward per loss, one fused Adam step per network kind
-    and one foreach polyak step. The actor loss reads gradient-free aliases of the critic weights (no critic
-    weight gradients are computed in the actor step).
+    all agents with a few batched matmuls and their hand-written backward (:mod:`~safe_marl.algorithms.backprop`;
+    no critic weight gradients in the actor step), one fused Adam step per network and one polyak step.
 
     ``update_order``: ``critic_first`` steps the critic, then takes the actor loss on the updated critic;
-    ``simultaneous`` takes both on the pre-update critic (one backward of their sum), as TorchRL's ``DDPGLoss``.
+    ``simultaneous`` takes both on the pre-update critic, as TorchRL's ``DDPGLoss``.
 
     Args:
         env: the env (for the specs).
@@ -48,12 +48,19 @@ class DDPGAgents:
         self.critic = KeyModule(critic, [OBSERVATION, ACTION], (AGENTS, "state_action_value"))
         self.actor_target = copy.deepcopy(actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(critic).requires_grad_(False)
+        # Each network's parameters (and gradients) are views of one flat buffer: Adam and the polyak step run
+        # one kernel per network instead of one per tensor.
+        self._online = [actor.share_buffer_(), critic.share_buffer_()]
+        self._targets = [self.actor_target.share_buffer_(), self.critic_target.share_buffer_()]
         self._actor_params, self._critic_params = actor.flat_params(), critic.flat_params()
-        self._targets = self.actor_target.flat_params() + self.critic_target.flat_params()
-        self._online = self._actor_params + self._critic_params
-        # fused: one C++ loop over all of a network's tensors (faster than foreach here; scripts/bench_update.py)
-        self.actor_optimiser = torch.optim.Adam(self._actor_params, lr=s.actor_lr, fused=True)
-        self.critic_optimiser = torch.optim.Adam(self._critic_params, lr=s.critic_lr, fused=True)
+        self._grads = [torch.zeros_like(flat) for flat in self._online]
+        self._actor_grads = _views(self._grads[0], self._actor_params)
+        self._critic_grads = _views(self._grads[1], self._critic_params)
+        for p, g in zip(self._actor_params + self._critic_params, self._actor_grads + self._critic_grads):
+            p.grad = g  # so that the modules show the last update's gradients
+        # fused: one C++ kernel for the whole buffer (faster than foreach here; scripts/bench_update.py)
+        self.actor_optimiser = torch.optim.Adam([self._online[0]], lr=s.actor_lr, fused=True)
+        self.critic_optimiser = torch.optim.Adam([self._online[1]], lr=s.critic_lr, fused=True)
         self.start = UniformStart(self.actor)
         spec = env.full_action_spec_unbatched[ACTION]
         self.noise = AdditiveGaussianModule(spec=spec, sigma_init=s.noise_std, sigma_end=s.noise_std,
@@ -84,9 +91,13 @@ class DDPGAgents:
                                    batch.get(("next", AGENTS, "observation")),
                                    batch.get(("next", AGENTS, "terminated")))
 
+    @torch.no_grad()
     def update_tensors(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor,
                        terminated: Tensor) -> tuple[Tensor, Tensor]:
         """One DDPG step for every agent, then the soft target update.
+
+        The gradients are those of :func:`~safe_marl.algorithms.update.critic_loss` and
+        :func:`~safe_marl.algorithms.update.actor_loss`, computed by :mod:`~safe_marl.algorithms.backprop`.
 
         Args:
             obs, next_obs: ``(M, N, obs_dim)``; action: ``(M, N, act_dim)``; reward: ``(M, N, 1)``;
@@ -94,31 +105,44 @@ class DDPGAgents:
                 ``j``'s (per-agent replay) unless the critic is centralised.
 
         Returns:
-            actor and critic losses per agent, ``(N,)`` each (detached; the actor's is on the critic it read).
+            actor and critic losses per agent, ``(N,)`` each (the actor's on the critic it read).
         """
-        s = self.settings
-        # the actor loss reads the critic through detached views: same storage, no critic weight gradients
-        frozen = [p.detach() for p in self._critic_params]
-        target = td_target(self._targets[: len(self._actor_params)], self._targets[len(self._actor_params):],
-                           reward, next_obs, terminated, s.gamma, s.centralised)
-        value = critic_loss(self._critic_params, self.critic.module.block_mask, obs, action, target, s.loss_function,
-                            s.centralised)
-        self.critic_optimiser.zero_grad(set_to_none=True)
-        self.actor_optimiser.zero_grad(set_to_none=True)
+        s, critic, actor = self.settings, self._critic_params, self._actor_params
+        n, m, act_dim = action.shape[1], action.shape[0], action.shape[2]
+        self._online[0].grad, self._online[1].grad = self._grads
+        target = td_target(self.actor_target.flat_params(), self.critic_target.flat_params(), reward, next_obs,
+                           terminated, s.gamma, s.centralised)
+        # critic: L_i = mean_batch loss(Q_i(x, a), y_i)
+        acts = backprop.forward(critic, critic_inputs(obs, action.transpose(0, 1), s.centralised), tanh_out=False)
+        q = acts[-1]
+        value = DISTANCES[s.loss_function](q, target, reduction="none").mean((1, 2))
+        dq = q - target
+        dq = dq.clamp_(-1.0, 1.0).div_(m) if s.loss_function == "smooth_l1" else dq.mul_(2.0 / m)
+        backprop.backward(critic, acts, dq, out=self._critic_grads)
+        self._critic_grads[0].mul_(self.critic.module.block_mask)  # the two branches stay separate
         if s.update_order == "critic_first":
-            value.sum().backward()
             self.critic_optimiser.step()
-            actor = actor_loss(self._actor_params, frozen, obs, action, s.centralised)
-            actor.sum().backward()
-        else:
-            actor = actor_loss(self._actor_params, frozen, obs, action, s.centralised)
-            (actor.sum() + value.sum()).backward()
+        # actor: J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i)); no critic weight gradients
+        actor_acts = backprop.forward(actor, obs.transpose(0, 1), tanh_out=True)
+        mu = actor_acts[-1]
+        critic_acts = backprop.forward(critic, own_action_inputs(obs, action, mu, s.centralised), tanh_out=False)
+        actor_value = critic_acts[-1].mean((1, 2)).neg_()
+        dq = torch.full_like(critic_acts[-1], -1.0 / m)
+        da = backprop.backward(critic, critic_acts, dq, input_rows=slice(self.critic.module.obs_in, None))
+        if s.centralised:  # critic i's gradient on its own action slot i
+            da = torch.diagonal(da.view(n, m, n, act_dim), dim1=0, dim2=2).permute(2, 0, 1)
+        backprop.backward(actor, actor_acts, torch.ops.aten.tanh_backward(da, mu), out=self._actor_grads)
+        if s.update_order == "simultaneous":
             self.critic_optimiser.step()
         self.actor_optimiser.step()
         polyak_update(self._targets, self._online, s.polyak)
-        return actor.detach(), value.detach()
+        return actor_value, value
 
     # ------------------------------------------------------------------------------------------- checkpoints
+    def __deepcopy__(self, memo):
+        raise TypeError("DDPGAgents cannot be deep-copied (its parameters are views of one buffer per network, "
+                        "which a copy would split); build another and load_state_dict(agents.state_dict())")
+
     def state_dict(self) -> dict:
         return {"actor": self.actor.module.state_dict(), "critic": self.critic.module.state_dict(),
                 "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
@@ -133,3 +157,12 @@ class DDPGAgents:
         self.critic_target.load_state_dict(state["critic_target"])
         self.actor_optimiser.load_state_dict(state["actor_optimiser"])
         self.critic_optimiser.load_state_dict(state["critic_optimiser"])
+
+
+def _views(buffer: Tensor, like: list[Tensor]) -> list[Tensor]:
+    """Consecutive views of ``buffer`` shaped like ``like``."""
+    views, offset = [], 0
+    for t in like:
+        views.append(buffer[offset: offset + t.numel()].view_as(t))
+        offset += t.numel()
+    return views

@@ -87,6 +87,21 @@ def _flat(layers: Sequence[nn.Module]) -> list[Tensor]:
     return [t for layer in layers for t in (layer.weight, layer.bias)]
 
 
+def _share_buffer(layers: Sequence[nn.Module], buffer: Tensor | None) -> Tensor:
+    """Rebind every layer's weight and bias to views of one contiguous buffer (their values copied into it)."""
+    tensors = _flat(layers)
+    if buffer is None:
+        buffer = torch.cat([t.detach().reshape(-1) for t in tensors])
+    offset = 0
+    for layer in layers:
+        for name in ("weight", "bias"):
+            old = getattr(layer, name)
+            view = buffer[offset: offset + old.numel()].view_as(old)
+            setattr(layer, name, nn.Parameter(view, requires_grad=old.requires_grad))
+            offset += old.numel()
+    return buffer
+
+
 def actor_forward(params: Sequence[Tensor], obs: Tensor) -> Tensor:
     """``tanh(MLP(obs))`` with ReLU hidden layers: agent-major ``(N, M, obs_dim) -> (N, M, act_dim)``."""
     x, last = obs, len(params) // 2 - 1
@@ -126,6 +141,13 @@ class Actor(nn.Module):
     def flat_params(self) -> list[Tensor]:
         """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`actor_forward` reads."""
         return _flat(self.layers)
+
+    def share_buffer_(self, buffer: Tensor | None = None) -> Tensor:
+        """Make the parameters views of one flat buffer (returned; ``buffer`` to adopt another one's values).
+
+        One tensor per network lets Adam and the polyak step run one kernel each. Call it after ``.to()``.
+        """
+        return _share_buffer(self.layers, buffer)
 
     def forward(self, observation: Tensor) -> Tensor:
         out = actor_forward(self.flat_params(), to_agent_major(observation))
@@ -176,6 +198,10 @@ class Critic(nn.Module):
     def flat_params(self) -> list[Tensor]:
         """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`critic_forward` reads."""
         return _flat([self.branches, *self.head])
+
+    def share_buffer_(self, buffer: Tensor | None = None) -> Tensor:
+        """As :meth:`Actor.share_buffer_`."""
+        return _share_buffer([self.branches, *self.head], buffer)
 
     def branch_weights(self) -> tuple[Tensor, Tensor]:
         """The observation branch's ``(N, obs_in, obs_hidden)`` and the action branch's ``(N, act_in, act_hidden)``."""

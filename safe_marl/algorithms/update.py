@@ -11,8 +11,12 @@ gives each agent's parameters exactly its own gradient. With agent ``i``'s rows 
 
 Here ``x`` is ``o_i`` (independent) or every agent's observation (centralised). Independent learners never mix
 agents' rows, so each agent's row may come from another transition (per-agent replay); the centralised critic
-reads a joint transition. The actor loss is taken through gradient-free aliases of the critic weights
-(``critic_frozen``), so its backward computes no critic weight gradients.
+reads a joint transition.
+
+The losses here are differentiable (autograd) and define the update: :class:`~safe_marl.algorithms.DDPGAgents`
+computes their gradients with the hand-written passes of :mod:`~safe_marl.algorithms.backprop`, and the tests
+hold the two equal. Pass :func:`actor_loss` detached critic weights (``critic_frozen``) so that its backward
+computes no critic weight gradients.
 """
 
 from __future__ import annotations
