@@ -4,10 +4,11 @@
     python scripts/bench_update.py --quick    # fewer repeats, for a smoke run
 
 Rows: iddpg and maddpg, update_order critic_first and simultaneous, N = 2, 4, 8 agents, with the fused update
-(hand-written backward, Adam fused=True: the default) and, for N = 2, Adam foreach=True beside it. The reference row is the former
-implementation on the same machine and batch: TorchRL's DDPGLoss + SoftUpdate + foreach Adam (iddpg,
-simultaneous, which is what DDPGLoss computes); ``autograd_fused`` is the same stacked losses through autograd. Each cell: median and min over repeats of wall ms per update,
-and the thread's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
+(hand-written backward, Adam fused=True: the default) and, for N = 2, Adam foreach=True beside it. The
+reference rows, on the same machine and batch: ``torchrl_ddpgloss`` is the former implementation (TorchRL's
+DDPGLoss + SoftUpdate + foreach Adam; iddpg, simultaneous, which is what DDPGLoss computes) and
+``autograd_fused`` the same stacked losses through autograd. Each cell: median and min over repeats of wall ms
+per update, and the thread's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
 """
 
 from __future__ import annotations
@@ -136,7 +137,8 @@ def main(argv: list[str] | None = None) -> dict:
         for algo in ("iddpg", "maddpg"):
             for order in ("critic_first", "simultaneous"):
                 for adam in ("fused", "foreach") if n == 2 else ("fused",):
-                    record(f"fused_update/adam_{adam}", algo, order, n, fused_cell(n, algo, order, adam, updates, repeats))
+                    cell = fused_cell(n, algo, order, adam, updates, repeats)
+                    record(f"fused_update/adam_{adam}", algo, order, n, cell)
     default = next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2
                    and r["algo"] == "iddpg" and r["update_order"] == "critic_first")
     reference = rows[0]

@@ -32,7 +32,8 @@ class LoopActor(nn.Module):
         for i in range(stacked.layers[0].weight.shape[0]):
             layers = []
             for k, layer in enumerate(stacked.layers):
-                layers += [_linear(layer.weight[i], layer.bias[i]), nn.ReLU() if k < len(stacked.layers) - 1 else nn.Tanh()]
+                last = k == len(stacked.layers) - 1
+                layers += [_linear(layer.weight[i], layer.bias[i]), nn.Tanh() if last else nn.ReLU()]
             self.nets.append(nn.Sequential(*layers))
 
     def forward(self, obs):
@@ -79,8 +80,8 @@ def stacked_grads(module):
 def loop_actor_grads(loop: LoopActor):
     """The per-agent gradients restacked in the stacked layout ``(N, in, out)``, ``(N, 1, out)``."""
     linears = [[m for m in net if isinstance(m, nn.Linear)] for net in loop.nets]
-    return [g for k in range(len(linears[0])) for g in (
-        torch.stack([lin[k].weight.grad.T for lin in linears]), torch.stack([lin[k].bias.grad[None] for lin in linears]))]
+    return [g for k in range(len(linears[0])) for g in (torch.stack([lin[k].weight.grad.T for lin in linears]),
+                                                        torch.stack([lin[k].bias.grad[None] for lin in linears]))]
 
 
 def loop_critic_grads(loop: LoopCritic, stacked: Critic):
@@ -158,7 +159,8 @@ def test_iddpg_equals_torchrl_ddpgloss():
     loss.set_keys(reward=(AGENTS, "reward"), done=(AGENTS, "done"), terminated=(AGENTS, "terminated"),
                   state_action_value=(AGENTS, "state_action_value"))
     loss.make_value_estimator(ValueEstimators.TD0, gamma=agents.settings.gamma)
-    targets = (KeyModule(LoopActor(agents.actor_target), [], ACTION), KeyModule(LoopCritic(agents.critic_target), [], ACTION))
+    targets = (KeyModule(LoopActor(agents.actor_target), [], ACTION),
+               KeyModule(LoopCritic(agents.critic_target), [], ACTION))
     loss.target_actor_network_params.update_(TensorDict.from_module(targets[0]))
     loss.target_value_network_params.update_(TensorDict.from_module(targets[1]))
     data = batch(env, seed=7)

@@ -18,7 +18,7 @@ start_steps: 500           # first env steps with uniform random actions (see ra
 update_after: 2000         # updates start once the buffer holds this many transitions
 updates_per_episode: 10    # thesis schedule: after each finished episode, min(length, 10) updates per agent
 utd_ratio: null            # set (e.g. 0.1) to replace the thesis schedule by updates per collected transition
-update_order: critic_first # critic_first: actor loss on the just-updated critic (original code) | simultaneous: both on the old critic (TorchRL DDPGLoss)
-init: default              # default (DDPG paper) | thesis_code: the original code's odd init, on purpose (DESIGN §6 row 9)
-random_start: through_policy  # through_policy: start actions pass noise and safety layer | direct: executed as drawn (§6 row 12)
-replay: shared             # shared: one joint transition per sample | per_agent: each agent samples its own (§6 row 14; iddpg only)
+update_order: critic_first # critic_first: actor loss on the updated critic (original code) | simultaneous (DDPGLoss)
+init: default              # default (DDPG paper) | thesis_code: the original code's odd init, on purpose (§6 row 9)
+random_start: through_policy  # through_policy: via noise and safety layer | direct: executed as drawn (§6 row 12)
+replay: shared             # shared: joint transitions | per_agent: each agent samples its own (§6 row 14; iddpg)

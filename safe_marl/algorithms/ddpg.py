@@ -150,6 +150,9 @@ class DDPGAgents:
                 "critic_optimiser": self.critic_optimiser.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
+        if "actor" not in state:
+            raise ValueError("this checkpoint's learner state predates the fused update (it holds a DDPGLoss "
+                             f"state: keys {sorted(state)}); it cannot be resumed by this version")
         # in place (copy_), so the optimisers keep pointing at the live weights
         self.actor.module.load_state_dict(state["actor"])
         self.critic.module.load_state_dict(state["critic"])

@@ -209,10 +209,10 @@ class Critic(nn.Module):
         return w[:, : self.obs_in, : self.obs_hidden], w[:, self.obs_in:, self.obs_hidden:]
 
     def inputs(self, observation: Tensor, action: Tensor) -> Tensor:
-        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (N, M, obs_in + act_in)``, what :func:`critic_forward` reads."""
+        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (N, M, obs_in + act_in)`` for :func:`critic_forward`."""
         if self.centralised:
-            joint = torch.cat((observation.flatten(-2), action.flatten(-2)), dim=-1).reshape(-1, 1, self.obs_in + self.act_in)
-            return joint.transpose(0, 1).expand(self.n_agents, -1, -1)
+            joint = torch.cat((observation.flatten(-2), action.flatten(-2)), dim=-1)
+            return joint.reshape(1, -1, self.obs_in + self.act_in).expand(self.n_agents, -1, -1)
         return to_agent_major(torch.cat((observation, action), dim=-1))
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
