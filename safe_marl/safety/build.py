@@ -80,8 +80,8 @@ def build_safety_layer(
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
     # The bounds the env executes: (-1, 1) when it clips. An unclipped env executes any finite action, but the
     # exact and joint solvers need finite bounds: they get +-UNCLIPPED_BOUND, far beyond any correction they make.
-    low, high = (max(bound, -UNCLIPPED_BOUND) if i == 0 else min(bound, UNCLIPPED_BOUND)
-                 for i, bound in enumerate(env.action_bounds))
+    low, high = env.action_bounds
+    low, high = max(low, -UNCLIPPED_BOUND), min(high, UNCLIPPED_BOUND)
     if signal_model == "analytic":
         analytic = AnalyticSignalModel(kind, env.n_agents, env.params.dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
