@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ from tqdm.auto import tqdm
 from safe_marl.algorithms import DDPGAgents, DDPGSettings
 from safe_marl.cli import user_errors_exit
 from safe_marl.envs import ReachEnv
+from safe_marl.envs.params import ArenaParams
 from safe_marl.safety import PretrainSettings, build_safety_layer
 from safe_marl.training.checkpoint import SETTINGS_FILE, read_checkpoint
 
@@ -28,9 +30,12 @@ FORMATS = (".gif", ".mp4")
 _PRETRAIN_ONLY = ("pretrain", "checkpoint", "finetune", "save_to")
 
 
-def _known(fn, kwargs: dict, what: str) -> dict:
-    """``kwargs`` if ``fn`` takes every one of them; a recorded setting it does not know is refused, not run."""
-    allowed = [p for p in inspect.signature(fn).parameters if p not in ("self", "env")]
+def _known(fn, kwargs: dict, what: str, extra: tuple[str, ...] = ()) -> dict:
+    """``kwargs`` if ``fn`` takes every one of them (named parameters, or ``extra`` for its ``**kwargs``); a
+    recorded setting it does not know is refused, not run."""
+    parameters = inspect.signature(fn).parameters.values()
+    allowed = [p.name for p in parameters if p.name not in ("self", "env") and p.kind != p.VAR_KEYWORD]
+    allowed += [name for name in extra if name not in allowed]
     unknown = sorted(set(kwargs) - set(allowed))
     if unknown:
         raise ValueError(f"run settings: unknown {what} setting(s) {', '.join(map(repr, unknown))}; allowed: "
@@ -54,7 +59,8 @@ def load_policy(checkpoint_path: Path, seed: int, size: int):
         algo_kwargs, safety_kwargs = dict(config["algo"]), dict(config["safety"])
     except (KeyError, TypeError) as exc:
         raise ValueError(f"run settings of {str(checkpoint.directory)!r} lack env/algo/safety ({exc})") from None
-    env = ReachEnv(**_known(ReachEnv.__init__, env_kwargs, "env"))
+    arena = tuple(f.name for f in dataclasses.fields(ArenaParams))  # ReachEnv takes these as **arena
+    env = ReachEnv(**_known(ReachEnv.__init__, env_kwargs, "env", extra=arena))
     agents = DDPGAgents(env, DDPGSettings(**_known(DDPGSettings, algo_kwargs, "algo")))
     layer_kwargs = {k: v for k, v in safety_kwargs.items() if k not in _PRETRAIN_ONLY}
     safety, _ = build_safety_layer(env, **_known(build_safety_layer, layer_kwargs, "safety"),
