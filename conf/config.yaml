@@ -31,9 +31,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null}}__${hydra:runtime.choices.algo}__${seed}
+    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
   sweep:
     dir: multirun/${experiment}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null}}__${hydra:runtime.choices.algo}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
   job:
     chdir: false

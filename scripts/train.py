@@ -29,6 +29,7 @@ from safe_marl.safety import PretrainSettings
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings, make_logger
 from safe_marl.training.checkpoint import SETTINGS_FILE, Checkpoint, read_checkpoint
 from safe_marl.training.logging import METRICS_FILE, check_logger
+from safe_marl.report.protocols import FAMILIES
 from safe_marl.training.records import plain_settings, resume_mismatches, setting_name, write_json_atomic
 from safe_marl.validation import require_int
 
@@ -76,10 +77,14 @@ def run_info(cfg: DictConfig, settings: dict) -> dict:
     """``run.json``: what the report groups runs by (setting, seed, agents) and every recorded setting."""
     chosen = choices(cfg)
     solver, iterations = cfg.safety.get("solver"), cfg.safety.get("iterations")
-    setting = setting_name(chosen["safety"], solver, iterations) if cfg.safety.model != "none" else chosen["safety"]
+    signal_model = cfg.safety.get("signal_model")
+    setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
+               else chosen["safety"])
+    protocol = {family: chosen.get(f"protocol/{family}", "text") for family in FAMILIES}
     return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}__{cfg.seed}", "experiment": cfg.experiment,
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
-            "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations, "config": settings,
+            "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
+            "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
             # what `resume=` puts back in front of the resuming command line
             "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []}
 

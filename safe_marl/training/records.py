@@ -49,12 +49,13 @@ def resume_mismatches(recorded: dict, current: dict, may_change: tuple[str, ...]
             if not free(k) and old.get(k, unset) != new.get(k, unset)]
 
 
-def setting_name(preset: str, solver: str | None = None, iterations: int | None = None) -> str:
+def setting_name(preset: str, solver: str | None = None, iterations: int | None = None,
+                 signal_model: str | None = None) -> str:
     """A safety preset's name, plus the solver / iterations when they differ from what the name implies.
 
     Preset names imply their values: ``rgsm3`` is 3 iterations, ``*_exact`` the exact solver, any other name
     ``closed_form`` and 1 iteration. So ``rgsm`` with ``iterations=3 solver=exact`` is ``rgsm-exact-it3``,
-    while the preset ``rgsm3`` stays ``rgsm3``.
+    while the preset ``rgsm3`` stays ``rgsm3``. The analytic signal model adds ``-analytic`` (``joint-analytic``).
     """
     match = re.fullmatch(r"(.*?)(\d*)(?:_(exact|closed_form))?", preset)
     implied_iterations = int(match.group(2)) if match.group(2) else 1
@@ -64,6 +65,8 @@ def setting_name(preset: str, solver: str | None = None, iterations: int | None 
         name += f"-{solver}"
     if iterations is not None and int(iterations) != implied_iterations:
         name += f"-it{int(iterations)}"
+    if signal_model == "analytic":
+        name += "-analytic"
     return name
 
 
