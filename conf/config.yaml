@@ -22,6 +22,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
   eval_envs: 5
   checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
   log_every: 1000         # frames between two train-metric records
+  stagger: true           # cut the batched envs' first episodes at evenly spaced lengths (false: lockstep start)
+  store_post_step_positions: false  # true: the thesis code's stored observation, positions after the step (DESIGN §6 row 8)
+  eval_after_last: true   # false: the thesis code's protocol, no evaluation after the last epoch (row 15)
 
 rollout:
   steps: 1200          # scripts/rollout.py: env steps of the random-policy rollout

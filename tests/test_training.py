@@ -87,16 +87,16 @@ def test_tiny_run(safety, algo, agents, tmp_path):
     losses = [r[k] for r in records for k in r if "_loss/" in k]
     assert losses and all(math.isfinite(v) for v in losses)
     assert trainer.counters["updates"] > 0 and trainer.counters["frames"] == 400
-    batch = trainer.last_batch
+    step = trainer.last_step
     if safety != "none":
         # the stored (executed) action is the layer's corrected one, not the proposal
-        layer_out = trainer.safety(batch.select(("agents", "action_proposed"), ("agents", "state"),
-                                                ("agents", "constraint")).rename_key_(("agents", "action_proposed"),
-                                                                                      ("agents", "action")))
-        torch.testing.assert_close(batch["agents", "action"], layer_out["agents", "action"])
-    live = ~batch["next", "done"].squeeze(-1)
-    moved = (batch["next", "agents", "state"][..., :2] - batch["agents", "state"][..., :2]) / 0.01
-    torch.testing.assert_close(moved[live], batch["agents", "action"][live].clamp(-1, 1), atol=1e-4, rtol=0)
+        corrected, _, _ = trainer.safety.correct(step.proposal, step.state, step.constraint)
+        torch.testing.assert_close(step.action, corrected)
+        stored = trainer.buffer.data["action"][(trainer.buffer.cursor - 4) % trainer.buffer.capacity:][:4]
+        torch.testing.assert_close(stored, step.action)
+    live = ~step.done.squeeze(-1)
+    moved = (step.next_observation[..., :2] - step.observation[..., :2]) / 0.01
+    torch.testing.assert_close(moved[live], step.action[live].clamp(-1, 1), atol=1e-4, rtol=0)
 
 
 def _comparable(records):

@@ -1,43 +1,54 @@
-"""Running per-env episode statistics from collected batches."""
+"""Running per-env episode statistics, fed one env step of the batch at a time."""
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from torch import Tensor
 
 
 class EpisodeTracker:
-    """Accumulates returns and lengths of the episodes running in ``B`` envs across collector batches.
+    """Accumulates returns and lengths (and optionally a per-step quantity) of the episodes running in ``B`` envs.
 
     Args:
         num_envs: ``B``; n_agents: ``N``; device: where the running sums live.
+        track_extra: also sum a per-agent quantity per episode (e.g. ``mean_d |a_d|``) and return its
+            per-episode mean.
     """
 
-    def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu"):
+    def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu", track_extra: bool = False):
         self.returns = torch.zeros(num_envs, n_agents, device=device)
         self.lengths = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self.extra = torch.zeros(num_envs, n_agents, device=device) if track_extra else None
+        self._none = (self.returns[:0].clone(), self.lengths[:0].clone(), self.returns[:0].clone())
 
-    def update(self, batch: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """Feed a batch ``(B, T)``; return the finished episodes' returns ``(E, N)`` and lengths ``(E,)``."""
-        reward = batch["next", "agents", "reward"].squeeze(-1)  # (B, T, N)
-        done = batch["next", "done"].squeeze(-1)  # (B, T)
-        finished_returns, finished_lengths = [], []
-        for t in range(done.shape[1]):  # T steps per batch (usually 1): the envs are vectorised
-            self.returns += reward[:, t]
-            self.lengths += 1
-            ended = done[:, t]
-            if ended.any():
-                finished_returns.append(self.returns[ended])
-                finished_lengths.append(self.lengths[ended])
-                self.returns[ended] = 0.0
-                self.lengths[ended] = 0
-        if not finished_returns:
-            return self.returns.new_zeros(0, self.returns.shape[1]), self.lengths.new_zeros(0)
-        return torch.cat(finished_returns), torch.cat(finished_lengths)
+    def step(self, reward: Tensor, done: Tensor, extra: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Add one step: ``reward`` ``(B, N)``, ``done`` ``(B,)`` bool, ``extra`` ``(B, N)`` (with ``track_extra``).
+
+        Returns:
+            the episodes that ended at this step: returns ``(E, N)``, lengths ``(E,)`` and the per-episode mean
+            of ``extra`` ``(E, N)`` (empty without ``track_extra``).
+        """
+        self.returns += reward
+        self.lengths += 1
+        if self.extra is not None:
+            self.extra += extra
+        if not done.any():
+            return self._none
+        returns, lengths = self.returns[done], self.lengths[done]
+        means = self.extra[done] / lengths.unsqueeze(-1) if self.extra is not None else self._none[2]
+        self.returns[done] = 0.0
+        self.lengths[done] = 0
+        if self.extra is not None:
+            self.extra[done] = 0.0
+        return returns, lengths, means
 
     def state_dict(self) -> dict[str, Tensor]:
-        return {"returns": self.returns.clone(), "lengths": self.lengths.clone()}
+        state = {"returns": self.returns.clone(), "lengths": self.lengths.clone()}
+        if self.extra is not None:
+            state["extra"] = self.extra.clone()
+        return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.returns, self.lengths = state["returns"].clone(), state["lengths"].clone()
+        if self.extra is not None:
+            self.extra = state["extra"].clone()

@@ -1,34 +1,60 @@
-"""Noise-free evaluation of a policy (the safety layer stays on)."""
+"""Noise-free evaluation of a policy on the lean step path (the safety layer stays on)."""
 
 from __future__ import annotations
 
-import torch
-from tensordict.nn import TensorDictModuleBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+import warnings
 
-from safe_marl.envs import ReachEnv
+import torch
+
 from safe_marl.training.episodes import EpisodeTracker
+from safe_marl.training.loop import StepPath
 
 
 @torch.no_grad()
-def evaluate(env: ReachEnv, policy: TensorDictModuleBase, steps: int, seed: int) -> dict[str, float]:
-    """Run ``policy`` deterministically for ``steps`` env steps (split over the env batch) from a fresh reset.
+def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
+    """Run ``path``'s policy deterministically for ``steps`` env steps (split over its env batch) from a fresh reset.
 
-    Returns ``eval/episode_reward/agent_i`` and ``eval/episode_length`` (means over finished episodes),
-    ``eval/action_magnitude/agent_i`` (mean ``||a||`` per step), ``eval/violations`` (agent-steps with a
-    violated signal per env step) and ``eval/failures`` (episodes ended by a hard failure).
+    Returns (means over the episodes that ended within the steps):
+
+    - ``eval/episode_reward/agent_i``, ``eval/episode_length``;
+    - ``eval/action_abs_mean/agent_i``: per episode the mean over its steps of ``mean_d |a_d|`` of the executed
+      (corrected) action, then the mean over episodes (the thesis code's metric, DESIGN §6 row 16);
+
+    and over every step: ``eval/action_magnitude/agent_i`` (mean ``||a||``), ``eval/violations`` (agent-steps with
+    a violated signal per env step) and ``eval/failures`` (episodes ended by a hard failure). When no episode
+    ends within ``steps`` the episode metrics are missing and a warning says why.
     """
+    env = path.env
+    B, N = env.num_envs, env.n_agents
     env.set_seed(seed)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        data = env.rollout(-(-steps // env.num_envs), policy, break_when_any_done=False)
-    returns, lengths = EpisodeTracker(env.num_envs, env.n_agents, env.device).update(data)
+    path.reset()
+    tracker = EpisodeTracker(B, N, env.device, track_extra=True)
+    returns, lengths, abs_means = [], [], []
+    norm, violating, failures = torch.zeros(N), torch.zeros(()), torch.zeros((), dtype=torch.long)
+    T = -(-steps // B)
+    for _ in range(T):
+        step = path.step(random=False, explore=False)
+        r, length, abs_mean = tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
+                                           step.action.abs().mean(-1))
+        if length.numel():
+            returns.append(r), lengths.append(length), abs_means.append(abs_mean)
+        norm += step.action.norm(dim=-1).sum(0)
+        violating += (step.cost > 0).sum()
+        failures += step.terminated.sum()
     out: dict[str, float] = {}
-    if lengths.numel():
-        out.update({f"eval/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(env.n_agents)})
+    if lengths:
+        returns, lengths, abs_means = torch.cat(returns), torch.cat(lengths), torch.cat(abs_means)
+        out.update({f"eval/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(N)})
         out["eval/episode_length"] = lengths.float().mean().item()
-    magnitude = data["agents", "action"].norm(dim=-1)  # (B, T, N)
-    out.update({f"eval/action_magnitude/agent_{i}": magnitude[..., i].mean().item() for i in range(env.n_agents)})
-    violating = (data["next", "agents", "cost"] > 0).squeeze(-1)
-    out["eval/violations"] = violating.sum().item() / data.numel()
-    out["eval/failures"] = float(data["next", "terminated"].sum().item())
+        out.update({f"eval/action_abs_mean/agent_{i}": abs_means[:, i].mean().item() for i in range(N)})
+    else:
+        warnings.warn(
+            f"train.eval_steps={steps} gives {T} steps in each of {B} eval envs and no evaluation episode ended "
+            f"(episodes last up to {env.params.max_steps} steps), so eval/episode_reward, eval/episode_length and "
+            f"eval/action_abs_mean are not logged; raise train.eval_steps to at least {env.params.max_steps * B}",
+            stacklevel=2,
+        )
+    out.update({f"eval/action_magnitude/agent_{i}": (norm[i] / (T * B)).item() for i in range(N)})
+    out["eval/violations"] = violating.item() / (T * B)
+    out["eval/failures"] = float(failures.item())
     return out

@@ -19,6 +19,13 @@ class TrainSettings:
         eval_envs: envs of the evaluation batch.
         checkpoint_every: write a checkpoint every this many epochs (and always after the last).
         log_every: frames between two train-metric records.
+        stagger: cut the batched envs' first episodes at evenly spaced lengths, so that their episodes (and the
+            updates the thesis schedule runs after each) do not all end on the same iteration (see
+            :mod:`safe_marl.training.loop`); ``False`` is the lockstep start of earlier versions.
+        store_post_step_positions: store the transition as the thesis's code did (DESIGN §6 row 8): the stored
+            observation's position dims hold the *post-step* positions (those of the next observation).
+        eval_after_last: evaluate after the last epoch too; ``False`` is the thesis code's protocol (after
+            epochs 1 to ``epochs - 1`` only, DESIGN §6 row 15).
     """
 
     epochs: int = 10
@@ -27,7 +34,13 @@ class TrainSettings:
     eval_envs: int = 5
     checkpoint_every: int = 1
     log_every: int = 1000
+    stagger: bool = True
+    store_post_step_positions: bool = False
+    eval_after_last: bool = True
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every"):
             require_int(f"train.{name}", getattr(self, name))
+        for name in ("stagger", "store_post_step_positions", "eval_after_last"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"train.{name} must be true or false, got {getattr(self, name)!r}")

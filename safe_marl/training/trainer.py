@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import torch
-from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.collectors import MultiSyncCollector
 from tqdm.auto import tqdm
 
 from safe_marl.algorithms.ddpg import DDPGAgents
@@ -18,15 +18,29 @@ from safe_marl.training.checkpoint import load_checkpoint, save_checkpoint
 from safe_marl.training.episodes import EpisodeTracker
 from safe_marl.training.evaluation import evaluate
 from safe_marl.training.logging import MetricsSink
+from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, updater_of
+from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.settings import TrainSettings
+from safe_marl.training.timing import PhaseTimes
 
 COLLECTORS = ("sync", "multisync")
-BUFFER_KEYS = [("agents", "observation"), ("agents", "action"), ("next", "agents", "observation"),
-               ("next", "agents", "reward"), ("next", "agents", "done"), ("next", "agents", "terminated")]
+
+
+def observation_position_index(env: ReachEnv) -> torch.Tensor:
+    """Dims of the observation that hold positions: the own ``x`` and each rival's ``x`` ``(2 N,)``."""
+    index = getattr(env, "observation_position_index", None)
+    if index is not None:
+        return torch.as_tensor(index, dtype=torch.long)
+    # the layout of geometry.observe: (x_i, v_i, (x_r, v_r) per rival, noisy x_T)
+    return torch.tensor([0, 1] + [d for j in range(env.n_agents - 1) for d in (4 + 4 * j, 5 + 4 * j)])
 
 
 class Trainer:
     """Runs ``settings.epochs`` epochs of the protocol for an agent group behind an optional safety layer.
+
+    ``collector="sync"`` steps the env batch in this process on the lean path of :mod:`safe_marl.training.loop`
+    (exact resume, staggered starts); ``"multisync"`` steps ``workers`` copies of it in worker processes through
+    TorchRL's ``MultiSyncCollector`` (no exact checkpoint; the start is not staggered).
 
     Args:
         env: the training env (batched over ``num_envs``).
@@ -34,10 +48,10 @@ class Trainer:
         agents: actors, critics, losses and optimisers.
         safety: the safety layer, or ``None`` (the "Unsafe" policy).
         settings: epochs, steps and the update schedule.
-        run_dir: where metrics and checkpoints go.
+        run_dir: where metrics, checkpoints and ``timing.json`` (seconds per phase) go.
         sink: the metrics writer.
         seed: base seed (evaluation ``e`` reseeds the eval env with ``seed + 10_000 + e``).
-        collector: ``"sync"`` (in process; exact resume) or ``"multisync"`` (``workers`` processes).
+        collector: ``"sync"`` or ``"multisync"``.
         workers: processes of the multisync collector.
         progress: show a tqdm bar.
     """
@@ -58,26 +72,40 @@ class Trainer:
     ):
         if collector not in COLLECTORS:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
+        hp = agents.settings
+        replay = getattr(hp, "replay", "shared")
+        if replay == "per_agent" and hp.centralised:
+            raise ValueError("algo.replay='per_agent' samples each agent's transitions independently, which a "
+                             "centralised (MADDPG) critic cannot use; allowed with algo=maddpg: 'shared'")
         self.env, self.eval_env, self.agents, self.safety = env, eval_env, agents, safety
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
         self.progress = progress
-        self.policy = agents.policy(safety)
-        self._remote_policy = collector != "sync"
+        act = actor_of(agents)
+        self._update = updater_of(agents)
         if collector == "sync":
-            self.collector = Collector(env, self.policy, frames_per_batch=env.num_envs, total_frames=-1,
-                                       track_traj_ids=False, auto_register_policy_transforms=False)
+            self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger)
+            num_envs = env.num_envs
         else:
             make = env.factory()
-            self.collector = MultiSyncCollector([make] * workers, self.policy, frames_per_batch=env.num_envs * workers,
-                                                total_frames=-1, auto_register_policy_transforms=False)
-        hp = agents.settings
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(hp.buffer_size), sampler=RandomSampler(),
-                                             batch_size=hp.batch_size)
-        self.tracker = EpisodeTracker(env.num_envs * (workers if collector == "multisync" else 1), env.n_agents)
+            self.collector = MultiSyncCollector([make] * workers, agents.policy(safety),
+                                                frames_per_batch=env.num_envs * workers, total_frames=-1,
+                                                auto_register_policy_transforms=False)
+            self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
+            num_envs = env.num_envs * workers
+        self.eval_path = StepPath(eval_env, act, safety)
+        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device)
+        self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device)
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0}
         self.utd_credit = 0.0
+        self.times = PhaseTimes()
+        self._positions = observation_position_index(env).to(env.device) if settings.store_post_step_positions else None
         self._window: dict[str, list] = defaultdict(list)
-        self.last_batch = None  # the latest collected batch, for inspection
+        self.last_step: Step | None = None  # the latest step of the env batch, for inspection
+
+    @property
+    def last_batch(self):
+        """The latest TorchRL batch of the multisync collector (``None`` on the lean path)."""
+        return getattr(self.path, "last_batch", None)
 
     # ------------------------------------------------------------------------------------------- schedule
     def _n_updates(self, lengths: torch.Tensor, frames: int) -> int:
@@ -91,33 +119,41 @@ class Trainer:
             return n
         return int(lengths.clamp(max=hp.updates_per_episode).sum())
 
+    def _store(self, step: Step) -> None:
+        observation = step.observation
+        if self._positions is not None:  # DESIGN §6 row 8: the original code's stored "observation"
+            observation = observation.index_copy(-1, self._positions, step.next_observation[..., self._positions])
+        self.buffer.extend(observation, step.action, step.reward, step.next_observation, step.agent_terminated,
+                           step.agent_done)
+
     # -------------------------------------------------------------------------------------------- metrics
-    def _record(self, batch, returns, lengths, losses) -> None:
-        w = self._window
-        w["returns"].append(returns)
-        w["lengths"].append(lengths)
-        violating = (batch["next", "agents", "cost"] > 0).sum().item()
-        self.counters["violations"] += violating
-        self.counters["failures"] += int(batch["next", "terminated"].sum())
-        w["violating"].append(violating)
-        w["frames"].append(batch.numel())
+    def _record(self, step: Step, returns, lengths, losses) -> None:
+        w = self._window  # references only: the reductions run once per record in _flush
+        w["cost"].append(step.cost)
+        w["terminated"].append(step.terminated)
+        if lengths.numel():
+            w["returns"].append(returns)
+            w["lengths"].append(lengths)
         w["losses"] += losses
         if self.safety is not None:
-            correction = batch["agents", "safety", "correction"]
-            w["corrected"].append((correction > 1e-6).float().mean().item())
-            w["correction_norm"].append(correction.mean().item())
-            self.counters["infeasible"] += int(batch["agents", "safety", "infeasible"].sum())
+            w["action"].append(step.action)
+            w["proposal"].append(step.proposal)
+            w["infeasible"].append(step.infeasible)
 
     def _flush(self, elapsed: float) -> None:
         w, n = self._window, self.env.n_agents
-        if not w["frames"]:
+        if not w["cost"]:
             return
-        frames = sum(w["frames"])
-        out = {"train/violations": sum(w["violating"]) / frames, "train/violations_cumulative":
-               self.counters["violations"], "train/failures": self.counters["failures"],
-               "train/updates": self.counters["updates"], "time/fps": frames / max(elapsed, 1e-9)}
-        returns, lengths = torch.cat(w["returns"]), torch.cat(w["lengths"])
-        if lengths.numel():
+        cost = torch.cat(w["cost"])
+        frames = cost.shape[0]
+        violating = int((cost > 0).sum())
+        self.counters["violations"] += violating
+        self.counters["failures"] += int(torch.cat(w["terminated"]).sum())
+        out = {"train/violations": violating / frames, "train/violations_cumulative": self.counters["violations"],
+               "train/failures": self.counters["failures"], "train/updates": self.counters["updates"],
+               "time/fps": frames / max(elapsed, 1e-9)}
+        if w["lengths"]:
+            returns, lengths = torch.cat(w["returns"]), torch.cat(w["lengths"])
             out.update({f"train/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(n)})
             out["train/episode_length"] = lengths.float().mean().item()
         if w["losses"]:
@@ -125,9 +161,11 @@ class Trainer:
             critic = torch.stack([c for _, c in w["losses"]]).mean(0)
             out.update({f"train/actor_loss/agent_{i}": actor[i].item() for i in range(n)})
             out.update({f"train/critic_loss/agent_{i}": critic[i].item() for i in range(n)})
-        if w["corrected"]:
-            out["safety/correction_rate"] = sum(w["corrected"]) / len(w["corrected"])
-            out["safety/correction_norm"] = sum(w["correction_norm"]) / len(w["correction_norm"])
+        if w["action"]:
+            correction = (torch.cat(w["action"]) - torch.cat(w["proposal"])).norm(dim=-1)
+            self.counters["infeasible"] += int(torch.cat(w["infeasible"]).sum())
+            out["safety/correction_rate"] = (correction > 1e-6).float().mean().item()
+            out["safety/correction_norm"] = correction.mean().item()
             out["safety/infeasible"] = self.counters["infeasible"]
         self.sink.log(out, self.counters["frames"], self.counters["epoch"])
         self._window = defaultdict(list)
@@ -142,52 +180,67 @@ class Trainer:
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
         """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics."""
-        s = self.settings
+        run_start = time.perf_counter()
+        s, hp, times = self.settings, self.agents.settings, self.times
+        remote = isinstance(self.path, CollectorSteps)
         if resume is not None:
             self._load(resume)
+        elif not remote:
+            self.path.reset()
         last_eval: dict[str, float] = {}
         total = s.epochs * s.steps_per_epoch
         bar = tqdm(total=total, initial=self.counters["frames"], desc="training", unit="step", mininterval=1.0,
                    disable=not self.progress, dynamic_ncols=True)
-        iterator = iter(self.collector)
         window_start, window_frames = time.perf_counter(), 0
+        clock = time.perf_counter
         for epoch in range(self.counters["epoch"], s.epochs):
             self.counters["epoch"] = epoch
             while self.counters["frames"] < (epoch + 1) * s.steps_per_epoch:
-                self.agents.start.random.fill_(self.counters["frames"] < self.agents.settings.start_steps)
-                batch = next(iterator)
-                batch = batch.reshape(-1, batch.shape[-1])  # multisync stacks workers: (W, B, T) -> (W B, T)
-                self.counters["frames"] += batch.numel()
-                self.buffer.extend(batch.reshape(-1).select(*BUFFER_KEYS))
-                returns, lengths = self.tracker.update(batch)
-                losses = [self.agents.update(self.buffer.sample()) for _ in range(self._n_updates(lengths, batch.numel()))]
+                t0 = clock()
+                step = self.path.step(random=self.counters["frames"] < hp.start_steps, explore=True)
+                frames = step.observation.shape[0]
+                self.counters["frames"] += frames
+                self._store(step)
+                returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1))
+                t1 = clock()
+                losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(self._n_updates(lengths, frames))]
                 self.counters["updates"] += len(losses)
-                if self._remote_policy and (losses or self.counters["frames"] <= self.agents.settings.start_steps + batch.numel()):
+                if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
                     self.collector.update_policy_weights_()  # workers hold copies: send weights and the start flag
-                self._record(batch, returns, lengths, losses)
-                self.last_batch = batch
-                window_frames += batch.numel()
-                bar.update(batch.numel())
+                t2 = clock()
+                self._record(step, returns, lengths, losses)
+                self.last_step = step
+                window_frames += frames
+                bar.update(frames)
                 if window_frames >= s.log_every:
-                    self._flush(time.perf_counter() - window_start)
-                    window_start, window_frames = time.perf_counter(), 0
-            self._flush(time.perf_counter() - window_start)
-            last_eval = self._evaluate(epoch)
-            bar.set_postfix(fps=f"{bar.format_dict.get('rate') or 0:.0f}", eval_reward=" ".join(
-                f"{last_eval.get(f'eval/episode_reward/agent_{i}', float('nan')):.1f}" for i in range(self.env.n_agents)))
+                    self._flush(clock() - window_start)
+                    window_start, window_frames = clock(), 0
+                times.collection += t1 - t0
+                times.updates += t2 - t1
+                times.logging += clock() - t2
+            with times.timed("logging"):
+                self._flush(clock() - window_start)
+            if s.eval_after_last or epoch + 1 < s.epochs:
+                with times.timed("evaluation"):
+                    last_eval = self._evaluate(epoch)
+                bar.set_postfix(fps=f"{bar.format_dict.get('rate') or 0:.0f}", eval_reward=" ".join(
+                    f"{last_eval.get(f'eval/episode_reward/agent_{i}', float('nan')):.1f}"
+                    for i in range(self.env.n_agents)))
             self.counters["epoch"] = epoch + 1
             if (epoch + 1) % s.checkpoint_every == 0 or epoch + 1 == s.epochs:
-                self._save()
-            window_start, window_frames = time.perf_counter(), 0
+                with times.timed("checkpoints"):
+                    self._save()
+            window_start, window_frames = clock(), 0
         bar.close()
-        self.collector.shutdown()
+        if remote:
+            self.collector.shutdown()
+        times.total += time.perf_counter() - run_start
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "timing.json").write_text(json.dumps(times.as_dict(), indent=2))
         return last_eval
 
     def _evaluate(self, epoch: int) -> dict[str, float]:
-        random = self.agents.start.random.clone()
-        self.agents.start.random.fill_(False)
-        metrics = evaluate(self.eval_env, self.policy, self.settings.eval_steps, self.seed + 10_000 + epoch)
-        self.agents.start.random.copy_(random)
+        metrics = evaluate(self.eval_path, self.settings.eval_steps, self.seed + 10_000 + epoch)
         self.sink.log(metrics, self.counters["frames"], epoch)
         return metrics
 
@@ -197,6 +250,7 @@ class Trainer:
             "counters": dict(self.counters), "utd_credit": self.utd_credit, "agents": self.agents.state_dict(),
             "tracker": self.tracker.state_dict(), "env": self.env.arena_state(), "rng": torch.get_rng_state(),
             "n_agents": self.env.n_agents, "safety_model": None, "safety_config": None,
+            "replay_cursor": self.buffer.cursor,
         }
         if self.safety is not None:
             state["safety_model"] = self.safety.model.state_dict()
@@ -204,10 +258,9 @@ class Trainer:
         return state
 
     def _save(self) -> None:
-        carrier = getattr(self.collector, "_carrier", None)
-        if carrier is None:
+        if not isinstance(self.path, StepPath):
             return  # multisync: workers own the in-flight steps; no exact checkpoint
-        content = self.buffer[: len(self.buffer)] if len(self.buffer) else None
+        carrier, content = self.path.carrier(), self.buffer.content()
         self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
                         carrier, self.sink.path)
@@ -221,7 +274,7 @@ class Trainer:
                 f"{(state['safety_config'] or {}).get('kind', 'none')!r}; this run has {self.env.n_agents} agent(s) "
                 f"with {(config or {}).get('kind', 'none')!r}"
             )
-        if getattr(self.collector, "_carrier", None) is None:
+        if not isinstance(self.path, StepPath):
             raise ValueError("resume needs collector=sync (the multisync workers' in-flight steps are not saved)")
         self.counters, self.utd_credit = dict(state["counters"]), state["utd_credit"]
         self.agents.load_state_dict(state["agents"])
@@ -229,8 +282,7 @@ class Trainer:
             self.safety.model.load_state_dict(state["safety_model"])
         self.tracker.load_state_dict(state["tracker"])
         self.env.load_arena_state(state["env"])
-        if content is not None:
-            self.buffer.extend(content)
-        self.collector._carrier.update(carrier)
+        self.buffer.restore(content, state.get("replay_cursor", 0 if content is None else content.batch_size[0]))
+        self.path.load_carrier(carrier)
         torch.set_rng_state(state["rng"])
         self.sink.restore(metrics)

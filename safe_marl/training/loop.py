@@ -1,0 +1,229 @@
+"""The lean step path of training and evaluation: policy, noise, safety layer, env step, reset, on plain tensors.
+
+Per iteration the batch of ``B`` envs takes one step:
+
+    mu = actor(o)  or  U(-1, 1)              (the thesis's start steps)
+    a~ = clip(mu + sigma * eps, low, high)    (exploration; off in evaluation)
+    a  = layer.correct(a~, state, c)          (when there is a safety layer)
+    env._step(a); env._reset(done) where an episode ended
+
+TorchRL's collector and ``EnvBase.step`` wrap each step in spec checks, ``step_mdp`` and TensorDict copies; this
+path calls the env's own ``_step``/``_reset`` (the env stays a TorchRL env with its specs, validated once by
+the public :meth:`reset` at the start) and keeps the carried observation as tensors. The draws match the
+TorchRL policy of :meth:`~safe_marl.algorithms.DDPGAgents.policy` (``torch.rand`` for the start steps,
+``torch.randn`` for the noise, both on torch's global RNG), so the same seed gives the same run either way.
+
+**Staggered starts.** ``B`` envs that reset together truncate together (at ``max_steps``) as long as the
+untrained actors rarely fail, so all their episodes end on one iteration and the thesis schedule
+(``min(L, 10)`` updates per finished episode) delivers every env's updates at once. With ``stagger=True`` the
+first episode of env ``b`` is cut (as a truncation: stored as not terminated, so it still bootstraps) after
+``max_steps - floor(b * max_steps / B)`` steps: env 0 runs a full first episode, and from then on one env
+ends an episode every ``max_steps / B`` iterations, the per-env cadence of one env run ``B`` times faster.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+
+from safe_marl.safety import SafetyLayer
+
+AGENTS = "agents"
+_NEVER = 2**62
+
+
+@dataclass
+class Step:
+    """One step of the env batch, every field ``(B, ...)``.
+
+    ``observation``/``next_observation`` ``(B, N, D)`` (``next`` before any reset), ``state`` ``(B, N, 4)``
+    and ``constraint`` ``(B, N, K)`` before the step, ``proposal`` (after the noise) and ``action`` (executed:
+    after the safety layer) ``(B, N, 2)``, ``reward``/``cost`` ``(B, N, 1)``, ``terminated``/``done``
+    ``(B, 1)`` bool (``done`` includes truncations) and their per-agent versions ``agent_terminated``/
+    ``agent_done`` ``(B, N, 1)``, ``infeasible`` ``(B, N)`` bool or ``None`` without a layer.
+    """
+
+    observation: Tensor
+    state: Tensor
+    constraint: Tensor
+    proposal: Tensor
+    action: Tensor
+    reward: Tensor
+    cost: Tensor
+    next_observation: Tensor
+    terminated: Tensor
+    done: Tensor
+    agent_terminated: Tensor
+    agent_done: Tensor
+    infeasible: Tensor | None
+
+
+def actor_of(agents) -> Callable[[Tensor], Tensor]:
+    """The deterministic policy ``(B, N, D) -> (B, N, 2)`` of a learner (its ``act``, else its actor network)."""
+    return agents.act if hasattr(agents, "act") else agents.actor.module
+
+
+def updater_of(agents) -> Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]]:
+    """One learner update from a replay sample (:meth:`ReplayBuffer.sample`), returning per-agent losses.
+
+    The one place that knows the learner's update API: ``update_tensors`` on plain tensors when the learner has
+    it, else ``update`` on the TensorDict that TorchRL's ``DDPGLoss`` reads.
+    """
+    if hasattr(agents, "update_tensors"):
+        return lambda b: agents.update_tensors(b["observation"], b["action"], b["reward"], b["next_observation"],
+                                               b["terminated"])
+
+    def update(b: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        m, n = b["observation"].shape[:2]
+        nested = lambda items: TensorDict._new_unsafe(items, batch_size=torch.Size((m, n)))  # noqa: E731
+        td = TensorDict._new_unsafe({
+            AGENTS: nested({"observation": b["observation"], "action": b["action"]}),
+            "next": TensorDict._new_unsafe({AGENTS: nested({
+                "observation": b["next_observation"], "reward": b["reward"], "done": b["done"],
+                "terminated": b["terminated"]})}, batch_size=torch.Size((m,))),
+        }, batch_size=torch.Size((m,)))
+        return agents.update(td)
+
+    return update
+
+
+def first_episode_cuts(num_envs: int, max_steps: int) -> Tensor:
+    """Step of each env's first episode at which the staggered start truncates it: ``max_steps - floor(b T / B)``."""
+    return max_steps - torch.arange(num_envs) * max_steps // num_envs
+
+
+class StepPath:
+    """Steps a :class:`~safe_marl.envs.ReachEnv` batch under a policy, noise and an optional safety layer.
+
+    Args:
+        env: the env (its ``_step``/``_reset`` are driven directly).
+        act: the deterministic policy ``(B, N, D) -> (B, N, 2)`` (see :func:`actor_of`).
+        safety: the safety layer, or ``None``.
+        noise_std: std of the exploration noise (``explore=True`` steps).
+        stagger: cut the first episodes as in the module docstring.
+    """
+
+    def __init__(self, env, act: Callable[[Tensor], Tensor], safety: SafetyLayer | None = None,
+                 noise_std: float = 0.0, stagger: bool = False):
+        self.env, self.act, self.safety, self.noise_std, self.stagger = env, act, safety, float(noise_std), stagger
+        spec = env.full_action_spec_unbatched[AGENTS, "action"]
+        self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
+        B, N = env.num_envs, env.n_agents
+        self._shape = (B, N, 2)
+        self._agents_in = TensorDict._new_unsafe({}, batch_size=torch.Size((B, N)), device=env.device)
+        self._step_in = TensorDict._new_unsafe({AGENTS: self._agents_in}, batch_size=env.batch_size, device=env.device)
+        self._reset_in = TensorDict._new_unsafe({}, batch_size=env.batch_size, device=env.device)
+        self.observation = self.state = self.constraint = None
+        self._t = torch.zeros(B, dtype=torch.long, device=env.device)
+        self._cut = torch.full((B,), _NEVER, dtype=torch.long, device=env.device)
+        self._staggering = False
+
+    # ------------------------------------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Reset every env (through the public, validating :meth:`reset`) and start the staggered first episodes."""
+        out = self.env.reset()
+        self._carry(out)
+        self._t.zero_()
+        self._cut.fill_(_NEVER)
+        if self.stagger and self.env.num_envs > 1:
+            self._cut.copy_(first_episode_cuts(self.env.num_envs, self.env.params.max_steps))
+            self._cut[self._cut >= self.env.params.max_steps] = _NEVER  # the env truncates those itself
+        self._staggering = bool((self._cut < _NEVER).any())
+
+    def _carry(self, out: TensorDictBase) -> None:
+        agents = out.get(AGENTS)
+        self.observation, self.state, self.constraint = (
+            agents.get("observation"), agents.get("state"), agents.get("constraint"))
+
+    def carrier(self) -> TensorDict:
+        """What the next step starts from (for exact checkpoints): the carried observation and episode clocks."""
+        B, N = self.env.num_envs, self.env.n_agents
+        agents = TensorDict({"observation": self.observation, "state": self.state, "constraint": self.constraint},
+                            batch_size=[B, N])
+        return TensorDict({AGENTS: agents, "episode_step": self._t.clone(), "first_cut": self._cut.clone()},
+                          batch_size=[B])
+
+    def load_carrier(self, carrier: TensorDictBase) -> None:
+        if carrier.batch_size != self.env.batch_size or "first_cut" not in carrier.keys():
+            raise ValueError(f"checkpoint carrier does not fit this env batch ({self.env.num_envs} envs)")
+        agents = carrier.get(AGENTS)
+        self.observation, self.state, self.constraint = (
+            agents.get("observation").clone(), agents.get("state").clone(), agents.get("constraint").clone())
+        self._t.copy_(carrier.get("episode_step"))
+        self._cut.copy_(carrier.get("first_cut"))
+        self._staggering = bool((self._cut < _NEVER).any())
+
+    # ------------------------------------------------------------------------------------------------- step
+    @torch.no_grad()
+    def step(self, random: bool = False, explore: bool = True) -> Step:
+        """One step of every env: uniform actions if ``random`` else the policy, plus noise if ``explore``."""
+        obs = self.observation
+        if random:
+            mu = torch.rand(self._shape, device=obs.device).mul_(2.0).sub_(1.0)  # U(-1, 1) as UniformStart
+        else:
+            mu = self.act(obs)
+        if explore and self.noise_std > 0:
+            mu = torch.max(torch.min(mu + torch.randn(self._shape, device=obs.device) * self.noise_std, self.high),
+                           self.low)
+        action, infeasible = mu, None
+        if self.safety is not None:
+            action, _, infeasible = self.safety.correct(mu, self.state, self.constraint)
+        self._agents_in.set("action", action)
+        out = self.env._step(self._step_in)
+        agents = out.get(AGENTS)
+        next_obs = agents.get("observation")
+        terminated, done, agent_done = out.get("terminated"), out.get("done"), agents.get("done")
+        if self._staggering:
+            self._t += 1
+            cut = self._t >= self._cut
+            if cut.any():  # a truncation: done, not terminated
+                done, agent_done = done | cut.unsqueeze(-1), agent_done | cut.view(-1, 1, 1)
+            self._t.masked_fill_(done.squeeze(-1), 0)
+            self._cut.masked_fill_(done.squeeze(-1), _NEVER)
+            self._staggering = bool((self._cut < _NEVER).any())
+        step = Step(obs, self.state, self.constraint, mu, action, agents.get("reward"), agents.get("cost"), next_obs,
+                    terminated, done, agents.get("terminated"), agent_done, infeasible)
+        self.observation, self.state, self.constraint = next_obs, agents.get("state"), agents.get("constraint")
+        if done.any():
+            self._reset_done(done)
+        return step
+
+    def _reset_done(self, done: Tensor) -> None:
+        self._reset_in.set("_reset", done)
+        agents = self.env._reset(self._reset_in).get(AGENTS)
+        keep = done.unsqueeze(-1)  # (B, 1, 1): only the reset envs take the reset's values
+        self.observation = torch.where(keep, agents.get("observation"), self.observation)
+        self.state = torch.where(keep, agents.get("state"), self.state)
+        self.constraint = torch.where(keep, agents.get("constraint"), self.constraint)
+
+
+class CollectorSteps:
+    """The same :class:`Step` stream from a TorchRL collector (``collector=multisync``: env copies in workers).
+
+    The workers run TorchRL's own path (``agents.policy(safety)``, ``step_and_maybe_reset``); there is no staggered
+    start and no exact checkpoint (their in-flight steps live in the workers).
+    """
+
+    def __init__(self, collector, start_flag: Tensor, n_agents: int):
+        self.collector, self.start_flag, self.n_agents = collector, start_flag, n_agents
+        self._iterator = iter(collector)
+        self.last_batch = None
+
+    def step(self, random: bool = False, explore: bool = True) -> Step:
+        self.start_flag.fill_(random)
+        batch = next(self._iterator)
+        batch = batch.reshape(-1)  # workers stack: (W, B, 1) -> (W B)
+        self.last_batch = batch
+        nxt = batch.get("next")
+        infeasible = batch.get((AGENTS, "safety", "infeasible"), None)
+        proposal = batch.get((AGENTS, "action_proposed"), None)
+        action = batch.get((AGENTS, "action"))
+        return Step(batch.get((AGENTS, "observation")), batch.get((AGENTS, "state")),
+                    batch.get((AGENTS, "constraint")), action if proposal is None else proposal, action,
+                    nxt.get((AGENTS, "reward")), nxt.get((AGENTS, "cost")), nxt.get((AGENTS, "observation")),
+                    nxt.get("terminated"), nxt.get("done"), nxt.get((AGENTS, "terminated")), nxt.get((AGENTS, "done")),
+                    None if infeasible is None else infeasible.squeeze(-1))

@@ -1,0 +1,207 @@
+"""The lean step path, the tensor replay buffer, staggered starts and the trainer's DESIGN §6 switches."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.envs import ReachEnv
+from safe_marl.safety.build import build_safety_layer
+from safe_marl.safety.pretrain import PretrainSettings
+from safe_marl.training import read_metrics
+from safe_marl.training.evaluation import evaluate
+from safe_marl.training.loop import StepPath, actor_of, first_episode_cuts
+from safe_marl.training.replay import ReplayBuffer
+from safe_marl.training.trainer import observation_position_index
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
+train_script = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(train_script)
+
+TINY = ["train.epochs=2", "train.steps_per_epoch=120", "train.eval_steps=60", "train.eval_envs=2",
+        "algo.start_steps=20", "algo.update_after=40", "algo.batch_size=16", "algo.buffer_size=500",
+        "train.log_every=40", "env.num_envs=4", "env.max_steps=25", "logger=none", "progress=false"]
+
+
+def tiny_run(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=TINY + list(overrides))
+    final, trainer = train_script.train(cfg, tmp_path, "test_run")
+    return final, trainer, read_metrics(tmp_path)
+
+
+def _setup(num_envs=3, safety="rsgsm", max_steps=30):
+    torch.manual_seed(0)
+    env = ReachEnv(2, num_envs, seed=0, max_steps=max_steps)
+    agents = DDPGAgents(env, DDPGSettings(noise_std=0.1))
+    layer = None
+    if safety != "none":
+        layer, _ = build_safety_layer(env, safety, pretrain=PretrainSettings(epochs=0), progress=False)
+    return env, agents, layer
+
+
+@pytest.mark.parametrize("safety", ["none", "rsgsm"])
+def test_lean_path_equals_torchrl_rollout(safety):
+    """Same seed, same draws: the lean path reproduces env.rollout under the TorchRL policy (actor, noise, layer)."""
+    env, agents, layer = _setup(safety=safety)
+    policy = agents.policy(layer)
+    for random in (True, False):
+        agents.start.random.fill_(random)
+        env.set_seed(3)
+        torch.manual_seed(1)
+        with torch.no_grad():
+            data = env.rollout(70, policy, break_when_any_done=False)  # crosses the 30-step truncations
+        env.set_seed(3)
+        torch.manual_seed(1)
+        path = StepPath(env, actor_of(agents), layer, noise_std=0.1)
+        path.reset()
+        steps = [path.step(random=random, explore=True) for _ in range(70)]
+        for key, field in ((("agents", "observation"), "observation"), (("agents", "action"), "action"),
+                           (("next", "agents", "observation"), "next_observation"),
+                           (("next", "agents", "reward"), "reward"), (("next", "done"), "done")):
+            torch.testing.assert_close(torch.stack([getattr(s, field) for s in steps], 1), data[key], rtol=0, atol=0)
+
+
+def test_deterministic_steps_draw_no_global_random_numbers():
+    env, agents, layer = _setup()
+    path = StepPath(env, actor_of(agents), layer, noise_std=0.1)
+    path.reset()
+    state = torch.get_rng_state()
+    path.step(random=False, explore=False)
+    assert torch.equal(state, torch.get_rng_state())
+
+
+def test_staggered_first_episodes_then_full_ones():
+    env, agents, _ = _setup(num_envs=4, safety="none", max_steps=20)
+    zero = lambda obs: torch.zeros(*obs.shape[:-1], 2)  # noqa: E731 - never fails, so only truncations end episodes
+    assert first_episode_cuts(4, 20).tolist() == [20, 15, 10, 5]
+    for stagger, first in ((True, [5, 10, 15, 20]), (False, [20, 20, 20, 20])):
+        path = StepPath(env, zero, stagger=stagger)
+        path.reset()
+        ends = {b: [] for b in range(4)}
+        for t in range(1, 61):
+            step = path.step(explore=False)
+            assert not step.terminated.any() and not step.agent_terminated.any()  # cuts are truncations
+            assert torch.equal(step.agent_done[..., 0], step.done.expand(4, 2))
+            for b in step.done.squeeze(-1).nonzero().flatten().tolist():
+                ends[b].append(t)
+        assert sorted(e[0] for e in ends.values()) == first
+        assert all(e[1] - e[0] == 20 for e in ends.values())  # later episodes run the full max_steps
+
+
+def test_carrier_round_trip_resumes_mid_stagger_exactly():
+    env, agents, layer = _setup(num_envs=4, max_steps=20)
+    path = StepPath(env, actor_of(agents), layer, noise_std=0.1, stagger=True)
+    path.reset()
+    for _ in range(6):
+        path.step(explore=True)
+    carrier, arena, rng = path.carrier(), env.arena_state(), torch.get_rng_state()
+    first = [path.step(explore=True).action for _ in range(12)]
+    other = StepPath(env, actor_of(agents), layer, noise_std=0.1, stagger=True)
+    env.load_arena_state(arena)
+    other.load_carrier(carrier)
+    torch.set_rng_state(rng)
+    again = [other.step(explore=True).action for _ in range(12)]
+    torch.testing.assert_close(torch.stack(again), torch.stack(first), rtol=0, atol=0)
+
+
+def test_replay_ring_wraps_and_restores_exactly():
+    buf = ReplayBuffer(5, 2, 3)
+    def put(start, b):
+        x = torch.arange(start, start + b, dtype=torch.float32).view(b, 1, 1).expand(b, 2, 3)
+        flag = torch.zeros(b, 2, 1, dtype=torch.bool)
+        buf.extend(x, x[..., :2], x[..., :1], x + 100, flag, flag)
+    put(0, 3)
+    put(3, 4)  # wraps: slots hold 5, 6, 2, 3, 4
+    assert len(buf) == 5 and buf.cursor == 2
+    assert buf.data["observation"][:, 0, 0].tolist() == [5, 6, 2, 3, 4]
+    copy = ReplayBuffer(5, 2, 3)
+    copy.restore(buf.content().clone(), buf.cursor)
+    put(7, 1)
+    buf, original = copy, buf
+    put(7, 1)
+    assert torch.equal(buf.data["observation"], original.data["observation"])
+    torch.manual_seed(0)
+    a = original.sample(8)
+    torch.manual_seed(0)
+    assert torch.equal(a["next_observation"], copy.sample(8)["next_observation"])
+
+
+def test_per_agent_replay_draws_independent_transitions_per_agent():
+    buf = ReplayBuffer(100, 2, 3, replay="per_agent")
+    x = torch.arange(100, dtype=torch.float32).view(100, 1, 1).expand(100, 2, 3)
+    flag = torch.zeros(100, 2, 1, dtype=torch.bool)
+    buf.extend(x, x[..., :2], x[..., :1], x + 1000, flag, flag)
+    batch = buf.sample(256)
+    index = batch["observation"][..., 0]  # (256, 2): the transition each agent got
+    assert (index[:, 0] != index[:, 1]).float().mean() > 0.9
+    torch.testing.assert_close(batch["next_observation"][..., 0], index + 1000)  # fields of one transition
+    torch.testing.assert_close(batch["reward"][..., 0], index)
+    shared = ReplayBuffer(100, 2, 3)
+    shared.extend(x, x[..., :2], x[..., :1], x + 1000, flag, flag)
+    same = shared.sample(64)["observation"][..., 0]
+    assert torch.equal(same[:, 0], same[:, 1])
+    with pytest.raises(ValueError, match="unknown algo.replay 'bogus'; allowed: 'shared', 'per_agent'"):
+        ReplayBuffer(10, 2, 3, replay="bogus")
+
+
+def test_eval_action_abs_mean_is_the_mean_abs_component_and_norm_stays():
+    env = ReachEnv(2, 2, seed=0, max_steps=10)
+    const = torch.tensor([[0.3, -0.2], [0.0, 0.1]])
+    path = StepPath(env, lambda obs: const.expand(*obs.shape[:-1], 2).clone())
+    out = evaluate(path, steps=40, seed=0)
+    assert out["eval/action_abs_mean/agent_0"] == pytest.approx(0.25)
+    assert out["eval/action_abs_mean/agent_1"] == pytest.approx(0.05)
+    assert out["eval/action_magnitude/agent_0"] == pytest.approx((0.3**2 + 0.2**2) ** 0.5)
+    assert out["eval/episode_length"] <= 10
+
+
+def test_eval_too_short_for_an_episode_warns():
+    env = ReachEnv(1, 2, seed=0, max_steps=50)
+    path = StepPath(env, lambda obs: torch.zeros(*obs.shape[:-1], 2))
+    with pytest.warns(UserWarning, match=r"train.eval_steps=20 .* no evaluation episode ended"):
+        out = evaluate(path, steps=20, seed=0)
+    assert "eval/episode_reward/agent_0" not in out and "eval/violations" in out
+
+
+def test_observation_position_index_picks_positions():
+    env = ReachEnv(3, 2, seed=0)
+    obs = env.reset()["agents", "observation"]
+    pos = env.positions
+    index = observation_position_index(env)
+    assert index.tolist() == [0, 1, 4, 5, 8, 9]
+    torch.testing.assert_close(obs[:, 0, index[:2]], pos[:, 0])
+    torch.testing.assert_close(obs[:, 0, index[2:]].view(2, 2, 2), pos[:, 1:])
+
+
+def test_store_post_step_positions(tmp_path):
+    _, trainer, _ = tiny_run(tmp_path, "train.store_post_step_positions=true", "train.epochs=1")
+    data, n = trainer.buffer.data, len(trainer.buffer)
+    index = observation_position_index(trainer.env)
+    stored, nxt = data["observation"][:n], data["next_observation"][:n]
+    torch.testing.assert_close(stored[..., index], nxt[..., index], rtol=0, atol=0)  # s = s' in its positions
+    rest = torch.ones(stored.shape[-1], dtype=torch.bool)
+    rest[index] = False
+    assert (stored[..., rest] != nxt[..., rest]).any()  # the velocities and the noisy target are the pre-step ones
+
+
+def test_eval_after_last_false_skips_the_last_evaluation(tmp_path):
+    final, _, records = tiny_run(tmp_path / "a", "train.eval_after_last=false", "safety=none")
+    evals = [r["epoch"] for r in records if "eval/violations" in r]
+    assert evals == [0] and final  # the run returns the last evaluation made
+    _, _, records = tiny_run(tmp_path / "b", "safety=none")
+    assert [r["epoch"] for r in records if "eval/violations" in r] == [0, 1]
+
+
+def test_single_env_run_and_train_switch_validation(tmp_path):
+    _, trainer, records = tiny_run(tmp_path, "env.num_envs=1", "safety=none")
+    assert trainer.counters["frames"] == 240 and trainer.counters["updates"] > 0
+    assert any("eval/action_abs_mean/agent_1" in r for r in records)
+    from safe_marl.training import TrainSettings
+
+    with pytest.raises(ValueError, match="train.stagger must be true or false, got 'yes'"):
+        TrainSettings(stagger="yes")
