@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import torch
@@ -98,6 +98,7 @@ class Trainer:
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0}
         self.utd_credit = 0.0
         self.times = PhaseTimes()
+        self.schedule: Counter[int] = Counter()  # iterations by the number of updates they ran
         self._positions = observation_position_index(env).to(env.device) if settings.store_post_step_positions else None
         self._window: dict[str, list] = defaultdict(list)
         self.last_step: Step | None = None  # the latest step of the env batch, for inspection
@@ -180,7 +181,7 @@ class Trainer:
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
         """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics."""
-        run_start = time.perf_counter()
+        run_start, started_at, iterations, updates_before = time.perf_counter(), time.time(), 0, self.counters["updates"]
         s, hp, times = self.settings, self.agents.settings, self.times
         remote = isinstance(self.path, CollectorSteps)
         if resume is not None:
@@ -205,6 +206,7 @@ class Trainer:
                 t1 = clock()
                 losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(self._n_updates(lengths, frames))]
                 self.counters["updates"] += len(losses)
+                self.schedule[len(losses)] += 1
                 if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
                     self.collector.update_policy_weights_()  # workers hold copies: send weights and the start flag
                 t2 = clock()
@@ -215,6 +217,7 @@ class Trainer:
                 if window_frames >= s.log_every:
                     self._flush(clock() - window_start)
                     window_start, window_frames = clock(), 0
+                iterations += 1
                 times.collection += t1 - t0
                 times.updates += t2 - t1
                 times.logging += clock() - t2
@@ -236,7 +239,10 @@ class Trainer:
             self.collector.shutdown()
         times.total += time.perf_counter() - run_start
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "timing.json").write_text(json.dumps(times.as_dict(), indent=2))
+        record = {**times.as_dict(), "run_started_at": started_at, "iterations": iterations,
+                  "updates_run": self.counters["updates"] - updates_before,
+                  "updates_per_iteration": {str(k): v for k, v in sorted(self.schedule.items())}}
+        (self.run_dir / "timing.json").write_text(json.dumps(record, indent=2))
         return last_eval
 
     def _evaluate(self, epoch: int) -> dict[str, float]:

@@ -1,0 +1,118 @@
+"""Wall time of the full thesis protocol and where it goes, against the thesis code's 240 s.
+
+    python scripts/bench_train.py                         # safety=rsgsm agents=2, env.num_envs=20 and 1
+    python scripts/bench_train.py --envs 20 -- train.epochs=2   # extra Hydra overrides after --
+
+Each run is the real CLI (``python scripts/train.py safety=rsgsm agents=2 logger=csv progress=false
+env.num_envs=E``) in a subprocess, timed from launch to exit. The breakdown comes from the run's
+``timing.json`` (the trainer's perf_counter accumulators) and one ``scripts/train.py --help`` launch:
+
+- startup: interpreter, imports and Hydra (the ``--help`` launch);
+- pre-training: everything between startup and the training loop (envs, safety pre-training, learner);
+- collection, updates, evaluation, checkpoints, logging: inside the loop;
+- the rest: exit and what the timers do not cover.
+
+The thesis's original code takes 240 s for the same protocol on this 2-core machine at its best (one torch
+thread); the goal is 10x (<= 24 s) with 20 envs and <= 60 s with one. Writes bench_results/bench_train.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+THESIS_CODE_S = 240.0
+GOALS = {20: 24.0, 1: 60.0}
+PHASES = ("collection", "updates", "evaluation", "checkpoints", "logging")
+
+
+def _launch(args: list[str], env: dict) -> float:
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), *args], capture_output=True, text=True,
+                         env=env, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise SystemExit(f"error: train.py {' '.join(args)} failed:\n{out.stderr[-2000:]}")
+    return wall
+
+
+def bench(num_envs: int, safety: str, agents: int, overrides: list[str], env: dict, startup: float) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        args = [f"safety={safety}", f"agents={agents}", "logger=csv", "progress=false", f"env.num_envs={num_envs}",
+                f"hydra.run.dir={tmp}/run", *overrides]
+        launched = time.time()
+        wall = _launch(args, env)
+        timing = json.loads((Path(tmp) / "run" / "timing.json").read_text())
+    before_loop = timing["run_started_at"] - launched
+    row = {"num_envs": num_envs, "safety": safety, "agents": agents, "overrides": overrides, "wall_s": wall,
+           "startup_s": startup, "pretraining_s": max(before_loop - startup, 0.0)}
+    row.update({f"{k}_s": timing[k] for k in PHASES})
+    row["other_s"] = wall - before_loop - sum(timing[k] for k in PHASES)
+    row["thesis_code_s"] = THESIS_CODE_S
+    row["speedup_vs_thesis_code"] = THESIS_CODE_S / wall
+    row["iterations"] = timing.get("iterations")
+    row["ms_per_iteration_collection"] = 1e3 * timing["collection"] / max(timing.get("iterations") or 1, 1)
+    row["updates"] = timing.get("updates_run")
+    row["ms_per_update"] = 1e3 * timing["updates"] / max(timing.get("updates_run") or 1, 1)
+    row["updates_per_iteration"] = timing.get("updates_per_iteration", {})
+    return row
+
+
+def histogram(row: dict) -> str:
+    """``updates in one iteration: iterations`` of a run, e.g. ``0: 5640, 10: 360``."""
+    counts = row["updates_per_iteration"]
+    busy = sum(v for k, v in counts.items() if k != "0")
+    return (f"updates per iteration (updates: iterations): {', '.join(f'{k}: {v}' for k, v in counts.items())}; "
+            f"{busy} of {sum(counts.values())} iterations update, at most {max(map(int, counts), default=0)} at once")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", type=int, nargs="+", default=[20, 1])
+    parser.add_argument("--safety", default="rsgsm")
+    parser.add_argument("--agents", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench_results" / "bench_train.json")
+    parser.add_argument("--schedule", action="store_true",
+                        help="only the update schedule: 2 epochs with and without train.stagger, histograms")
+    parser.add_argument("overrides", nargs="*", help="extra Hydra overrides (after --)")
+    args = parser.parse_args()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "WANDB_MODE": "disabled"}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "--help"], capture_output=True, env=env,
+                   cwd=ROOT, check=True)
+    startup = time.perf_counter() - t0
+    if args.schedule:
+        for n in args.envs:
+            for stagger in ([True, False] if n > 1 else [True]):
+                row = bench(n, args.safety, args.agents, ["train.epochs=2", f"train.stagger={str(stagger).lower()}",
+                                                         *args.overrides], env, startup)
+                print(f"num_envs={n} stagger={stagger}: {histogram(row)}")
+        return
+    rows = [bench(n, args.safety, args.agents, args.overrides, env, startup) for n in args.envs]
+    names = ["startup", "pretraining", *PHASES, "other"]
+    print(f"{'envs':>4} | " + " | ".join(f"{n:>11}" for n in names) + f" | {'wall':>7} | vs 240 s | goal")
+    for r in rows:
+        goal = GOALS.get(r["num_envs"])
+        verdict = f"<= {goal:.0f} s: {'met' if r['wall_s'] <= goal else 'MISSED'}" if goal else ""
+        print(f"{r['num_envs']:>4} | " + " | ".join(f"{r[n + '_s']:>10.2f}s" for n in names)
+              + f" | {r['wall_s']:>6.1f}s | {r['speedup_vs_thesis_code']:>6.1f}x | {verdict}")
+        print(f"     collection {r['ms_per_iteration_collection']:.3f} ms per iteration of {r['num_envs']} env(s), "
+              f"{r['updates']} updates at {r['ms_per_update']:.2f} ms")
+        print(f"     {histogram(r)}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "load_average": os.getloadavg()}
+    args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
+    print(f"written {args.out} (load average at the end: {meta['load_average'][0]:.1f} on {meta['cpus']} CPUs)")
+
+
+if __name__ == "__main__":
+    main()
