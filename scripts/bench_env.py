@@ -1,10 +1,13 @@
-"""Throughput of the reach arena: agent-steps/s per backend through env.rollout, env.step and the raw _step.
+"""Throughput of the reach arena: agent-steps/s per backend through env.rollout, step_and_maybe_reset, env.step
+and the raw _step, with the FastStepMixin (safe_marl/envs/fast_step.py) on and, for comparison, off.
 
     python scripts/bench_env.py                      # full grid, writes bench_results/bench_env.json
     python scripts/bench_env.py --quick              # fewer repeats, for a smoke run
 
 Each cell is the median over repeats of agent-steps/s = num_envs * n_agents * steps / seconds, single thread.
-Targets on a 2-core CPU: torch >= 10 M agent-steps/s at 4096 envs through env.step; pybullet >= 4 k at 1 env.
+Targets on a 2-core CPU: torch >= 10 M agent-steps/s at 4096 envs through env.step, step_and_maybe_reset and
+env.rollout (the collector path); pybullet >= 4 k at 1 env. Actions are uniform in [-1, 1], so envs fail and reset
+often: the reset path is part of the number.
 """
 
 from __future__ import annotations
@@ -22,7 +25,9 @@ from tensordict.nn import TensorDictModule
 from safe_marl.envs import ReachEnv
 
 GRID = {"torch": [1, 64, 1024, 4096], "pybullet": [1, 16]}
-TARGETS = {("torch", 4096, "step"): 10e6, ("pybullet", 1, "step"): 4e3}
+TARGETS = {("torch", 4096, "step"): 10e6, ("torch", 4096, "step_and_maybe_reset"): 10e6,
+           ("torch", 4096, "rollout"): 10e6, ("pybullet", 1, "step"): 4e3}
+KINDS = ("raw_step", "step", "step_and_maybe_reset", "rollout", "step_and_maybe_reset_torchrl", "rollout_torchrl")
 
 
 def _timed(fn, steps: int, repeats: int) -> list[float]:
@@ -59,13 +64,30 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
     def rollout(n):
         env.rollout(n, policy, break_when_any_done=False)
 
+    def step_and_maybe_reset(n):
+        carried = env.reset()
+        for i in range(n):
+            carried.set(("agents", "action"), pool[i % 64])
+            _, carried = env.step_and_maybe_reset(carried)
+
+    def torchrl(fn):  # the same with the mixin off: TorchRL's checked path
+        def run(n):
+            env.fast_step = False
+            try:
+                fn(n)
+            finally:
+                env.fast_step = True
+        return run
+
     t0 = time.perf_counter()
     step(20)
     per_step = (time.perf_counter() - t0) / 20
     steps = max(20, int(budget_s / per_step))
     out = {"backend": backend, "num_envs": num_envs, "n_agents": n_agents, "steps": steps}
     with torch.no_grad():
-        for name, fn in (("raw_step", raw), ("step", step), ("rollout", rollout)):
+        for name, fn in (("raw_step", raw), ("step", step), ("step_and_maybe_reset", step_and_maybe_reset),
+                         ("rollout", rollout), ("step_and_maybe_reset_torchrl", torchrl(step_and_maybe_reset)),
+                         ("rollout_torchrl", torchrl(rollout))):
             times = _timed(fn, steps, repeats)
             rates = [num_envs * n_agents * steps / t for t in times]
             out[name] = {"median": statistics.median(rates), "best": max(rates)}
@@ -74,15 +96,14 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
 
 
 def table(rows: list[dict]) -> str:
-    head = f"{'backend':>8} {'envs':>5} | {'raw _step':>12} | {'env.step':>12} | {'env.rollout':>12} | target (env.step)"
+    names = ("raw _step", "env.step", "step&reset", "rollout", "s&r TorchRL", "rollout TorchRL")
+    head = f"{'backend':>8} {'envs':>5} | " + " | ".join(f"{n:>15}" for n in names) + " | targets"
     lines = [head, "-" * len(head)]
     for r in rows:
-        target = TARGETS.get((r["backend"], r["num_envs"], "step"))
-        verdict = ""
-        if target:
-            verdict = f">= {target:,.0f}: {'met' if r['step']['median'] >= target else 'MISSED'}"
-        cells = " | ".join(f"{r[k]['median']:>12,.0f}" for k in ("raw_step", "step", "rollout"))
-        lines.append(f"{r['backend']:>8} {r['num_envs']:>5} | {cells} | {verdict}")
+        verdicts = [f"{k} >= {t:,.0f}: {'met' if r[k]['median'] >= t else 'MISSED'}"
+                    for (b, n, k), t in TARGETS.items() if (b, n) == (r["backend"], r["num_envs"])]
+        cells = " | ".join(f"{r[k]['median']:>15,.0f}" for k in KINDS)
+        lines.append(f"{r['backend']:>8} {r['num_envs']:>5} | {cells} | {'; '.join(verdicts)}")
     return "\n".join(lines)
 
 
@@ -92,13 +113,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--budget", type=float, default=0.4, help="seconds per repeat")
     parser.add_argument("--quick", action="store_true", help="3 repeats of 0.1 s")
+    parser.add_argument("--envs", type=int, nargs="+", help="only these torch batch sizes (no pybullet)")
     parser.add_argument("--out", type=Path, default=Path("bench_results/bench_env.json"))
     args = parser.parse_args()
     if args.quick:
         args.repeats, args.budget = 3, 0.1
     torch.set_num_threads(1)
+    grid = {"torch": args.envs} if args.envs else GRID
     rows = [
-        bench_cell(backend, n, args.agents, args.repeats, args.budget) for backend, ns in GRID.items() for n in ns
+        bench_cell(backend, n, args.agents, args.repeats, args.budget) for backend, ns in grid.items() for n in ns
     ]
     print("agent-steps/s (median of %d repeats, 1 thread, %d agents)" % (args.repeats, args.agents))
     print(table(rows))

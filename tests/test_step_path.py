@@ -205,3 +205,26 @@ def test_single_env_run_and_train_switch_validation(tmp_path):
 
     with pytest.raises(ValueError, match="train.stagger must be true or false, got 'yes'"):
         TrainSettings(stagger="yes")
+
+
+@pytest.mark.parametrize("num_envs", [1, 6])
+def test_fast_step_mixin_gives_torchrl_rollouts_exactly(num_envs):
+    """The mixin's step/step_and_maybe_reset equal TorchRL's own (checked) path, resets included."""
+    from torchrl.envs.utils import check_env_specs
+
+    pool = torch.rand(80, num_envs, 2, 2, generator=torch.Generator().manual_seed(0)) * 4 - 2  # many failures
+    counter = iter(range(10**6))
+    policy = lambda td: td.set(("agents", "action"), pool[next(counter) % 80])  # noqa: E731
+    runs = []
+    for fast in (False, True):
+        env = ReachEnv(2, num_envs, seed=0, max_steps=15)
+        env.fast_step = fast
+        counter = iter(range(10**6))
+        runs.append(env.rollout(80, policy, break_when_any_done=False))
+        assert env._fast_reset_checked == fast  # the fast merge ran after TorchRL's checked first reset
+        check_env_specs(env)
+    slow, fast = runs
+    assert slow["next", "done"].any()
+    assert set(slow.keys(True, True)) == set(fast.keys(True, True))
+    for key in slow.keys(True, True):
+        assert torch.equal(slow[key], fast[key]), key

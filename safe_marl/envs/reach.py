@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase
 
 from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
+from safe_marl.envs.fast_step import FastStepMixin
 from safe_marl.envs.params import ARENA, ArenaParams
 from safe_marl.validation import all_finite
 
@@ -37,7 +38,7 @@ class _ArenaState:
         self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
 
 
-class ReachEnv(EnvBase):
+class ReachEnv(FastStepMixin, EnvBase):
     """N point-mass agents chase one target in ``[0, 1]^2`` under safe-box and separation constraints.
 
     Batch ``B = num_envs``; every entry has shape ``(B, ...)`` and agent entries ``(B, N, ...)``:
