@@ -74,6 +74,76 @@ def histogram(row: dict) -> str:
             f"{busy} of {sum(counts.values())} iterations update, at most {max(map(int, counts), default=0)} at once")
 
 
+def step_path(num_envs: int, safety: str, agents: int, blocks: int = 7, iterations: int = 300) -> dict:
+    """ms per iteration of the lean step path against TorchRL's collector path (as the trainer ran it before),
+    in alternating blocks so that a busy machine slows both alike; plus the lean path's parts."""
+    import statistics
+
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+
+    from safe_marl.algorithms import DDPGAgents, DDPGSettings
+    from safe_marl.envs import ReachEnv
+    from safe_marl.safety.build import build_safety_layer
+    from safe_marl.safety.pretrain import PretrainSettings
+    from safe_marl.training.episodes import EpisodeTracker
+    from safe_marl.training.loop import StepPath, actor_of
+    from safe_marl.training.replay import ReplayBuffer
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    env = ReachEnv(agents, num_envs, seed=0)
+    learner = DDPGAgents(env, DDPGSettings())
+    learner.start.random.fill_(False)
+    layer = None
+    if safety != "none":
+        layer, _ = build_safety_layer(env, safety, pretrain=PretrainSettings(epochs=0), progress=False)
+    keys = [("agents", "observation"), ("agents", "action"), ("next", "agents", "observation"),
+            ("next", "agents", "reward"), ("next", "agents", "done"), ("next", "agents", "terminated")]
+    collector = Collector(env, learner.policy(layer), frames_per_batch=num_envs, total_frames=-1,
+                          track_traj_ids=False, auto_register_policy_transforms=False)
+    old_buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10**6), sampler=RandomSampler(), batch_size=256)
+    iterator = iter(collector)
+    env2 = ReachEnv(agents, num_envs, seed=0)
+    path = StepPath(env2, actor_of(learner), layer, 0.01, stagger=True)
+    path.reset()
+    buffer, tracker = ReplayBuffer(10**6, agents, env2.params.obs_dim), EpisodeTracker(num_envs, agents)
+
+    def old(n):
+        for _ in range(n):
+            batch = next(iterator)
+            old_buffer.extend(batch.reshape(-1).select(*keys))
+
+    def new(n):
+        for _ in range(n):
+            st = path.step(random=False, explore=True)
+            buffer.extend(st.observation, st.action, st.reward, st.next_observation, st.agent_terminated,
+                          st.agent_done)
+            tracker.step(st.reward.squeeze(-1), st.done.squeeze(-1))
+
+    def timed(fn, n):
+        t0 = time.perf_counter()
+        fn(n)
+        return 1e3 * (time.perf_counter() - t0) / n
+
+    old(20), new(20)
+    pairs = [(timed(old, iterations), timed(new, iterations)) for _ in range(blocks)]
+    with torch.no_grad():
+        obs, state, constraint = path.observation, path.state, path.constraint
+        mu = path.act(obs)
+        parts = {"actor": lambda: path.act(obs), "noise": lambda: torch.randn(mu.shape).mul_(0.01).add_(mu).clamp_(-1, 1),
+                 "env._step": lambda: env2._step(path._step_in)}
+        if layer is not None:
+            parts["safety layer"] = lambda: layer.correct(mu, state, constraint)
+        part_ms = {k: statistics.median(timed(lambda n, f=f: [f() for _ in range(n)], iterations) for _ in range(3))
+                   for k, f in parts.items()}
+    collector.shutdown()
+    return {"num_envs": num_envs, "torchrl_ms": statistics.median(p[0] for p in pairs),
+            "lean_ms": statistics.median(p[1] for p in pairs),
+            "ratio": statistics.median(p[0] / p[1] for p in pairs), "parts_ms": part_ms}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, nargs="+", default=[20, 1])
@@ -82,8 +152,21 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench_results" / "bench_train.json")
     parser.add_argument("--schedule", action="store_true",
                         help="only the update schedule: 2 epochs with and without train.stagger, histograms")
+    parser.add_argument("--step-path", action="store_true",
+                        help="only the per-iteration cost: lean path vs TorchRL's collector path, and the parts")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides (after --)")
     args = parser.parse_args()
+    if args.step_path:
+        rows = [step_path(n, args.safety, args.agents) for n in args.envs]
+        for r in rows:
+            parts = ", ".join(f"{k} {v:.3f}" for k, v in r["parts_ms"].items())
+            print(f"num_envs={r['num_envs']}: lean {r['lean_ms']:.3f} ms per iteration, TorchRL collector path "
+                  f"{r['torchrl_ms']:.3f} ms ({r['ratio']:.2f}x); parts (ms): {parts}")
+        out = args.out.with_name("bench_step_path.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"load_average": os.getloadavg(), "results": rows}, indent=2))
+        print(f"written {out}")
+        return
     env = {**os.environ, "PYTHONPATH": str(ROOT), "WANDB_MODE": "disabled"}
     t0 = time.perf_counter()
     subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "--help"], capture_output=True, env=env,
