@@ -228,3 +228,15 @@ def test_fast_step_mixin_gives_torchrl_rollouts_exactly(num_envs):
     assert set(slow.keys(True, True)) == set(fast.keys(True, True))
     for key in slow.keys(True, True):
         assert torch.equal(slow[key], fast[key]), key
+
+
+def test_direct_start_executes_the_uniform_draw_without_noise_or_layer():
+    env, agents, layer = _setup()
+    path = StepPath(env, actor_of(agents), layer, noise_std=0.1, direct_start=True)
+    path.reset()
+    torch.manual_seed(5)
+    step = path.step(random=True, explore=True)
+    torch.manual_seed(5)
+    drawn = torch.rand(3, 2, 2) * 2 - 1
+    assert torch.equal(step.action, drawn) and torch.equal(step.proposal, drawn) and not step.infeasible.any()
+    assert not torch.equal(path.step(random=False, explore=True).action, path.act(step.next_observation))

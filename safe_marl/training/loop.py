@@ -105,11 +105,14 @@ class StepPath:
         safety: the safety layer, or ``None``.
         noise_std: std of the exploration noise (``explore=True`` steps).
         stagger: cut the first episodes as in the module docstring.
+        direct_start: the start steps' uniform actions are executed as drawn, without noise and safety layer
+            (``algo.random_start=direct``, the original code, DESIGN §6 row 12); else they go through both.
     """
 
     def __init__(self, env, act: Callable[[Tensor], Tensor], safety: SafetyLayer | None = None,
-                 noise_std: float = 0.0, stagger: bool = False):
+                 noise_std: float = 0.0, stagger: bool = False, direct_start: bool = False):
         self.env, self.act, self.safety, self.noise_std, self.stagger = env, act, safety, float(noise_std), stagger
+        self.direct_start = direct_start
         spec = env.full_action_spec_unbatched[AGENTS, "action"]
         self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
         B, N = env.num_envs, env.n_agents
@@ -166,12 +169,16 @@ class StepPath:
             mu = torch.rand(self._shape, device=obs.device).mul_(2.0).sub_(1.0)  # U(-1, 1) as UniformStart
         else:
             mu = self.act(obs)
-        if explore and self.noise_std > 0:
+        direct = random and self.direct_start
+        if explore and self.noise_std > 0 and not direct:
             mu = torch.max(torch.min(mu + torch.randn(self._shape, device=obs.device) * self.noise_std, self.high),
                            self.low)
         action, infeasible = mu, None
         if self.safety is not None:
-            action, _, infeasible = self.safety.correct(mu, self.state, self.constraint)
+            if direct:
+                infeasible = torch.zeros(self._shape[:2], dtype=torch.bool, device=obs.device)
+            else:
+                action, _, infeasible = self.safety.correct(mu, self.state, self.constraint)
         self._agents_in.set("action", action)
         out = self.env._step(self._step_in)
         agents = out.get(AGENTS)

@@ -83,7 +83,8 @@ class Trainer:
         act = actor_of(agents)
         self._update = updater_of(agents)
         if collector == "sync":
-            self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger)
+            self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger,
+                                 direct_start=getattr(hp, "random_start", "through_policy") == "direct")
             num_envs = env.num_envs
         else:
             make = env.factory()
