@@ -171,8 +171,8 @@ class StepPath:
             mu = self.act(obs)
         direct = random and self.direct_start
         if explore and self.noise_std > 0 and not direct:
-            mu = torch.max(torch.min(mu + torch.randn(self._shape, device=obs.device) * self.noise_std, self.high),
-                           self.low)
+            mu = torch.clamp(torch.randn(self._shape, device=obs.device).mul_(self.noise_std).add_(mu), self.low,
+                             self.high)
         action, infeasible = mu, None
         if self.safety is not None:
             if direct:

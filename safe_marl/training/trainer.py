@@ -112,7 +112,7 @@ class Trainer:
     # ------------------------------------------------------------------------------------------- schedule
     def _n_updates(self, lengths: torch.Tensor, frames: int) -> int:
         hp = self.agents.settings
-        if len(self.buffer) < hp.update_after:
+        if len(self.buffer) < hp.update_after or (hp.utd_ratio is None and not lengths.numel()):
             return 0
         if hp.utd_ratio is not None:
             self.utd_credit += hp.utd_ratio * frames
