@@ -182,7 +182,8 @@ class Trainer:
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
         """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics."""
-        run_start, started_at, iterations, updates_before = time.perf_counter(), time.time(), 0, self.counters["updates"]
+        run_start, started_at, iterations = time.perf_counter(), time.time(), 0
+        updates_before = self.counters["updates"]
         s, hp, times = self.settings, self.agents.settings, self.times
         remote = isinstance(self.path, CollectorSteps)
         if resume is not None:
@@ -205,7 +206,8 @@ class Trainer:
                 self._store(step)
                 returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1))
                 t1 = clock()
-                losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(self._n_updates(lengths, frames))]
+                n_updates = self._n_updates(lengths, frames)
+                losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(n_updates)]
                 self.counters["updates"] += len(losses)
                 self.schedule[len(losses)] += 1
                 if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
