@@ -239,4 +239,5 @@ def test_direct_start_executes_the_uniform_draw_without_noise_or_layer():
     torch.manual_seed(5)
     drawn = torch.rand(3, 2, 2) * 2 - 1
     assert torch.equal(step.action, drawn) and torch.equal(step.proposal, drawn) and not step.infeasible.any()
-    assert not torch.equal(path.step(random=False, explore=True).action, path.act(step.next_observation))
+    with torch.no_grad():
+        assert not torch.equal(path.step(random=False, explore=True).action, path.act(step.next_observation))
