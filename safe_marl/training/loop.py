@@ -11,9 +11,9 @@ TorchRL's collector and ``EnvBase.step`` wrap each step in spec checks, ``step_m
 path calls the env's own ``_step``/``_reset`` (the env stays a TorchRL env with its specs, validated once by
 the public :meth:`reset` at the start) and keeps the carried observation as tensors. The env is only driven
 under ``torch.inference_mode``, so its outputs are inference tensors: read them freely, copy them
-(``.clone()``) before handing them to autograd. The draws match the
-TorchRL policy of :meth:`~safe_marl.algorithms.DDPGAgents.policy` (``torch.rand`` for the start steps,
-``torch.randn`` for the noise, both on torch's global RNG), so the same seed gives the same run either way.
+(``.clone()``) before handing them to autograd. The draws match the TorchRL policy of
+:meth:`~safe_marl.algorithms.DDPGAgents.policy` (``torch.rand`` for the start steps, ``torch.randn`` for the
+noise, both on torch's global RNG), so the same seed gives the same run either way.
 
 **Staggered starts.** ``B`` envs that reset together truncate together (at ``max_steps``) as long as the
 untrained actors rarely fail, so all their episodes end on one iteration and the thesis schedule
