@@ -88,7 +88,9 @@ class Trainer:
             num_envs = env.num_envs
         else:
             make = env.factory()
-            self.collector = MultiSyncCollector([make] * workers, agents.policy(safety),
+            # a strong reference: the collector's weight updates read the policy through a weak one
+            self.policy = agents.policy(safety)
+            self.collector = MultiSyncCollector([make] * workers, self.policy,
                                                 frames_per_batch=env.num_envs * workers, total_frames=-1,
                                                 auto_register_policy_transforms=False)
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
