@@ -25,6 +25,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
   checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
   log_every: 1000         # frames between two train-metric records
   keep_checkpoints: 2     # newest checkpoints kept; only the newest keeps the replay buffer
+  stagger: true           # cut the batched envs' first episodes at evenly spaced lengths (false: lockstep start)
+  store_post_step_positions: false  # true: the thesis code's stored observation, positions after the step (DESIGN §6 row 8)
+  eval_after_last: true   # false: the thesis code's protocol, no evaluation after the last epoch (row 15)
 
 # Run folders are <time>__<setting>__<algo>__<seed>; the setting is the safety preset plus the solver/iterations
 # where they differ from the preset (rgsm-exact-it3); sweep folders start with the zero-padded job number.

@@ -20,6 +20,13 @@ class TrainSettings:
         checkpoint_every: write a checkpoint every this many epochs (and always after the last).
         log_every: frames between two train-metric records.
         keep_checkpoints: checkpoints kept on disk (the newest ones); only the newest keeps the replay buffer.
+        stagger: cut the batched envs' first episodes at evenly spaced lengths, so that their episodes (and the
+            updates the thesis schedule runs after each) do not all end on the same iteration (see
+            :mod:`safe_marl.training.loop`); ``False`` is the lockstep start of earlier versions.
+        store_post_step_positions: store the transition as the thesis's code did (DESIGN §6 row 8): the stored
+            observation's position dims hold the *post-step* positions (those of the next observation).
+        eval_after_last: evaluate after the last epoch too; ``False`` is the thesis code's protocol (after
+            epochs 1 to ``epochs - 1`` only, DESIGN §6 row 15).
     """
 
     epochs: int = 10
@@ -29,8 +36,14 @@ class TrainSettings:
     checkpoint_every: int = 1
     log_every: int = 1000
     keep_checkpoints: int = 2
+    stagger: bool = True
+    store_post_step_positions: bool = False
+    eval_after_last: bool = True
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every",
                      "keep_checkpoints"):
             require_int(f"train.{name}", getattr(self, name))
+        for name in ("stagger", "store_post_step_positions", "eval_after_last"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"train.{name} must be true or false, got {getattr(self, name)!r}")
