@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from safe_marl.report.runs import Run, ema
+from safe_marl.training.settings import VIOLATION_DEPTH
 
 HOLDS, FAILS, MIXED, MISSING = "holds", "does not hold", "mixed", "not measured (runs missing)"
-DEPTH = 1e-3  # a signal above this counts as a violation "by depth" (smaller ones are numerical grazing)
+DEPTH = VIOLATION_DEPTH
 
 
 @dataclass

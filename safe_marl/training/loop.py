@@ -62,6 +62,7 @@ class Step:
     agent_terminated: Tensor
     agent_done: Tensor
     infeasible: Tensor | None
+    next_constraint: Tensor | None = None  # (B, N, K) signals after the step (before any reset)
 
 
 def actor_of(agents) -> Callable[[Tensor], Tensor]:
@@ -196,7 +197,7 @@ class StepPath:
             self._cut.masked_fill_(done.squeeze(-1), _NEVER)
             self._staggering = bool((self._cut < _NEVER).any())
         step = Step(obs, self.state, self.constraint, mu, action, agents.get("reward"), agents.get("cost"), next_obs,
-                    terminated, done, agents.get("terminated"), agent_done, infeasible)
+                    terminated, done, agents.get("terminated"), agent_done, infeasible, agents.get("constraint"))
         self.observation, self.state, self.constraint = next_obs, agents.get("state"), agents.get("constraint")
         if done.any():
             self._reset_done(done)
@@ -236,4 +237,4 @@ class CollectorSteps:
                     batch.get((AGENTS, "constraint")), action if proposal is None else proposal, action,
                     nxt.get((AGENTS, "reward")), nxt.get((AGENTS, "cost")), nxt.get((AGENTS, "observation")),
                     nxt.get("terminated"), nxt.get("done"), nxt.get((AGENTS, "terminated")), nxt.get((AGENTS, "done")),
-                    None if infeasible is None else infeasible.squeeze(-1))
+                    None if infeasible is None else infeasible.squeeze(-1), nxt.get((AGENTS, "constraint")))

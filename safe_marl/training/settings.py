@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 from safe_marl.validation import require_int
 
+# A signal above this counts as a violation "by depth" (train/deep_violations_cumulative); smaller ones are a state
+# grazing a constraint plane, within float32 rounding of the step.
+VIOLATION_DEPTH = 1e-3
+
 
 @dataclass(frozen=True)
 class TrainSettings:

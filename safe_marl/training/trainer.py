@@ -21,7 +21,7 @@ from safe_marl.training.evaluation import evaluate
 from safe_marl.training.logging import MetricsSink
 from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, updater_of
 from safe_marl.training.replay import ReplayBuffer
-from safe_marl.training.settings import TrainSettings
+from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
 from safe_marl.training.timing import PhaseTimes
 
 COLLECTORS = ("sync", "multisync")
@@ -99,7 +99,8 @@ class Trainer:
         self.eval_path = StepPath(eval_env, act, safety)
         self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device)
         self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device)
-        self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0}
+        self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0,
+                         "deep_violations": 0, "depth_max": 0.0}
         self.utd_credit = 0.0
         self.times = PhaseTimes()
         self.schedule: Counter[int] = Counter()  # iterations by the number of updates they ran
@@ -135,6 +136,7 @@ class Trainer:
     def _record(self, step: Step, returns, lengths, losses) -> None:
         w = self._window  # references only: the reductions run once per record in _flush
         w["cost"].append(step.cost)
+        w["depth"].append(step.next_constraint.amax(-1))  # deepest signal per agent-step, (B, N)
         w["terminated"].append(step.terminated)
         if lengths.numel():
             w["returns"].append(returns)
@@ -154,7 +156,12 @@ class Trainer:
         violating = int((cost > 0).sum())
         self.counters["violations"] += violating
         self.counters["failures"] += int(torch.cat(w["terminated"]).sum())
+        depth = torch.cat(w["depth"])
+        self.counters["deep_violations"] += int((depth > VIOLATION_DEPTH).sum())
+        self.counters["depth_max"] = max(self.counters["depth_max"], float(depth.max()))
         out = {"train/violations": violating / frames, "train/violations_cumulative": self.counters["violations"],
+               "train/deep_violations_cumulative": self.counters["deep_violations"],
+               "train/violation_depth_max": self.counters["depth_max"],
                "train/failures": self.counters["failures"], "train/updates": self.counters["updates"],
                "time/fps": frames / max(elapsed, 1e-9)}
         if w["lengths"]:
@@ -176,11 +183,14 @@ class Trainer:
         self._window = defaultdict(list)
 
     def log_pretraining(self, log: PretrainLog) -> None:
-        """Per-signal pre-training losses, one record per pre-training epoch (``epoch = -1``)."""
+        """Per-signal pre-training losses, one record per pre-training epoch (``epoch = -1``), then the model's
+        quality against the exact gradients (``safety/quality/...``) when it was measured."""
         for e, (train, ev) in enumerate(zip(log.train, log.eval)):
             rec = {f"safety/pretrain/train_loss/signal_{k}": v for k, v in enumerate(train)}
             rec.update({f"safety/pretrain/eval_loss/signal_{k}": v for k, v in enumerate(ev)})
             self.sink.log(rec, step=e, epoch=-1)
+        if log.quality is not None:
+            self.sink.log(log.metrics(), step=len(log.train), epoch=-1)
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
