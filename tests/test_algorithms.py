@@ -429,7 +429,8 @@ def test_protocol_switches_run_through_the_trainer(tmp_path):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     _, trainer = train_script.train(cfg, tmp_path, "switches")
-    assert isinstance(trainer.policy[-1], DirectStart) and trainer.counters["updates"] > 0
+    assert isinstance(trainer.agents.policy(trainer.safety)[-1], DirectStart) and trainer.counters["updates"] > 0
+    assert trainer.path.direct_start  # the lean step path executes the start steps' actions as drawn
     records = read_metrics(tmp_path)
     rates = [r["safety/correction_rate"] for r in records if "safety/correction_rate" in r]
     assert rates and rates[0] == 0  # the first window is all direct random steps: nothing was corrected

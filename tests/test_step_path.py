@@ -241,3 +241,15 @@ def test_direct_start_executes_the_uniform_draw_without_noise_or_layer():
     assert torch.equal(step.action, drawn) and torch.equal(step.proposal, drawn) and not step.infeasible.any()
     with torch.no_grad():
         assert not torch.equal(path.step(random=False, explore=True).action, path.act(step.next_observation))
+
+
+def test_restoring_no_content_empties_the_buffer_from_slot_0():
+    from safe_marl.training.replay import ReplayBuffer
+
+    buffer = ReplayBuffer(16, 2, 3)
+    buffer.restore(None, cursor=9)  # a checkpoint without the replay buffer (not the newest one)
+    obs = torch.ones(4, 2, 3)
+    buffer.extend(obs, torch.ones(4, 2, 2), torch.ones(4, 2, 1), obs, torch.zeros(4, 2, 1, dtype=torch.bool),
+                  torch.zeros(4, 2, 1, dtype=torch.bool))
+    batch = buffer.sample(64)
+    assert len(buffer) == 4 and (batch["observation"] == 1).all() and (batch["action"] == 1).all()

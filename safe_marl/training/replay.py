@@ -94,4 +94,6 @@ class ReplayBuffer:
         for k in FIELDS:
             if content is not None:
                 self.data[k][: self.size] = content[k]
-        self.cursor = int(cursor)
+        # Without content the buffer starts empty: writing from slot 0 keeps [0, size) the filled slots (a
+        # recorded cursor would leave them unwritten, and samples would read uninitialised memory).
+        self.cursor = int(cursor) if content is not None else 0
