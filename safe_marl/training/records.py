@@ -65,7 +65,7 @@ def setting_name(preset: str, solver: str | None = None, iterations: int | None 
         name += f"-{solver}"
     if iterations is not None and int(iterations) != implied_iterations:
         name += f"-it{int(iterations)}"
-    if signal_model == "analytic":
+    if signal_model == "analytic" and "analytic" not in preset:
         name += "-analytic"
     return name
 
