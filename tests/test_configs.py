@@ -83,3 +83,59 @@ def test_bad_pretrain_values_fail_in_one_line():
 def test_dalal_names_its_progress_bar():
     assert compose_cfg("safety=dalal", "agents=1").safety.label == "dalal"
     assert compose_cfg("safety=rasm").safety.label is None
+
+
+# Every DESIGN §6 row that protocol=code switches, as (config path, code value); the text value is the default.
+CODE_ROWS = {
+    "env.reward": "delta", "env.clip_actions": False, "env.safe_box": [0.05, 0.95], "env.spawn": "uniform",
+    "env.respawn": "window", "env.reset_zero_step": True, "env.observe_velocity": False,
+    "train.store_post_step_positions": True, "safety.pretrain.post_step_positions": True,
+    "algo.init": "thesis_code", "safety.init": "thesis_code", "safety.inputs": "positions",
+    "safety.pretrain.shuffle": False, "safety.pretrain.batch_unit": "agent_step",
+    "safety.pretrain.optimiser": "per_signal", "algo.random_start": "direct", "algo.replay": "per_agent",
+    "env.num_envs": 1, "train.eval_envs": 1, "train.eval_after_last": False,
+}
+
+
+def _get(cfg, path):
+    node = cfg
+    for part in path.split("."):
+        node = node[part]
+    return list(node) if hasattr(node, "__len__") and not isinstance(node, str) else node
+
+
+def test_protocol_code_switches_every_row_and_text_keeps_the_defaults():
+    code, text = compose_cfg("protocol=code", "safety=rsgsm"), compose_cfg("safety=rsgsm")
+    assert compose_cfg("protocol=text", "safety=rsgsm") == text
+    for path, value in CODE_ROWS.items():
+        assert _get(code, path) == value, path
+        assert _get(text, path) != value, path
+
+
+def test_one_family_or_one_row_flips_back():
+    flipped = compose_cfg("protocol=code", "protocol/geometry=text", "safety=rsgsm")
+    assert flipped.env.spawn == "separated" and list(flipped.env.safe_box) == [0.1, 0.9]
+    assert flipped.env.reward == "delta" and flipped.env.observe_velocity is False  # other families stay code
+    assert compose_cfg("protocol=code", "env.reward=absolute").env.reward == "absolute"
+    ablation = compose_cfg("protocol=code", "+ablation/to_text=reward")
+    assert ablation.env.reward == "absolute" and ablation.env.clip_actions is False
+    reverse = compose_cfg("+ablation/to_code=observation")
+    assert reverse.env.observe_velocity is False and reverse.env.reward == "absolute"
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
+def test_every_experiment_preset_composes(experiment):
+    cfg = compose_cfg(f"+experiment={experiment}")
+    assert cfg.experiment == experiment
+
+
+def test_protocol_code_builds_every_part(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_script", CONF.parent / "scripts" / "train.py")
+    train_script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train_script)
+    plan = train_script.prepare(compose_cfg("protocol=code", "safety=rsgsm"), tmp_path / "run")
+    assert plan.env.num_envs == 1 and not plan.env.params.clip_actions and plan.env.params.obs_dim == 6
+    assert plan.algo.replay == "per_agent" and plan.settings.store_post_step_positions
+    assert not (tmp_path / "run").exists()  # checking writes nothing
