@@ -201,9 +201,10 @@ def test_every_safety_config_builds(option):
     layer, _ = instantiate(cfg.safety)(env, progress=False)
     assert (layer is None) == (option == "none")
     if layer is not None:
-        kind = {"dalal": "rasm", "joint": "rgsm"}.get(option, option.split("_")[0].rstrip("0123456789"))
+        kind = {"dalal": "rasm", "joint": "rgsm", "joint_analytic": "rgsm"}.get(
+            option, option.split("_")[0].rstrip("0123456789"))
         assert layer.model.kind == kind
-        solver = "joint" if option == "joint" else "exact" if option.endswith("_exact") else "closed_form"
+        solver = "joint" if option.startswith("joint") else "exact" if option.endswith("_exact") else "closed_form"
         assert layer.solver == solver
         assert layer.iterations == (3 if option == "rgsm3" else 1)
 
