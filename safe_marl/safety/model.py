@@ -89,14 +89,32 @@ class HeadBank(nn.Module):
         Returns:
             ``(G, M, H, out_dim)``.
         """
+        x = z
+        for layer, (weight, bias) in enumerate(self._matrices()):
+            x = torch.bmm(torch.relu_(x) if layer else x, weight).add_(bias)
+        return x.view(z.shape[0], z.shape[1], self.weights[0].shape[1], -1)
+
+    def _matrices(self) -> list[tuple[Tensor, Tensor]]:
+        """Each layer as one ``(G, in, out)`` matrix (all heads side by side, then block-diagonal) and its bias.
+
+        Without gradients (the safety layer's inference) the matrices are cached until a parameter changes
+        (an optimiser step or a load bumps its version): building the block-diagonal weights is most of the cost
+        of a small batch.
+        """
+        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        cached = getattr(self, "_cached", None)
+        if not torch.is_grad_enabled() and cached is not None and cached[0] == key:
+            return cached[1]
         first = self.weights[0]
         g, h, fan_in, fan_out = first.shape
-        x = torch.bmm(z, first.permute(0, 2, 1, 3).reshape(g, fan_in, h * fan_out)).add_(self._bias(0))
-        eye = torch.eye(h, dtype=z.dtype, device=z.device)
+        matrices = [(first.permute(0, 2, 1, 3).reshape(g, fan_in, h * fan_out), self._bias(0))]
+        eye = torch.eye(h, dtype=first.dtype, device=first.device)
         for layer, w in enumerate(self.weights[1:], start=1):
             block = torch.einsum("hk,ghio->ghiko", eye, w).reshape(g, h * w.shape[2], h * w.shape[3])
-            x = torch.bmm(torch.relu_(x), block).add_(self._bias(layer))
-        return x.view(g, z.shape[1], h, -1)
+            matrices.append((block, self._bias(layer)))
+        if not torch.is_grad_enabled():
+            self._cached = (key, matrices)
+        return matrices
 
     def _bias(self, layer: int) -> Tensor:
         b = self.biases[layer]  # (G, H, 1, out)
