@@ -16,10 +16,10 @@ uses it must keep its solution inside them (the exact and joint solvers do). ``s
 from __future__ import annotations
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from safe_marl.envs.geometry import rival_index
-from safe_marl.safety.model import ACTION_DIM, MODELS, STATE_DIM
+from safe_marl.safety.model import ACTION_DIM, MODELS, STATE_DIM, LinearSignalModel
 
 
 def exact_signal_gradients(positions: Tensor, dt: float) -> tuple[Tensor, Tensor]:
@@ -57,7 +57,7 @@ def exact_signal_gradients(positions: Tensor, dt: float) -> tuple[Tensor, Tensor
     return g, g_rival
 
 
-class AnalyticSignalModel(nn.Module):
+class AnalyticSignalModel(LinearSignalModel):
     """A drop-in for :class:`~safe_marl.safety.model.ConstraintModel` that returns the exact gradients.
 
     It has no parameters and needs no pre-training; ``kind`` decides which terms a layer sees, as for the
@@ -79,10 +79,6 @@ class AnalyticSignalModel(nn.Module):
         self.rival_dim = ACTION_DIM * (n_agents - 1) if kind == "rgsm" else 0
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
 
-    @property
-    def uses_rival_actions(self) -> bool:
-        return self.rival_dim > 0
-
     def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
         """``g`` ``(*batch, N, K, 2)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, 2 (N - 1))``.
 
@@ -93,18 +89,6 @@ class AnalyticSignalModel(nn.Module):
             raise ValueError(f"states must have shape (*batch, {self.n_agents}, {STATE_DIM}), got {tuple(state.shape)}")
         g, g_rival = exact_signal_gradients(state[..., :2], self.dt)
         return g, (g_rival if self.uses_rival_actions else None)
-
-    def rival_actions(self, action: Tensor) -> Tensor:
-        """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
-        return action[..., self.rivals, :].flatten(-2)
-
-    def predict(self, state: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
-        """Next-step signals ``c(s) + g^T a [+ g^R^T a^R]`` ``(*batch, N, K)``."""
-        g, g_rival = self(state)
-        pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
-        if g_rival is not None:
-            pred = pred + (g_rival @ self.rival_actions(action).unsqueeze(-1)).squeeze(-1)
-        return pred
 
     def config(self) -> dict:
         """What a checkpoint must match (the analytic model has no weights; recorded for resume checks)."""

@@ -10,7 +10,7 @@ from torch import Tensor, nn
 from safe_marl.envs.geometry import rival_index
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection
-from safe_marl.validation import all_finite
+from safe_marl.safety.layer import check_inputs
 
 AGENTS = "agents"
 N_BOX = 4  # the first four signals of every agent are its safe-box rows
@@ -141,9 +141,7 @@ class JointSafetyLayer(TensorDictModuleBase):
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
-        for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
-            if not all_finite(x):
-                raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
+        check_inputs(mu, state, constraint)
         with torch.no_grad():
             if isinstance(self.model, AnalyticSignalModel):
                 big, c = self.analytic_rows(state, constraint)

@@ -15,6 +15,13 @@ SOLVERS = ("closed_form", "exact")
 AGENTS = "agents"
 
 
+def check_inputs(mu: Tensor, state: Tensor, constraint: Tensor) -> None:
+    """Raise ``ValueError`` naming the first non-finite input of a safety layer."""
+    for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
+        if not all_finite(x):
+            raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
+
+
 class SafetyLayer(TensorDictModuleBase):
     """Correct each agent's proposed action with a learned linear safety-signal model.
 
@@ -72,9 +79,7 @@ class SafetyLayer(TensorDictModuleBase):
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
-        for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
-            if not all_finite(x):
-                raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
+        check_inputs(mu, state, constraint)
         with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
             g, g_rival = self.model(state)
         action = mu

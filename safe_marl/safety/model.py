@@ -121,7 +121,37 @@ class HeadBank(nn.Module):
         return b.transpose(1, 2).reshape(b.shape[0], 1, -1)
 
 
-class ConstraintModel(nn.Module):
+class LinearSignalModel(nn.Module):
+    """What every signal model shares: ``forward(state) -> (g, g^R | None)`` and the linear prediction from it.
+
+    Subclasses set ``kind``, ``n_agents``, ``n_signals``, ``rival_dim`` (``2 (N - 1)`` when the model gives
+    ``g^R``, else 0) and the buffer ``rivals`` (:func:`~safe_marl.envs.geometry.rival_index`).
+    """
+
+    rival_dim: int
+
+    @property
+    def uses_rival_actions(self) -> bool:
+        return self.rival_dim > 0
+
+    def rival_actions(self, action: Tensor) -> Tensor:
+        """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
+        return action[..., self.rivals, :].flatten(-2)
+
+    def predict(self, state: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
+        """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
+
+        Args:
+            state: ``(*batch, N, 4)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, 2)``.
+        """
+        g, g_rival = self(state)
+        pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
+        if g_rival is not None:
+            pred = pred + (g_rival @ self.rival_actions(action).unsqueeze(-1)).squeeze(-1)
+        return pred
+
+
+class ConstraintModel(LinearSignalModel):
     """Per-agent gradients ``g_k`` (and ``g^R_k`` for ``rgsm``) of the linearised safety signals.
 
     ``z`` is the agent's own state ``(x_i, v_i)`` for ``rasm``, and its own followed by its rivals' states (in
@@ -166,10 +196,6 @@ class ConstraintModel(nn.Module):
         )
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
 
-    @property
-    def uses_rival_actions(self) -> bool:
-        return self.rival_dim > 0
-
     def inputs(self, state: Tensor) -> Tensor:
         """Model input ``z`` from all agents' states ``(*batch, N, 4)`` -> ``(*batch, N, in_dim)``."""
         if self.input_kind == "positions":
@@ -205,22 +231,6 @@ class ConstraintModel(nn.Module):
         if not self.uses_rival_actions:
             return out, None
         return out[..., :ACTION_DIM], out[..., ACTION_DIM:]
-
-    def rival_actions(self, action: Tensor) -> Tensor:
-        """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
-        return action[..., self.rivals, :].flatten(-2)
-
-    def predict(self, state: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
-        """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
-
-        Args:
-            state: ``(*batch, N, 4)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, 2)``.
-        """
-        g, g_rival = self(state)
-        pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
-        if g_rival is not None:
-            pred = pred + (g_rival @ self.rival_actions(action).unsqueeze(-1)).squeeze(-1)
-        return pred
 
     def config(self) -> dict:
         """What a checkpoint must match to be loaded into this model."""
