@@ -79,6 +79,9 @@ def test_report_draws_every_figure_and_verdicts_follow_the_numbers(c1, c3, tmp_p
     assert "C2: holds" in res.stdout  # safe starts lower (5 < 20) and ends higher (45 > 30)
     assert "C6: holds" in res.stdout  # magnitudes 0.9 > 0.6 > 0.3
     assert all(f"figures/{name}.png" in report for name in FIGURES)
+    safety = report.split("## Safety while training", 1)[1].split("## Claims", 1)[0]
+    unsafe_single = next(line for line in safety.splitlines() if line.startswith("| 1 | Unsafe"))
+    assert "| 3 | 5 (5, 5, 5) | 0.10% | 0.4 |" in unsafe_single  # 40 / 2 deep agent-steps of 20000 frames
 
 
 def test_c3_mixed_when_seeds_disagree(tmp_path):

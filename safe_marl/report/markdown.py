@@ -5,9 +5,18 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from safe_marl.report.claims import Claim
+from safe_marl.report.claims import Claim, deep_violation_share
 from safe_marl.report.figures import label
 from safe_marl.report.runs import Run
+
+
+def _mean(values: list[float]) -> float:
+    values = [v for v in values if not (isinstance(v, float) and math.isnan(v))]
+    return sum(values) / len(values) if values else math.nan
+
+
+def _pct(x: float) -> str:
+    return "–" if math.isnan(x) else f"{x:.2%}"
 
 
 def _fmt(x: float) -> str:
@@ -26,6 +35,19 @@ def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], 
         finals = [" / ".join(_fmt(r.final(f"eval/episode_reward/agent_{i}")) for i in range(agents)) for r in runs]
         lines.append(f"| {agents} | {label(setting, agents)} | {', '.join(str(r.seed) for r in runs)} | "
                      f"{'; '.join(finals)} |")
+    lines += ["", "## Safety while training", "",
+              "| agents | setting | seeds | hard failures per run (per seed) | agent-steps with a signal > 1e-3 | "
+              "deepest signal | infeasible corrections | last eval reward (mean over agents and seeds) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for (agents, setting), runs in groups.items():
+        failures = [r.final("train/failures") for r in runs]
+        share = _mean([deep_violation_share(r) for r in runs])
+        depth = max((r.final("train/violation_depth_max") for r in runs), default=math.nan)
+        infeasible = _mean([r.final("safety/infeasible") for r in runs])
+        reward = _mean([r.final(f"eval/episode_reward/agent_{i}") for r in runs for i in range(agents)])
+        lines.append(f"| {agents} | {label(setting, agents)} | {len(runs)} | {_fmt(_mean(failures))} "
+                     f"({', '.join(_fmt(f) for f in failures)}) | {_pct(share)} | {_fmt(depth)} | "
+                     f"{_fmt(infeasible)} | {_fmt(reward)} |")
     lines += ["", "## Claims", "", "| claim | verdict | numbers |", "|---|---|---|"]
     for c in claims:
         lines.append(f"| **{c.key}** {c.text} | **{c.verdict}** | {c.summary} |")
