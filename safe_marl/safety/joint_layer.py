@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
 from safe_marl.envs.geometry import rival_index
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection
-from safe_marl.safety.layer import check_inputs
+from safe_marl.safety.layer import SafetyLayer, check_inputs
 
 AGENTS = "agents"
 N_BOX = 4  # the first four signals of every agent are its safe-box rows
@@ -154,14 +153,5 @@ class JointSafetyLayer(TensorDictModuleBase):
         infeasible = (~out.feasible).unsqueeze(-1).expand(*mu.shape[:-1])
         return out.action.view(mu.shape), multiplier, infeasible
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        mu = tensordict.get((AGENTS, "action"))
-        action, multiplier, infeasible = self.correct(
-            mu, tensordict.get((AGENTS, "state")), tensordict.get((AGENTS, "constraint"))
-        )
-        tensordict.set((AGENTS, "action_proposed"), mu)
-        tensordict.set((AGENTS, "action"), action)
-        tensordict.set((AGENTS, "safety", "multiplier"), multiplier)
-        tensordict.set((AGENTS, "safety", "correction"), (action - mu).norm(dim=-1, keepdim=True))
-        tensordict.set((AGENTS, "safety", "infeasible"), infeasible.unsqueeze(-1))
-        return tensordict
+    # the same keys as the per-agent layer: the corrected action, the proposal and the safety diagnostics
+    forward = SafetyLayer.forward
