@@ -6,7 +6,9 @@ import torch
 from torchrl.data import Unbounded
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.envs import ArenaParams, ReachEnv
+from safe_marl.envs import ArenaParams
+
+from arena_helpers import make, scripted_rollout
 
 BACKENDS = ["torch", "pybullet"]
 # Every arena row of DESIGN.md §6 switched to the original code's behaviour.
@@ -16,24 +18,9 @@ CODE = dict(
 )
 
 
-def make(backend="torch", n_agents=2, num_envs=1, **kw):
-    return ReachEnv(n_agents=n_agents, num_envs=num_envs, backend=backend, seed=kw.pop("seed", 0), **kw)
-
-
 def step(env, td, action):
     td["agents", "action"] = torch.as_tensor(action, dtype=torch.float32).expand(env.num_envs, env.n_agents, 2).clone()
     return env.step(td)
-
-
-def scripted_rollout(env, actions):
-    """Roll ``env`` with a fixed action sequence ``(T, B, N, 2)``, auto-resetting finished envs."""
-    it = iter(actions)
-
-    def policy(td):
-        td["agents", "action"] = next(it).clone()
-        return td
-
-    return env.rollout(actions.shape[0], policy, break_when_any_done=False)
 
 
 def test_defaults_are_the_thesis_text():

@@ -31,6 +31,22 @@ class ArenaStep(NamedTuple):
     truncated: bool
 
 
+class ArenaRendering:
+    """``render`` and ``close`` of a wrapper holding ``self.arena`` (a one-env :class:`ReachEnv`) and ``self.render_mode``."""
+
+    arena: ReachEnv
+    render_mode: str | None
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without a render_mode: build the env with render_mode='rgb_array'")
+            return None
+        return self.arena.render()
+
+    def close(self) -> None:
+        self.arena.close(raise_if_closed=False)
+
+
 def make_arena(n_agents: int, render_mode: str | None, arena_kwargs: dict[str, Any]) -> ReachEnv:
     """A ``ReachEnv(num_envs=1)``; every other keyword (``backend``, ``reward``, ...) goes through unchanged."""
     if arena_kwargs.get("num_envs", 1) != 1:

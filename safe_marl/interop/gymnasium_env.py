@@ -7,10 +7,10 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from safe_marl.interop._arena import agent_spaces, as_actions, make_arena, reset_arena, step_arena
+from safe_marl.interop._arena import ArenaRendering, agent_spaces, as_actions, make_arena, reset_arena, step_arena
 
 
-class ReachGymEnv(gymnasium.Env):
+class ReachGymEnv(ArenaRendering, gymnasium.Env):
     """One agent chasing the target of the reach arena (DESIGN.md §1), through the Gymnasium API.
 
     Observation ``(6,)`` float32: own position and last velocity ``(x, v)`` and the noisy target. Action ``(2,)``
@@ -58,12 +58,3 @@ class ReachGymEnv(gymnasium.Env):
         out = step_arena(self.arena, as_actions([action], ["the agent"], self._action_shape))
         info = {"cost": out.cost[0], "constraint": out.constraint[0]}
         return out.observation[0], out.reward[0], out.terminated, out.truncated, info
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without a render_mode: build the env with render_mode='rgb_array'")
-            return None
-        return self.arena.render()
-
-    def close(self) -> None:
-        self.arena.close(raise_if_closed=False)

@@ -14,10 +14,10 @@ except ImportError as err:  # keep the core library free of PettingZoo
         "safe_marl.interop.ReachParallelEnv needs PettingZoo: pip install 'safe_marl[pettingzoo]'"
     ) from err
 
-from safe_marl.interop._arena import agent_spaces, as_actions, make_arena, reset_arena, step_arena
+from safe_marl.interop._arena import ArenaRendering, agent_spaces, as_actions, make_arena, reset_arena, step_arena
 
 
-class ReachParallelEnv(ParallelEnv):
+class ReachParallelEnv(ArenaRendering, ParallelEnv):
     """``N`` agents ``agent_0 .. agent_{N-1}`` on one reach arena (DESIGN.md §1), all acting at once.
 
     Per agent: observation ``(4 + 4(N-1) + 2,)`` float32 (own ``(x, v)``, each rival's ``(x, v)``, the noisy
@@ -97,14 +97,6 @@ class ReachParallelEnv(ParallelEnv):
         """Every agent's ``(x, v)``, ``(4N,)`` float32 (for centralised critics)."""
         return self._state.copy()
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without a render_mode: build the env with render_mode='rgb_array'")
-            return None
-        return self.arena.render()
-
-    def close(self) -> None:
-        self.arena.close(raise_if_closed=False)
 
 
 def _copy(space: gymnasium.spaces.Box) -> gymnasium.spaces.Box:
