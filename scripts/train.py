@@ -30,7 +30,8 @@ from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings, 
 from safe_marl.training.checkpoint import SETTINGS_FILE, Checkpoint, read_checkpoint
 from safe_marl.training.logging import METRICS_FILE, check_logger
 from safe_marl.report.protocols import FAMILIES
-from safe_marl.training.records import plain_settings, resume_mismatches, setting_name, write_json_atomic
+from safe_marl.training.records import (code_version, plain_settings, resume_mismatches, setting_name,
+                                       write_json_atomic)
 from safe_marl.validation import require_int
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines break into the progress bar
@@ -85,6 +86,7 @@ def run_info(cfg: DictConfig, settings: dict) -> dict:
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
             "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
             "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
+            "code": code_version(),
             # what `resume=` puts back in front of the resuming command line
             "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []}
 

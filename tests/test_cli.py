@@ -148,3 +148,17 @@ def test_report_refuses_runs_that_share_a_seed_and_writes_outside_docs(tmp_path,
     assert report.DEFAULT_OUT.parts[0] in ("outputs", "multirun")  # git-ignored, never docs/results
     gitignore = (ROOT / ".gitignore").read_text().split()
     assert f"{report.DEFAULT_OUT.parts[0]}/" in gitignore
+
+
+def test_run_json_records_the_code_it_ran(tmp_path, monkeypatch):
+    import subprocess
+
+    from safe_marl.training.records import code_version
+
+    version = code_version()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    assert version["package"]
+    if head.returncode == 0:  # a git checkout (CI clones one): the commit is the checkout's HEAD
+        assert version["commit"] == head.stdout.strip() and isinstance(version["dirty"], bool)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no git on PATH: the package version alone, no error
+    assert code_version() == {"package": version["package"], "commit": None, "dirty": None}

@@ -77,3 +77,21 @@ def write_json_atomic(path: str | os.PathLike, obj) -> Path:
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)
     return path
+
+
+def code_version() -> dict:
+    """The package version and, in a git checkout, its commit and whether the tree had uncommitted changes."""
+    import subprocess
+
+    import safe_marl
+
+    root = Path(safe_marl.__file__).resolve().parents[1]
+    version = {"package": safe_marl.__version__, "commit": None, "dirty": None}
+    try:
+        git = lambda *args: subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,  # noqa: E731
+                                           timeout=10, check=True).stdout.strip()
+        version["commit"] = git("rev-parse", "HEAD")
+        version["dirty"] = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        pass  # not a git checkout (an installed wheel) or no git: the package version alone
+    return version
