@@ -3,7 +3,10 @@
     python scripts/report.py multirun/thesis_single multirun/thesis_two --out docs/results
     python scripts/report.py multirun/my_sweep                  # -> outputs/report/ (not a committed folder)
 
-Two runs of the same (agents, setting, seed) are refused: pass the folders of one of them only.
+Runs under several protocol variants (``protocol=text``, ``protocol=code`` and ablations that flip one family of
+rows, as each run's ``run.json`` records) give one report over all of them: the claims side by side, the ablation
+tables, the constraint models' quality and the runs' cost, then a full section with figures per base protocol.
+Two runs of the same (variant, agents, setting, seed) are refused: pass the folders of one of them only.
 """
 
 from __future__ import annotations
@@ -14,19 +17,22 @@ import sys
 from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
-from safe_marl.report import Run, all_claims, draw_all, find_runs, group, write_report
+from safe_marl.report import (Run, Variant, all_claims, by_variant, draw_all, find_runs, group, variant,
+                              write_protocol_report, write_report)
 
 DEFAULT_OUT = Path("outputs/report")
+BASES = ("text", "code")  # the protocols that get a full section with figures
 
 
 def check_distinct(runs: list[Run]) -> None:
-    """Each (agents, setting, seed) must come from one run: averaging two of them would weigh one seed twice."""
+    """Each (variant, agents, setting, seed) must come from one run: averaging two would weigh one seed twice."""
     seen: dict[tuple, Run] = {}
     clashes = []
     for run in runs:
-        key = (run.agents, run.setting, run.seed)
+        key = (variant(run), run.agents, run.setting, run.seed)
         if key in seen:
-            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, setting={key[1]!r}, seed={key[2]})")
+            clashes.append(f"{seen[key].path} and {run.path} (protocol={key[0]!r}, agents={key[1]}, "
+                           f"setting={key[2]!r}, seed={key[3]})")
         seen.setdefault(key, run)
     if clashes:
         raise ValueError(f"runs share a (agents, setting, seed): {'; '.join(clashes)}; pass the folders of one of "
@@ -43,17 +49,35 @@ def main(argv: list[str] | None = None) -> Path:
     args = parser.parse_args(argv)
     runs = find_runs(args.runs)
     check_distinct(runs)
-    groups = group(runs)
-    single = {s: r for (a, s), r in groups.items() if a == 1}
-    two = {s: r for (a, s), r in groups.items() if a == 2}
-    figures = draw_all(single, two, args.out / "figures")
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
-    report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, args.notes)
-    print(f"{sum(len(r) for r in groups.values())} runs, {len(figures)} figures -> {report}")
-    for line in report.read_text().splitlines():
-        if line.startswith("| **C"):
-            print("  " + line.split("|")[1].strip().split("**")[1] + ": " + line.split("|")[2].strip().strip("*"))
+    members = by_variant(runs)
+    if len(members) == 1:
+        groups, single, two = split(runs)
+        figures = draw_all(single, two, args.out / "figures")
+        report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, args.notes)
+        print(f"{len(runs)} runs, {len(figures)} figures -> {report}")
+        for line in report.read_text().splitlines():
+            if line.startswith("| **C"):
+                print("  " + line.split("|")[1].strip().split("**")[1] + ": " + line.split("|")[2].strip().strip("*"))
+        return report
+    variants = {}
+    for name, chosen in members.items():
+        groups, single, two = split(chosen)
+        figures = draw_all(single, two, args.out / "figures" / name) if name in BASES else {}
+        variants[name] = Variant(all_claims(single, two), groups, figures)
+    report = write_protocol_report(args.out / "report.md", variants, command, args.notes, BASES)
+    print(f"{len(runs)} runs in {len(variants)} protocol variants -> {report}")
+    for name, v in variants.items():
+        verdicts = ", ".join(f"{c.key} {c.verdict}" for c in v.claims if not c.verdict.startswith("not measured"))
+        print(f"  {name}: {verdicts or 'no claim measured'}")
     return report
+
+
+def split(runs: list[Run]) -> tuple[dict, dict, dict]:
+    """Runs by (agents, setting), and the single- and two-agent groups by setting."""
+    groups = group(runs)
+    return (groups, {s: r for (a, s), r in groups.items() if a == 1},
+            {s: r for (a, s), r in groups.items() if a == 2})
 
 
 if __name__ == "__main__":

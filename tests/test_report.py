@@ -198,3 +198,71 @@ def test_protocol_variants_side_by_side_and_ablation_table(tmp_path):
     flipped = next(line for line in ablation if line.startswith("| code, reward=text"))
     assert "| 1 |" in flipped and "**holds**: none 300" in flipped
     assert ablation_table(claims, "text") == []  # no text-based ablations here
+
+
+def _with_quality(run_dir: Path, sign: list[float], cosine: float = 0.9, unconverged: int = 0):
+    """Add the pre-training quality record (epoch -1) that a learned safety model logs."""
+    record = {"step": 0, "epoch": -1, "safety/quality/unconverged_heads": float(unconverged)}
+    for k, s in enumerate(sign):
+        record.update({f"safety/quality/sign_accuracy/signal_{k}": s, f"safety/quality/cosine/signal_{k}": cosine,
+                       f"safety/quality/mse/signal_{k}": 2e-4, f"safety/quality/best_mse/signal_{k}": 1e-4,
+                       f"safety/quality/zero_mse/signal_{k}": 1e-3, f"safety/quality/converged/signal_{k}": 1.0})
+    metrics = run_dir / "metrics.jsonl"
+    metrics.write_text(json.dumps(record) + "\n" + metrics.read_text())
+
+
+def test_protocol_report_puts_variants_side_by_side_with_ablation_quality_and_cost(tmp_path):
+    lengths = {"text": (300, 200, 100), "code": (100, 200, 300), "code, reward=text": (300, 200, 100),
+               "code, geometry=text": (100, 200, 300)}
+    for name, (none, rsgsm, rasm) in lengths.items():
+        base, *flip = name.split(", ")
+        extra = dict(f.split("=") for f in flip)
+        for s in range(2):  # the same (setting, seed) in every variant: allowed across variants
+            for setting, length in (("none", none), ("rsgsm", rsgsm), ("rasm", rasm)):
+                run = make_run(tmp_path / "runs" / name.replace(", ", "_"), setting, 2, s, length=float(length))
+                _with_protocol(run, base=base, **extra)
+                (run / "timing.json").write_text(json.dumps({"total": 30.0, "run_started_at": 0.0}))
+                if setting == "rsgsm":
+                    _with_quality(run, sign=[1.0, 1.0, 0.98, 1.0, 0.75 if base == "code" else 0.85, 0.95],
+                                  unconverged=2)
+    out = tmp_path / "out"
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"), str(tmp_path / "runs"), "--out",
+                          str(out)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "24 runs in 4 protocol variants" in res.stdout
+    report = (out / "report.md").read_text()
+    side = report.split("## The claims under both protocols", 1)[1].split("## Ablation", 1)[0]
+    c3 = next(line for line in side.splitlines() if line.startswith("| **C3**"))
+    assert c3.count("**holds**") == 1 and c3.count("**does not hold**") == 1
+    ablation = report.split("## Ablation: protocol=code", 1)[1]
+    assert next(line for line in ablation.splitlines() if line.startswith("| code, reward=text")).count("| 1 |") == 1
+    drive = next(line for line in ablation.splitlines() if line.startswith("- **C3**"))
+    assert "**does not hold**" in drive and "Changed by 1 of 2 flips: reward=text gives **holds**" in drive
+    quality = report.split("## Constraint-model quality after pre-training", 1)[1].split("##", 1)[0]
+    code_row = next(line for line in quality.splitlines() if line.startswith("| code | 2 | RSGSM"))
+    # box heads 1, 1, 0.98, 1 -> mean 0.995, worst 0.98; separation 0.75, 0.95 -> mean 0.85; MSEs summed over 6
+    assert "| 2 | 0.995 (0.98) | 0.9 | 0.85 (0.75) | 0.9 | 0.0012 / 0.0006 / 0.006 | 2 of 6 |" in code_row
+    cost = report.split("## What the runs cost", 1)[1].split("##", 1)[0]
+    assert next(line for line in cost.splitlines() if line.startswith("| text |")).startswith("| text | 6 |")
+    assert "| 30.0 |" in cost
+    for base in ("text", "code"):
+        assert f"## protocol={base}" in report and (out / "figures" / base / "fig4_3.png").is_file()
+    assert not (out / "figures" / "code, reward=text").exists()  # ablation variants: tables only
+
+
+def test_report_refuses_two_runs_of_one_seed_in_one_variant(tmp_path):
+    for copy in ("a", "b"):
+        _with_protocol(make_run(tmp_path / copy, "rsgsm", 2, 0), base="code")
+    res = subprocess.run([sys.executable, str(ROOT / "scripts" / "report.py"), str(tmp_path), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "protocol='code', agents=2, setting='rsgsm', seed=0" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_single_agent_dalal_runs_feed_c1_and_c2(tmp_path):
+    for s in range(3):
+        make_run(tmp_path, "none", 1, s, failures=5.0, reward=lambda t, i: 20 + 10 * t)
+        make_run(tmp_path, "dalal", 1, s, failures=0.0, violations=0.0, reward=lambda t, i: 5 + 40 * t)
+    single = {s: r for (a, s), r in group(find_runs([tmp_path])).items() if a == 1}
+    c1, c2 = all_claims(single, {})[:2]
+    assert c1.verdict == HOLDS and c2.verdict == HOLDS

@@ -227,6 +227,7 @@ def c6_action_magnitude(groups: dict[str, list[Run]]) -> Claim:
 
 def all_claims(single: dict[str, list[Run]], two: dict[str, list[Run]]) -> list[Claim]:
     """C1-C6 from the single-agent and two-agent groups (setting name -> runs)."""
-    return [c1_zero_violations(single.get("rasm", []), single.get("none", [])),
-            c2_safe_overtakes(single.get("rasm", []), single.get("none", [])),
+    safe = single.get("dalal") or single.get("rasm", [])  # with one agent the rasm preset is Dalal's layer
+    return [c1_zero_violations(safe, single.get("none", [])),
+            c2_safe_overtakes(safe, single.get("none", [])),
             c3_episode_length(two), c4_oscillation(two), c5_dominance(two), c6_action_magnitude(two)]

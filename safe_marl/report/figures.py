@@ -104,8 +104,8 @@ def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path)
          lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rasm"}, per_agent=True)),
         ("fig4_5", two, "Fig. 4.5: mean episodic reward, RSGSM and Unsafe", reward,
          lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rsgsm"}, per_agent=True)),
-        ("fig4_6", two, "Fig. 4.6: mean action magnitude (evaluation), two agents", "mean ||a|| per step",
-         lines(two, _mean_over_agents("eval/action_magnitude/"))),
+        ("fig4_6", two, "Fig. 4.6: mean action magnitude (evaluation), two agents", "mean |a_d| per step",
+         lines(two, _mean_over_agents("eval/action_abs_mean/"))),  # the thesis's metric (DESIGN §6 row 16)
         ("fig4_7", two, "Fig. 4.7: actor loss of the leading agent (agent 1)", "actor loss",
          lines(two, _ranked("train/actor_loss/", 0))),
         ("fig4_8", two, "Fig. 4.8: actor loss of the rival agent (agent 2)", "actor loss",

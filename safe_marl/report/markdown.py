@@ -1,13 +1,33 @@
-"""The markdown report: claims table with the numbers behind each verdict, per-seed tables, figures."""
+"""The markdown report: claims table with the numbers behind each verdict, per-seed tables, figures.
+
+:func:`write_report` writes the report of one protocol variant; :func:`write_protocol_report` the report over
+several (the text's protocol, its code's, and ablations that flip one family of rows): claims side by side, the
+ablation tables, the constraint models' quality, the runs' cost, then the full section of each base protocol.
+"""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from safe_marl.report.claims import Claim, deep_violation_share
 from safe_marl.report.figures import label
+from safe_marl.report.protocols import ablation_table, drivers, side_by_side
+from safe_marl.report.quality import quality_table
 from safe_marl.report.runs import Run
+from safe_marl.report.walltime import wall_time_table
+
+Groups = dict[tuple[int, str], list[Run]]
+
+
+@dataclass
+class Variant:
+    """One protocol variant's claims, runs by ``(agents, setting)`` and figures (``{}``: not drawn)."""
+
+    claims: list[Claim]
+    groups: Groups
+    figures: dict[str, Path] = field(default_factory=dict)
 
 
 def _mean(values: list[float]) -> float:
@@ -23,44 +43,115 @@ def _fmt(x: float) -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
 
 
-def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], list[Run]], figures: dict[str, Path],
-                 command: str, notes: str = "") -> Path:
-    """Write ``path`` (markdown) and return it."""
-    lines = ["# Reproduction of the thesis's claims", "", f"Regenerate: `{command}`", ""]
-    if notes:
-        lines += [notes, ""]
-    lines += ["## Runs", "", "| agents | setting | seeds | last evaluation's episode reward per agent, per seed |",
-              "|---|---|---|---|"]
+def runs_table(groups: Groups) -> list[str]:
+    lines = ["| agents | setting | seeds | last evaluation's episode reward per agent, per seed |", "|---|---|---|---|"]
     for (agents, setting), runs in groups.items():
         finals = [" / ".join(_fmt(r.final(f"eval/episode_reward/agent_{i}")) for i in range(agents)) for r in runs]
         lines.append(f"| {agents} | {label(setting, agents)} | {', '.join(str(r.seed) for r in runs)} | "
                      f"{'; '.join(finals)} |")
-    lines += ["", "## Safety while training", "",
-              "| agents | setting | seeds | hard failures per run (per seed) | agent-steps with a signal > 1e-3 | "
-              "deepest signal | infeasible corrections | last eval reward (mean over agents and seeds) |",
-              "|---|---|---|---|---|---|---|---|"]
-    for (agents, setting), runs in groups.items():
-        failures = [r.final("train/failures") for r in runs]
-        share = _mean([deep_violation_share(r) for r in runs])
-        depth = max((r.final("train/violation_depth_max") for r in runs), default=math.nan)
-        infeasible = _mean([r.final("safety/infeasible") for r in runs])
-        reward = _mean([r.final(f"eval/episode_reward/agent_{i}") for r in runs for i in range(agents)])
-        lines.append(f"| {agents} | {label(setting, agents)} | {len(runs)} | {_fmt(_mean(failures))} "
-                     f"({', '.join(_fmt(f) for f in failures)}) | {_pct(share)} | {_fmt(depth)} | "
-                     f"{_fmt(infeasible)} | {_fmt(reward)} |")
-    lines += ["", "## Claims", "", "| claim | verdict | numbers |", "|---|---|---|"]
+    return lines
+
+
+def safety_table(variants: dict[str, Groups]) -> list[str]:
+    """Failures, violations by depth, infeasible corrections and reward per group; a variant column when several."""
+    named = len(variants) > 1
+    head = ("| agents | setting | seeds | hard failures per run (per seed) | agent-steps with a signal > 1e-3 | "
+            "deepest signal | infeasible corrections | last eval reward (mean over agents and seeds) |")
+    lines = [("| variant " if named else "") + head, "|---" * (8 + named) + "|"]
+    for name, groups in variants.items():
+        for (agents, setting), runs in groups.items():
+            failures = [r.final("train/failures") for r in runs]
+            share = _mean([deep_violation_share(r) for r in runs])
+            depth = max((r.final("train/violation_depth_max") for r in runs), default=math.nan)
+            infeasible = _mean([r.final("safety/infeasible") for r in runs])
+            reward = _mean([r.final(f"eval/episode_reward/agent_{i}") for r in runs for i in range(agents)])
+            lines.append((f"| {name} " if named else "") +
+                         f"| {agents} | {label(setting, agents)} | {len(runs)} | {_fmt(_mean(failures))} "
+                         f"({', '.join(_fmt(f) for f in failures)}) | {_pct(share)} | {_fmt(depth)} | "
+                         f"{_fmt(infeasible)} | {_fmt(reward)} |")
+    return lines
+
+
+def claims_sections(claims: list[Claim], level: str = "###") -> list[str]:
+    lines = ["| claim | verdict | numbers |", "|---|---|---|"]
     for c in claims:
         lines.append(f"| **{c.key}** {c.text} | **{c.verdict}** | {c.summary} |")
     for c in claims:
         if not c.per_seed:
             continue
         keys = sorted({k for row in c.per_seed.values() for k in row})
-        lines += ["", f"### {c.key} per seed", "", "| seed | " + " | ".join(keys) + " |",
+        lines += ["", f"{level} {c.key} per seed", "", "| seed | " + " | ".join(keys) + " |",
                   "|---" * (len(keys) + 1) + "|"]
         for seed, row in sorted(c.per_seed.items()):
             lines.append(f"| {seed} | " + " | ".join(_fmt(row.get(k)) for k in keys) + " |")
-    lines += ["", "## Figures", ""]
+    return lines
+
+
+def figure_lines(figures: dict[str, Path], report: Path) -> list[str]:
+    lines = []
     for key, fig in figures.items():
-        lines += [f"![{key}]({fig.relative_to(path.parent).as_posix()})", ""]
+        lines += [f"![{key}]({fig.relative_to(report.parent).as_posix()})", ""]
+    return lines
+
+
+def write_report(path: Path, claims: list[Claim], groups: Groups, figures: dict[str, Path],
+                 command: str, notes: str = "") -> Path:
+    """Write ``path`` (markdown) for the runs of one protocol variant and return it."""
+    lines = ["# Reproduction of the thesis's claims", "", f"Regenerate: `{command}`", ""]
+    if notes:
+        lines += [notes, ""]
+    lines += ["## Runs", "", *runs_table(groups), "", "## Safety while training", "", *safety_table({"": groups}), ""]
+    quality = quality_table({"–": groups}, label)
+    if quality:
+        lines += ["## Constraint-model quality after pre-training", "", *quality, ""]
+    lines += ["## Claims", "", *claims_sections(claims), "", "## Figures", "", *figure_lines(figures, path)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def write_protocol_report(path: Path, variants: dict[str, Variant], command: str, notes: str = "",
+                          bases: tuple[str, ...] = ("text", "code")) -> Path:
+    """Write ``path`` (markdown) over several protocol variants and return it.
+
+    Args:
+        variants: variant name (:func:`~safe_marl.report.protocols.variant`) -> its claims, runs and figures.
+        bases: the base protocols, which get a full section each (runs, claims, per-seed numbers, figures).
+    """
+    claims = {name: v.claims for name, v in variants.items()}
+    lines = ["# Reproduction of the thesis's claims: the thesis text's protocol and its original code's", "",
+             f"Regenerate: `{command}`", ""]
+    if notes:
+        lines += [notes, ""]
+    table = side_by_side(claims, bases)
+    if table:
+        lines += ["## The claims under both protocols", "",
+                  "Each cell: the verdict and the number behind it (means over seeds; the per-seed numbers are in "
+                  "each protocol's section below).", "", *table, ""]
+    for base, other in (("code", "text"), ("text", "code")):
+        ablation = ablation_table(claims, base)
+        if not ablation:
+            continue
+        lines += [f"## Ablation: protocol={base} with one family of rows set to the {other}'s", "",
+                  "`rows` are the rows of DESIGN §6 (docs/design.md) that the flipped family holds.", "", *ablation,
+                  "", f"### What drives each claim (from protocol={base})", "", *drivers(claims, base), ""]
+    lines += ["## Safety while training, every variant", "",
+              *safety_table({name: v.groups for name, v in variants.items()}), ""]
+    quality = quality_table({name: v.groups for name, v in variants.items()}, label)
+    if quality:
+        lines += ["## Constraint-model quality after pre-training", "",
+                  "Against the arena's exact gradients on fresh uniform-random transitions (safe_marl.safety.quality);"
+                  " a head has converged when its sign accuracy is >= 0.99 and its cosine >= 0.95. MSEs are summed "
+                  "over the signals.", "", *quality, ""]
+    walls = wall_time_table({name: [r for runs in v.groups.values() for r in runs] for name, v in variants.items()})
+    if walls:
+        lines += ["## What the runs cost", "", *walls, ""]
+    for base in bases:
+        if base not in variants:
+            continue
+        v = variants[base]
+        lines += [f"## protocol={base}", "", "### Runs", "", *runs_table(v.groups), "", "### Claims", "",
+                  *claims_sections(v.claims, "####"), ""]
+        if v.figures:
+            lines += ["### Figures", "", *figure_lines(v.figures, path)]
     path.write_text("\n".join(lines) + "\n")
     return path

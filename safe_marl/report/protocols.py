@@ -88,3 +88,27 @@ def ablation_table(claims: dict[str, list[Claim]], base: str) -> list[str]:
         rows_cell = ", ".join(ROWS.get(f.split("=")[0], "?") for f in flipped) or "–"
         lines.append(f"| {v} | {rows_cell} | " + " | ".join(_cell(claims[v][i]) for i in measured) + " |")
     return lines
+
+
+def drivers(claims: dict[str, list[Claim]], base: str) -> list[str]:
+    """One markdown bullet per measured claim: its verdict under ``base`` and every flip that changes it.
+
+    Mechanical on purpose: the sentences only restate the ablation table, so they cannot say more than it shows.
+    """
+    rows = [v for v in claims if v.startswith(base + ", ")]
+    if base not in claims or not rows:
+        return []
+    out = []
+    for i, claim in enumerate(claims[base]):
+        if claim.verdict.startswith("not measured"):
+            continue
+        measured = [(v.split(", ", 1)[1], claims[v][i]) for v in rows
+                    if not claims[v][i].verdict.startswith("not measured")]
+        changed = [(flip, c) for flip, c in measured if c.verdict != claim.verdict]
+        head = f"- **{claim.key}** under protocol={base}: **{claim.verdict}** ({claim.headline})."
+        if changed:
+            out.append(f"{head} Changed by {len(changed)} of {len(measured)} flips: "
+                       + "; ".join(f"{flip} gives **{c.verdict}** ({c.headline})" for flip, c in changed) + ".")
+        else:
+            out.append(f"{head} No single flip changes the verdict ({len(measured)} flips measured).")
+    return out
