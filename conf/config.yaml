@@ -13,7 +13,7 @@ agents: 2              # number of agents N in the arena
 seed: 0                # seeds torch, the envs and the safety pre-training data
 device: auto           # auto (cuda if available, else cpu) | cpu | cuda | cuda:1 ...
 threads: 1             # torch CPU threads (1 is fastest for these small networks on a 2-core machine)
-experiment: default    # groups runs (wandb group, output folder)
+study: default         # names a group of runs (the wandb group and output folder): study=my_sweep
 resume: null           # a checkpoint directory (or a run directory) to continue from
 progress: true         # tqdm progress bars
 
@@ -34,9 +34,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${experiment}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
+    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
   sweep:
-    dir: multirun/${experiment}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/${study}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
   job:
     chdir: false

@@ -82,7 +82,7 @@ def run_info(cfg: DictConfig, settings: dict) -> dict:
     setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
                else chosen["safety"])
     protocol = {family: chosen.get(f"protocol/{family}", "text") for family in FAMILIES}
-    return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}__{cfg.seed}", "experiment": cfg.experiment,
+    return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}__{cfg.seed}", "study": cfg.study,
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
             "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
             "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
@@ -176,7 +176,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
     else:  # the checkpoint carries the safety model and the metrics so far
         safety, pretrain_log, history = plan.safety, None, plan.checkpoint.metrics_file
     agents = DDPGAgents(plan.env, plan.algo)
-    logger = make_logger(cfg.logger.kind, run_dir, name, cfg.logger.project, cfg.experiment, plan.wandb_mode)
+    logger = make_logger(cfg.logger.kind, run_dir, name, cfg.logger.project, cfg.study, plan.wandb_mode)
     sink = MetricsSink(run_dir, logger, history=history)
     trainer = Trainer(plan.env, plan.eval_env, agents, safety, plan.settings, run_dir, sink, seed=cfg.seed,
                       collector=cfg.collector.kind, workers=cfg.collector.workers, progress=cfg.progress)

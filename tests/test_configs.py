@@ -126,7 +126,9 @@ def test_one_family_or_one_row_flips_back():
 @pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
 def test_every_experiment_preset_composes(experiment):
     cfg = compose_cfg(f"+experiment={experiment}")
-    assert cfg.experiment == experiment
+    assert cfg.study == experiment
+    # the study's name is a plain value (unlike `experiment`, a config group): a preset's can be renamed
+    assert compose_cfg(f"+experiment={experiment}", "study=renamed").study == "renamed"
 
 
 def test_protocol_code_builds_every_part(tmp_path):

@@ -7,7 +7,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: ablation_two
+study: ablation_two
 agents: 2
 progress: false
 hydra:

@@ -6,7 +6,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: ablation_two_reverse
+study: ablation_two_reverse
 agents: 2
 progress: false
 hydra:

@@ -6,7 +6,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: joint_two
+study: joint_two
 agents: 2
 progress: false
 hydra:

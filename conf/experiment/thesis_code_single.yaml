@@ -6,7 +6,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: thesis_code_single
+study: thesis_code_single
 agents: 1
 progress: false
 hydra:

@@ -6,7 +6,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: thesis_code_two
+study: thesis_code_two
 agents: 2
 progress: false
 hydra:

@@ -5,7 +5,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: thesis_single
+study: thesis_single
 agents: 1
 progress: false
 hydra:

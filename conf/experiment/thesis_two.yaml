@@ -5,7 +5,7 @@ defaults:
   - override /logger: none
   - _self_
 
-experiment: thesis_two
+study: thesis_two
 agents: 2
 progress: false
 hydra:

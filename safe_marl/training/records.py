@@ -14,7 +14,7 @@ from pathlib import Path
 
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
-                     "threads", "progress", "logger", "experiment", "resume")
+                     "threads", "progress", "logger", "study", "resume")
 # Keys that say how Hydra builds an object, not what it is.
 _HYDRA_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
 
