@@ -14,23 +14,9 @@ import sys
 from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
-from safe_marl.report import Run, all_claims, draw_all, find_runs, group, write_report
+from safe_marl.report import all_claims, check_distinct, draw_all, find_runs, group, write_report
 
 DEFAULT_OUT = Path("outputs/report")
-
-
-def check_distinct(runs: list[Run]) -> None:
-    """Each (agents, setting, seed) must come from one run: averaging two of them would weigh one seed twice."""
-    seen: dict[tuple, Run] = {}
-    clashes = []
-    for run in runs:
-        key = (run.agents, run.setting, run.seed)
-        if key in seen:
-            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, setting={key[1]!r}, seed={key[2]})")
-        seen.setdefault(key, run)
-    if clashes:
-        raise ValueError(f"runs share a (agents, setting, seed): {'; '.join(clashes)}; pass the folders of one of "
-                         "each only")
 
 
 @user_errors_exit

@@ -4,8 +4,8 @@ from safe_marl.report.claims import FAILS, HOLDS, MIXED, Claim, all_claims
 from safe_marl.report.figures import draw_all
 from safe_marl.report.markdown import write_report
 from safe_marl.report.protocols import FAMILIES, ablation_table, by_variant, claims_by_variant, side_by_side, variant
-from safe_marl.report.runs import Run, ema, find_runs, group, mean_band
+from safe_marl.report.runs import Run, check_distinct, ema, find_runs, group, mean_band
 
-__all__ = ["FAILS", "FAMILIES", "HOLDS", "MIXED", "Claim", "Run", "ablation_table", "all_claims", "by_variant",
+__all__ = ["FAILS", "FAMILIES", "HOLDS", "MIXED", "Claim", "Run", "ablation_table", "all_claims", "check_distinct", "by_variant",
            "claims_by_variant", "draw_all", "ema", "find_runs", "group", "mean_band", "side_by_side", "variant",
            "write_report"]

@@ -10,16 +10,19 @@ from safe_marl.report.figures import label
 from safe_marl.report.runs import Run
 
 
-def _mean(values: list[float]) -> float:
+def mean_of(values: list[float]) -> float:
+    """Mean of the non-NaN values (NaN if none)."""
     values = [v for v in values if not (isinstance(v, float) and math.isnan(v))]
     return sum(values) / len(values) if values else math.nan
 
 
-def _pct(x: float) -> str:
+def pct(x: float) -> str:
+    """A share as a percentage, ``–`` for NaN."""
     return "–" if math.isnan(x) else f"{x:.2%}"
 
 
-def _fmt(x: float) -> str:
+def fmt(x: float | None) -> str:
+    """Four significant digits, ``–`` for NaN or None."""
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
 
 
@@ -32,7 +35,7 @@ def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], 
     lines += ["## Runs", "", "| agents | setting | seeds | last evaluation's episode reward per agent, per seed |",
               "|---|---|---|---|"]
     for (agents, setting), runs in groups.items():
-        finals = [" / ".join(_fmt(r.final(f"eval/episode_reward/agent_{i}")) for i in range(agents)) for r in runs]
+        finals = [" / ".join(fmt(r.final(f"eval/episode_reward/agent_{i}")) for i in range(agents)) for r in runs]
         lines.append(f"| {agents} | {label(setting, agents)} | {', '.join(str(r.seed) for r in runs)} | "
                      f"{'; '.join(finals)} |")
     lines += ["", "## Safety while training", "",
@@ -41,13 +44,13 @@ def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], 
               "|---|---|---|---|---|---|---|---|"]
     for (agents, setting), runs in groups.items():
         failures = [r.final("train/failures") for r in runs]
-        share = _mean([deep_violation_share(r) for r in runs])
+        share = mean_of([deep_violation_share(r) for r in runs])
         depth = max((r.final("train/violation_depth_max") for r in runs), default=math.nan)
-        infeasible = _mean([r.final("safety/infeasible") for r in runs])
-        reward = _mean([r.final(f"eval/episode_reward/agent_{i}") for r in runs for i in range(agents)])
-        lines.append(f"| {agents} | {label(setting, agents)} | {len(runs)} | {_fmt(_mean(failures))} "
-                     f"({', '.join(_fmt(f) for f in failures)}) | {_pct(share)} | {_fmt(depth)} | "
-                     f"{_fmt(infeasible)} | {_fmt(reward)} |")
+        infeasible = mean_of([r.final("safety/infeasible") for r in runs])
+        reward = mean_of([r.final(f"eval/episode_reward/agent_{i}") for r in runs for i in range(agents)])
+        lines.append(f"| {agents} | {label(setting, agents)} | {len(runs)} | {fmt(mean_of(failures))} "
+                     f"({', '.join(fmt(f) for f in failures)}) | {pct(share)} | {fmt(depth)} | "
+                     f"{fmt(infeasible)} | {fmt(reward)} |")
     lines += ["", "## Claims", "", "| claim | verdict | numbers |", "|---|---|---|"]
     for c in claims:
         lines.append(f"| **{c.key}** {c.text} | **{c.verdict}** | {c.summary} |")
@@ -58,7 +61,7 @@ def write_report(path: Path, claims: list[Claim], groups: dict[tuple[int, str], 
         lines += ["", f"### {c.key} per seed", "", "| seed | " + " | ".join(keys) + " |",
                   "|---" * (len(keys) + 1) + "|"]
         for seed, row in sorted(c.per_seed.items()):
-            lines.append(f"| {seed} | " + " | ".join(_fmt(row.get(k)) for k in keys) + " |")
+            lines.append(f"| {seed} | " + " | ".join(fmt(row.get(k)) for k in keys) + " |")
     lines += ["", "## Figures", ""]
     for key, fig in figures.items():
         lines += [f"![{key}]({fig.relative_to(path.parent).as_posix()})", ""]

@@ -83,6 +83,20 @@ def find_runs(paths: list[str | os.PathLike]) -> list[Run]:
     return runs
 
 
+def check_distinct(runs: list[Run]) -> None:
+    """Each (agents, setting, seed) must come from one run: averaging two of them would weigh one seed twice."""
+    seen: dict[tuple, Run] = {}
+    clashes = []
+    for run in runs:
+        key = (run.agents, run.setting, run.seed)
+        if key in seen:
+            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, setting={key[1]!r}, seed={key[2]})")
+        seen.setdefault(key, run)
+    if clashes:
+        raise ValueError(f"runs share a (agents, setting, seed): {'; '.join(clashes)}; pass the folders of one of "
+                         "each only")
+
+
 def group(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
     """Runs by ``(agents, setting)``, each list sorted by seed."""
     out: dict[tuple[int, str], list[Run]] = defaultdict(list)
