@@ -16,7 +16,8 @@ from safe_marl.report.runs import Run, ema, mean_band  # noqa: E402
 
 LABELS = {"none": "Unsafe", "rasm": "RASM", "rsgsm": "RSGSM", "rgsm": "RGSM", "rsgsm_exact": "RSGSM (exact)",
           "rgsm_exact": "RGSM (exact)", "rgsm3": "RGSM^3", "dalal": "Safe (Dalal)", "joint": "Joint (learned)",
-          "joint_analytic": "Joint (analytic)", "joint-analytic": "Joint (analytic)"}
+          "joint_analytic": "Joint (analytic)", "joint-analytic": "Joint (analytic)",
+          "rasm-analytic": "RASM (analytic)", "rsgsm-analytic": "RSGSM (analytic)", "rgsm-analytic": "RGSM (analytic)"}
 
 
 def label(setting: str, agents: int) -> str:
