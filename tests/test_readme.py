@@ -24,7 +24,7 @@ _TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "
           "env.num_envs=2", "env.max_steps=25", "progress=false", "++safety.pretrain.epochs=1",
           "++safety.pretrain.steps_per_epoch=50", "++safety.pretrain.eval_steps=20"]
 TINY = {"train.py": _TRAIN, "rollout.py": ["rollout.steps=50"], "render.py": ["--steps", "3", "--size", "32"],
-        "report.py": []}
+        "report.py": [], "scaling_report.py": []}
 # An experiment preset sweeps 5 seeds; two are enough to show the pipeline runs.
 EXPERIMENT_SEEDS = "hydra.sweeper.params.seed='0,1'"
 
