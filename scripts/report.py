@@ -17,26 +17,11 @@ import sys
 from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
-from safe_marl.report import (Run, Variant, all_claims, by_variant, draw_all, find_runs, group, variant,
-                              write_protocol_report, write_report)
+from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, draw_all, find_runs, group,
+                              variant, write_protocol_report, write_report)
 
 DEFAULT_OUT = Path("outputs/report")
 BASES = ("text", "code")  # the protocols that get a full section with figures
-
-
-def check_distinct(runs: list[Run]) -> None:
-    """Each (variant, agents, setting, seed) must come from one run: averaging two would weigh one seed twice."""
-    seen: dict[tuple, Run] = {}
-    clashes = []
-    for run in runs:
-        key = (variant(run), run.agents, run.setting, run.seed)
-        if key in seen:
-            clashes.append(f"{seen[key].path} and {run.path} (protocol={key[0]!r}, agents={key[1]}, "
-                           f"setting={key[2]!r}, seed={key[3]})")
-        seen.setdefault(key, run)
-    if clashes:
-        raise ValueError(f"runs share a (agents, setting, seed): {'; '.join(clashes)}; pass the folders of one of "
-                         "each only")
 
 
 @user_errors_exit
@@ -48,7 +33,7 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--notes", default="", help="free text for the report's head (e.g. the sweeps' wall time)")
     args = parser.parse_args(argv)
     runs = find_runs(args.runs)
-    check_distinct(runs)
+    check_distinct(runs, variant)
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
     members = by_variant(runs)
     if len(members) == 1:

@@ -144,7 +144,7 @@ def test_report_refuses_runs_that_share_a_seed_and_writes_outside_docs(tmp_path,
     with pytest.raises(SystemExit) as exit_:
         report.main([str(tmp_path / "a"), str(tmp_path / "b")])
     assert exit_.value.code == 2
-    assert "runs share a (agents, setting, seed)" in capsys.readouterr().err
+    assert "runs share a (variant, agents, setting, seed)" in capsys.readouterr().err
     assert report.DEFAULT_OUT.parts[0] in ("outputs", "multirun")  # git-ignored, never docs/results
     gitignore = (ROOT / ".gitignore").read_text().split()
     assert f"{report.DEFAULT_OUT.parts[0]}/" in gitignore

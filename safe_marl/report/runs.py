@@ -7,6 +7,7 @@ import math
 import os
 import warnings
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -81,6 +82,25 @@ def find_runs(paths: list[str | os.PathLike]) -> list[Run]:
     if not runs:
         raise ValueError(f"no runs (run.json + {METRICS_FILE}) under {', '.join(map(str, paths))}")
     return runs
+
+
+def check_distinct(runs: list[Run], variant_of: Callable[[Run], str] | None = None) -> None:
+    """Each (variant, agents, setting, seed) must come from one run: averaging two would weigh one seed twice.
+
+    ``variant_of`` names a run's protocol variant (:func:`~safe_marl.report.protocols.variant`); ``None``: one.
+    """
+    seen: dict[tuple, Run] = {}
+    clashes = []
+    for run in runs:
+        key = (variant_of(run) if variant_of else None, run.agents, run.setting, run.seed)
+        if key in seen:
+            where = f"protocol={key[0]!r}, " if variant_of else ""
+            clashes.append(f"{seen[key].path} and {run.path} ({where}agents={key[1]}, setting={key[2]!r}, "
+                           f"seed={key[3]})")
+        seen.setdefault(key, run)
+    if clashes:
+        raise ValueError(f"runs share a ({'variant, ' if variant_of else ''}agents, setting, seed): "
+                         f"{'; '.join(clashes)}; pass the folders of one of each only")
 
 
 def group(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
