@@ -131,16 +131,19 @@ class JointSafetyLayer(TensorDictModuleBase):
         big = (self.model.dt * scale).unsqueeze(-1) * self.pattern
         return big, constraint.flatten(-2).index_select(-1, self.keep)
 
-    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
+                ) -> tuple[Tensor, Tensor, Tensor]:
         """The batched correction behind :meth:`forward`.
 
         Args:
             mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+            check: raise on non-finite inputs (``False``: as :meth:`SafetyLayer.correct`).
 
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
-        check_inputs(mu, state, constraint)
+        if check:
+            check_inputs(mu, state, constraint)
         with torch.no_grad():
             if isinstance(self.model, AnalyticSignalModel):
                 big, c = self.analytic_rows(state, constraint)

@@ -8,7 +8,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
 from safe_marl.safety.model import ConstraintModel
-from safe_marl.safety.projection import closed_form_correction, exact_correction
+from safe_marl.safety.projection import _closed_form, _exact
 from safe_marl.validation import all_finite
 
 SOLVERS = ("closed_form", "exact")
@@ -70,16 +70,20 @@ class SafetyLayer(TensorDictModuleBase):
             (AGENTS, "safety", "multiplier"), (AGENTS, "safety", "correction"), (AGENTS, "safety", "infeasible"),
         ]
 
-    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
+                ) -> tuple[Tensor, Tensor, Tensor]:
         """The batched correction behind :meth:`forward`.
 
         Args:
             mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+            check: raise on non-finite inputs; ``False`` skips the check for callers whose inputs are an env's
+                outputs and whose env checks the corrected action (the lean step path).
 
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
-        check_inputs(mu, state, constraint)
+        if check:
+            check_inputs(mu, state, constraint)
         with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
             g, g_rival = self.model(state)
         action = mu
@@ -94,9 +98,9 @@ class SafetyLayer(TensorDictModuleBase):
 
     def _solve(self, mu: Tensor, g: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         if self.solver == "closed_form":
-            action, multiplier = closed_form_correction(mu, g, c)
-            return action.clamp(self.low, self.high), multiplier, torch.zeros_like(c[..., 0], dtype=torch.bool)
-        result = exact_correction(mu, g, c, low=self.low, high=self.high)
+            action, multiplier = _closed_form(mu, g, c)  # the inputs are checked above
+            return action.clamp(self.low, self.high), multiplier, c.new_zeros(c.shape[:-1], dtype=torch.bool)
+        result = _exact(mu, g, c, low=self.low, high=self.high)
         return result.action, result.multiplier, ~result.feasible
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

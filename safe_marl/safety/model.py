@@ -65,6 +65,7 @@ class HeadBank(nn.Module):
         if init not in INITS:
             raise ValueError(f"unknown safety.init {init!r}; allowed: {', '.join(map(repr, INITS))}")
         dims = [in_dim, *_check_hidden(hidden), out_dim]
+        self.n_heads = n_heads
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for layer, (fan_in, fan_out) in enumerate(zip(dims[:-1], dims[1:])):
@@ -89,10 +90,11 @@ class HeadBank(nn.Module):
         Returns:
             ``(G, M, H, out_dim)``.
         """
-        x = z
-        for layer, (weight, bias) in enumerate(self._matrices()):
-            x = torch.bmm(torch.relu_(x) if layer else x, weight).add_(bias)
-        return x.view(z.shape[0], z.shape[1], self.weights[0].shape[1], -1)
+        (weight, bias), *rest = self._matrices()
+        x = torch.bmm(z, weight).add_(bias)
+        for weight, bias in rest:
+            x = torch.bmm(torch.relu_(x), weight).add_(bias)
+        return x.view(z.shape[0], z.shape[1], self.n_heads, -1)
 
     def _matrices(self) -> list[tuple[Tensor, Tensor]]:
         """Each layer as one ``(G, in, out)`` matrix (all heads side by side, then block-diagonal) and its bias.
@@ -101,9 +103,12 @@ class HeadBank(nn.Module):
         (an optimiser step or a load bumps its version): building the block-diagonal weights is most of the cost
         of a small batch.
         """
-        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
-        cached = getattr(self, "_cached", None)
-        if not torch.is_grad_enabled() and cached is not None and cached[0] == key:
+        # The ParameterLists' own dicts: walking ``self.parameters()`` costs more than the rest of a small call.
+        key = [(p.data_ptr(), p._version)
+               for p in (*self.weights._parameters.values(), *self.biases._parameters.values())]
+        grad = torch.is_grad_enabled()
+        cached = self.__dict__.get("_cached")
+        if not grad and cached is not None and cached[0] == key:
             return cached[1]
         first = self.weights[0]
         g, h, fan_in, fan_out = first.shape
@@ -112,7 +117,7 @@ class HeadBank(nn.Module):
         for layer, w in enumerate(self.weights[1:], start=1):
             block = torch.einsum("hk,ghio->ghiko", eye, w).reshape(g, h * w.shape[2], h * w.shape[3])
             matrices.append((block, self._bias(layer)))
-        if not torch.is_grad_enabled():
+        if not grad:
             self._cached = (key, matrices)
         return matrices
 
@@ -136,7 +141,9 @@ class LinearSignalModel(nn.Module):
 
     def rival_actions(self, action: Tensor) -> Tensor:
         """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
-        return action[..., self.rivals, :].flatten(-2)
+        # index_select copies the same values as ``action[..., self.rivals, :]`` at a fraction of the cost
+        n, r = self.rivals.shape
+        return action.index_select(-2, self.rivals.view(-1)).view(*action.shape[:-2], n, r * action.shape[-1])
 
     def predict(self, state: Tensor, constraint: Tensor, action: Tensor) -> Tensor:
         """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
@@ -195,6 +202,9 @@ class ConstraintModel(LinearSignalModel):
             n_signals, in_dim, ACTION_DIM + self.rival_dim, self.hidden, 1 if shared else n_agents, init=init
         )
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
+        # rows of z in one gather: agent i's own state, then its rivals' (N N,)
+        self.register_buffer("input_rows", torch.cat((torch.arange(n_agents).unsqueeze(1), self.rivals), 1).view(-1),
+                             persistent=False)
 
     def inputs(self, state: Tensor) -> Tensor:
         """Model input ``z`` from all agents' states ``(*batch, N, 4)`` -> ``(*batch, N, in_dim)``."""
@@ -202,7 +212,8 @@ class ConstraintModel(LinearSignalModel):
             state = state[..., :POSITION_DIM]
         if self.kind == "rasm":
             return state
-        return torch.cat((state, state[..., self.rivals, :].flatten(-2)), dim=-1)
+        n = self.n_agents  # one index_select: the same copy as cat((state, state[..., rivals, :].flatten(-2)), -1)
+        return state.index_select(-2, self.input_rows).view(*state.shape[:-2], n, n * state.shape[-1])
 
     def _heads(self, z: Tensor) -> Tensor:
         batch, n = z.shape[:-2], z.shape[-2]

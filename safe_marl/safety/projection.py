@@ -61,21 +61,26 @@ def closed_form_correction(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) 
         ``lambda_{k*}`` at ``k*`` and zeros elsewhere.
     """
     _validate(mu, g, c)
+    return _closed_form(mu, g, c, eps)
+
+
+def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) -> tuple[Tensor, Tensor]:
+    """:func:`closed_form_correction` without the input checks (for callers that made them, e.g. the layer)."""
     if c.shape[-1] == 0:
         return mu.clone(), c.clone()
     # Summing over d by explicit addcmul beats (g * mu).sum(-1) ~3x: tiny last-dim
-    # reductions are slow.
+    # reductions are slow. unbind/split give the views g[..., j] and mu[..., j:j+1] in one call each, and the
+    # temporaries are updated in place: at small batches each op's Python overhead is most of its cost.
     v, gg = c, None
-    for j in range(g.shape[-1]):
-        gj = g[..., j]
-        v = torch.addcmul(v, gj, mu[..., j : j + 1])
+    for gj, mu_j in zip(g.unbind(-1), mu.split(1, -1)):
+        v = torch.addcmul(v, gj, mu_j)
         gg = gj * gj if gg is None else torch.addcmul(gg, gj, gj)
-    actionable = torch.sign((gg - eps).clamp_min(0.0))  # 1 where g_k^T g_k > eps, else 0
-    lam = v.clamp_min(0.0) * actionable / gg.clamp_min(eps)
+    actionable = torch.sub(gg, eps).clamp_min_(0.0).sign_()  # 1 where g_k^T g_k > eps, else 0
+    lam = v.clamp_min(0.0).mul_(actionable).div_(gg.clamp_min(eps))
     lam_max, k = lam.max(-1, keepdim=True)
-    g_k = g.gather(-2, k.unsqueeze(-1).expand(*k.shape, g.shape[-1])).squeeze(-2)
+    g_k = torch.take_along_dim(g, k.unsqueeze(-1), -2).squeeze(-2)
     action = torch.addcmul(mu, lam_max, g_k, value=-1.0)
-    return action, torch.zeros_like(lam).scatter(-1, k, lam_max)
+    return action, torch.zeros_like(lam).scatter_(-1, k, lam_max)
 
 
 @lru_cache(maxsize=None)
@@ -381,6 +386,12 @@ def exact_correction(
         (signal-constraint multipliers) and ``feasible (*batch,)``.
     """
     _validate(mu, g, c)
+    return _exact(mu, g, c, low, high, tol)
+
+
+def _exact(mu: Tensor, g: Tensor, c: Tensor, low: float | Tensor = -1.0, high: float | Tensor = 1.0,
+           tol: float = 1e-6) -> ExactProjection:
+    """:func:`exact_correction` without the finiteness checks (for callers that made them, e.g. the layer)."""
     if mu.shape[-1] != 2:
         raise ValueError(f"exact_correction is exact only for 2-D actions, got d = {mu.shape[-1]}")
     dtype = mu.dtype if mu.dtype in (torch.float32, torch.float64) else torch.float32

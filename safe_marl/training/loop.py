@@ -182,7 +182,8 @@ class StepPath:
             if direct:
                 infeasible = torch.zeros(self._shape[:2], dtype=torch.bool, device=obs.device)
             else:
-                action, _, infeasible = self.safety.correct(mu, self.state, self.constraint)
+                # no input check: state and constraint are the env's outputs, and the env checks the action
+                action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False)
         self._agents_in.set("action", action)
         out = self.env._step(self._step_in)
         agents = out.get(AGENTS)
