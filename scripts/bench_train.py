@@ -132,6 +132,7 @@ def step_path(num_envs: int, safety: str, agents: int, blocks: int = 7, iteratio
     with torch.no_grad():
         obs, state, constraint = path.observation, path.state, path.constraint
         mu = path.act(obs)
+        path._agents_in.set("action", mu.clamp(-1, 1))  # the lean path steps the env on tensors: give _step an action
         parts = {"actor": lambda: path.act(obs),
                  "noise": lambda: torch.randn(mu.shape).mul_(0.01).add_(mu).clamp_(-1, 1),
                  "env._step": lambda: env2._step(path._step_in)}

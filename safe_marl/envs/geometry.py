@@ -83,6 +83,10 @@ class ArenaGeometry:
             state_cols += own(i, 0) + own(i, 2 * n)
         select = lambda cols: torch.eye(6 * n)[:, cols].contiguous().to(device)  # noqa: E731
         self._obs_map, self._state_map = select(obs_cols), select(state_cols)
+        # A Python number in an op is wrapped into a new tensor on every call (~5 us at these sizes); a 0-dim
+        # float32 tensor is the same operand (the kernels read either as one float32 scalar), made once.
+        self._one, self._ten, self._zero = (torch.tensor(v, device=device) for v in (1.0, 10.0, 0.0))
+        self._ones_column: dict[int, Tensor] = {}  # (B, 1) ones per batch size, the constant column of evaluate
 
     def evaluate(self, pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Signals, cost and boundary failure of a state in one pass.
@@ -96,21 +100,23 @@ class ArenaGeometry:
         """
         b, n, _ = pos.shape
         k = self.params.n_signals
-        flat = torch.cat((pos.reshape(b, 2 * n), pos.new_ones(b, 1)), dim=1)
+        ones = self._ones_column.get(b)
+        if ones is None or ones.dtype != pos.dtype or ones.device != pos.device:
+            ones = self._ones_column[b] = pos.new_ones(b, 1)
+        flat = torch.cat((pos.reshape(b, 2 * n), ones), dim=1)
         low, high = self._signal_maps
         columns = torch.minimum(flat @ low, flat @ high)  # (B, N K + 4N)
         counts = torch.sign(columns).clamp_min_(0.0) @ self._count_map  # (B, N + 1)
-        return columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > 0
+        return columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > self._zero
 
     def signals(self, pos: Tensor) -> Tensor:
         """Safety signals ``c_k(s) <= 0``: positions ``(B, N, 2)`` -> ``(B, N, K)``."""
         return self.evaluate(pos)[0]
 
-    @staticmethod
-    def reward(pos: Tensor, target: Tensor) -> Tensor:
+    def reward(self, pos: Tensor, target: Tensor) -> Tensor:
         """Thesis reward ``max(1 - 10 ||x_i - x_T||^2, 0)``: ``(B, N, 2)``, target ``(B, N, 2)`` -> ``(B, N, 1)``."""
         sq = (pos - target).square_()
-        return (1.0 - 10.0 * (sq[..., :1] + sq[..., 1:])).clamp_min_(0.0)
+        return (self._one - (sq[..., :1] + sq[..., 1:]) * self._ten).clamp_min_(0.0)
 
     def overlapping(self, pos: Tensor) -> Tensor:
         """Whether two axis-aligned cubes of side ``agent_size`` overlap: ``(B, N, 2)`` -> ``(B,)`` bool."""

@@ -139,6 +139,14 @@ class ReachEnv(FastStepMixin, EnvBase):
 
         B, N = num_envs, n_agents
         self._geometry = geo.ArenaGeometry(params, device)
+        # The step's constants as 0-dim tensors (a Python number is wrapped into a new tensor on every op; the
+        # kernels read either as the same scalar) and its switches as plain flags, resolved once.
+        self._dt, self._noise_std = (torch.tensor(float(v), device=device) for v in (params.dt, params.target_noise_std))
+        self._one_step, self._max_steps, self._respawn_every, self._respawn_window = (
+            torch.tensor(int(v), device=device)
+            for v in (1, params.max_steps, params.respawn_every, params.respawn_window))
+        self._failures = tuple(f in params.terminate_on for f in ("boundary", "collision", "constraint"))
+        self._delta_reward, self._respawn_each = params.reward == "delta", params.respawn == "every"
         self._s = _ArenaState(B, N, device)
         self._arena: ArenaBackend
         if backend == "pybullet":
@@ -286,8 +294,15 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._output(self._geometry.signals(s.pos), no, no, None, None)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._pack(*self._step_tensors(tensordict.get(ACTION, None)))
+
+    def _step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        """:meth:`_step` on plain tensors: ``action`` ``(B, N, 2)`` -> (agent entries, done, terminated, truncated).
+
+        The agent entries are the ``("agents", ...)`` keys of :meth:`_step`'s output, the flags its root
+        ``(B, 1)`` ones; for callers that read tensors (the lean step path) and need no TensorDict.
+        """
         params, dev, geometry, s = self.params, self.device, self._geometry, self._s
-        action = tensordict.get(ACTION, None)
         # Every check runs before the state changes, so a bad action leaves the env as it was.
         if action is None or action.shape != self._action_shape or action.dtype != torch.float32:
             self._raise_bad_action(action)
@@ -296,39 +311,40 @@ class ReachEnv(FastStepMixin, EnvBase):
         # The clone keeps the stored velocity apart from a buffer the caller may overwrite in place.
         vel = action.clamp(-1.0, 1.0) if params.clip_actions else action.clone()
         before = s.pos
-        pos = self._arena.move_agents(before + params.dt * vel).to(dev)
+        pos = self._arena.move_agents(before + vel * self._dt).to(dev)
         reward = geometry.reward(pos, s.target)
-        if params.reward == "delta":
+        if self._delta_reward:
             reward = reward - geometry.reward(before, s.target)
         constraint, cost, outside = geometry.evaluate(pos)
+        boundary, collision, violation = self._failures
         failures = []
-        if "boundary" in params.terminate_on:
+        if boundary:
             failures.append(outside)
-        if "collision" in params.terminate_on:
+        if collision:
             failures.append(self._arena.overlapping(pos).to(dev))
-        if "constraint" in params.terminate_on:
+        if violation:
             failures.append(cost.view(self.num_envs, -1).amax(-1) > 0)
         failed = failures[0] if failures else torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
         for failure in failures[1:]:
             failed = failed | failure
         s.pos, s.vel = pos, vel
-        s.steps = s.steps + 1
+        s.steps = s.steps + self._one_step
         terminated = failed.unsqueeze(-1)
-        truncated = (s.steps >= params.max_steps).unsqueeze(-1) & ~terminated
+        truncated = (s.steps >= self._max_steps).unsqueeze(-1) & ~terminated
 
         # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
         # step whose pre-step count t has t mod respawn_every < respawn_window.
-        if params.respawn == "every":
-            respawn = s.steps % params.respawn_every == 0
+        if self._respawn_each:
+            respawn = s.steps % self._respawn_every == 0
         else:
-            respawn = (s.steps - 1) % params.respawn_every < params.respawn_window
+            respawn = (s.steps - self._one_step) % self._respawn_every < self._respawn_window
         if respawn.any():
             fresh = geo.sample_target(self.num_envs, params, self._rng, dev).unsqueeze(1)
             s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
             self._arena.place_target(s.target[:, 0], respawn)
         noise = torch.randn(s.target.shape, generator=self._rng, device=dev)
-        s.seen = s.target + params.target_noise_std * noise
-        return self._output(constraint, terminated, truncated, reward, cost)
+        s.seen = s.target + noise * self._noise_std
+        return self._outputs(constraint, terminated, truncated, reward, cost)
 
     def _raise_bad_action(self, action) -> None:
         expected = f"a float32 tensor of shape {list(self._action_shape)} (num_envs, n_agents, 2)"
@@ -351,7 +367,13 @@ class ReachEnv(FastStepMixin, EnvBase):
     def _output(
         self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None
     ) -> TensorDictBase:
-        B, N, s = self.num_envs, self.params.n_agents, self._s
+        return self._pack(*self._outputs(constraint, terminated, truncated, reward, cost))
+
+    def _outputs(
+        self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None
+    ) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        """The output entries as tensors: agent entries ``(B, N, ...)``, then done, terminated, truncated ``(B, 1)``."""
+        B, N, s = self.num_envs, self.n_agents, self._s
         observation, state = self._geometry.observe(s.pos, s.vel, s.seen)
         done = terminated | truncated
         agents = {
@@ -365,7 +387,11 @@ class ReachEnv(FastStepMixin, EnvBase):
         if reward is not None:
             agents["reward"] = reward
             agents["cost"] = cost
-        agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((B, N)), device=self.device)
+        return agents, done, terminated, truncated
+
+    def _pack(self, agents: dict[str, Tensor], done: Tensor, terminated: Tensor, truncated: Tensor) -> TensorDictBase:
+        agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((self.num_envs, self.n_agents)),
+                                           device=self.device)
         return TensorDict._new_unsafe(
             {"agents": agents_td, "done": done, "terminated": terminated, "truncated": truncated},
             batch_size=self.batch_size, device=self.device,

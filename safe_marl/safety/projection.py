@@ -69,18 +69,33 @@ def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) -> tuple[T
     if c.shape[-1] == 0:
         return mu.clone(), c.clone()
     # Summing over d by explicit addcmul beats (g * mu).sum(-1) ~3x: tiny last-dim
-    # reductions are slow. unbind/split give the views g[..., j] and mu[..., j:j+1] in one call each, and the
-    # temporaries are updated in place: at small batches each op's Python overhead is most of its cost.
+    # reductions are slow. unbind gives the views g[..., j] in one call, and the temporaries are updated in
+    # place: at small batches each op's Python overhead is most of its cost.
     v, gg = c, None
-    for gj, mu_j in zip(g.unbind(-1), mu.split(1, -1)):
-        v = torch.addcmul(v, gj, mu_j)
+    for j, gj in enumerate(g.unbind(-1)):
+        v = torch.addcmul(v, gj, mu[..., j : j + 1])
         gg = gj * gj if gg is None else torch.addcmul(gg, gj, gj)
-    actionable = torch.sub(gg, eps).clamp_min_(0.0).sign_()  # 1 where g_k^T g_k > eps, else 0
-    lam = v.clamp_min(0.0).mul_(actionable).div_(gg.clamp_min(eps))
+    # 0 where g_k^T g_k <= eps: as multiplying by sign((gg - eps)^+), since v^+ / gg^+ is never -0 (v is a sum
+    # that starts from the signals' matmul, which yields +0 for zero)
+    lam = v.clamp_min(0.0).div_(gg.clamp_min(eps)).masked_fill_(gg <= _scalar(eps, gg), 0.0)
     lam_max, k = lam.max(-1, keepdim=True)
-    g_k = torch.take_along_dim(g, k.unsqueeze(-1), -2).squeeze(-2)
+    g_k = g.gather(-2, k.unsqueeze(-1).expand(*k.shape, g.shape[-1])).squeeze(-2)
     action = torch.addcmul(mu, lam_max, g_k, value=-1.0)
     return action, torch.zeros_like(lam).scatter_(-1, k, lam_max)
+
+
+def _scalar(value: float, like: Tensor) -> Tensor | float:
+    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once: a Python number in an op is wrapped
+    into a new tensor on every call. The kernels read either as the same float32 or float64 scalar (other dtypes
+    get the number: their kernels may compute in float32)."""
+    if like.dtype not in (torch.float32, torch.float64):
+        return value
+    return _scalar_tensor(value, like.dtype, like.device)
+
+
+@lru_cache(maxsize=None)
+def _scalar_tensor(value: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    return torch.tensor(value, dtype=dtype, device=device)
 
 
 @lru_cache(maxsize=None)

@@ -123,6 +123,11 @@ class StepPath:
         self._agents_in = TensorDict._new_unsafe({}, batch_size=torch.Size((B, N)), device=env.device)
         self._step_in = TensorDict._new_unsafe({AGENTS: self._agents_in}, batch_size=env.batch_size, device=env.device)
         self._reset_in = TensorDict._new_unsafe({}, batch_size=env.batch_size, device=env.device)
+        # the env's step on plain tensors where it has one (ReachEnv), else its TensorDict ``_step``
+        self._env_step = getattr(env, "_step_tensors", None) or self._step_through_tensordict
+        # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
+        self._two, self._one = (torch.tensor(v, device=env.device) for v in (2.0, 1.0))
+        self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
         self.observation = self.state = self.constraint = None
         self._t = torch.zeros(B, dtype=torch.long, device=env.device)
         self._cut = torch.full((B,), _NEVER, dtype=torch.long, device=env.device)
@@ -165,17 +170,24 @@ class StepPath:
         self._staggering = bool((self._cut < _NEVER).any())
 
     # ------------------------------------------------------------------------------------------------- step
+    def _step_through_tensordict(self, action: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        self._agents_in.set("action", action)
+        out = self.env._step(self._step_in)
+        return (dict(out.get(AGENTS).items()), out.get("done"), out.get("terminated"), out.get("truncated"))
+
     @torch.inference_mode()  # ~20% cheaper per op than no_grad at these sizes; every input is data, never a weight
     def step(self, random: bool = False, explore: bool = True) -> Step:
         """One step of every env: uniform actions if ``random`` else the policy, plus noise if ``explore``."""
         obs = self.observation
         if random:
-            mu = torch.rand(self._shape, device=obs.device).mul_(2.0).sub_(1.0)  # U(-1, 1) as UniformStart
+            mu = torch.rand(self._shape, device=obs.device).mul_(self._two).sub_(self._one)  # U(-1, 1) as UniformStart
         else:
             mu = self.act(obs)
         direct = random and self.direct_start
         if explore and self.noise_std > 0 and not direct:
-            mu = torch.clamp(torch.randn(self._shape, device=obs.device).mul_(self.noise_std).add_(mu), self.low,
+            if self._noise_of != self.noise_std:  # noise_std was changed since
+                self._noise, self._noise_of = torch.tensor(float(self.noise_std), device=obs.device), self.noise_std
+            mu = torch.clamp(torch.randn(self._shape, device=obs.device).mul_(self._noise).add_(mu), self.low,
                              self.high)
         action, infeasible = mu, None
         if self.safety is not None:
@@ -184,11 +196,8 @@ class StepPath:
             else:
                 # no input check: state and constraint are the env's outputs, and the env checks the action
                 action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False)
-        self._agents_in.set("action", action)
-        out = self.env._step(self._step_in)
-        agents = out.get(AGENTS)
-        next_obs = agents.get("observation")
-        terminated, done, agent_done = out.get("terminated"), out.get("done"), agents.get("done")
+        agents, done, terminated, _ = self._env_step(action)
+        next_obs, agent_done = agents["observation"], agents["done"]
         if self._staggering:
             self._t += 1
             cut = self._t >= self._cut
@@ -197,9 +206,9 @@ class StepPath:
             self._t.masked_fill_(done.squeeze(-1), 0)
             self._cut.masked_fill_(done.squeeze(-1), _NEVER)
             self._staggering = bool((self._cut < _NEVER).any())
-        step = Step(obs, self.state, self.constraint, mu, action, agents.get("reward"), agents.get("cost"), next_obs,
-                    terminated, done, agents.get("terminated"), agent_done, infeasible, agents.get("constraint"))
-        self.observation, self.state, self.constraint = next_obs, agents.get("state"), agents.get("constraint")
+        step = Step(obs, self.state, self.constraint, mu, action, agents["reward"], agents["cost"], next_obs,
+                    terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"])
+        self.observation, self.state, self.constraint = next_obs, agents["state"], agents["constraint"]
         if done.any():
             self._reset_done(done)
         return step
