@@ -84,7 +84,10 @@ class SafetyLayer(TensorDictModuleBase):
         """
         if check:
             check_inputs(mu, state, constraint)
-        with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
+        if torch.is_grad_enabled():
+            with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
+                g, g_rival = self.model(state)
+        else:  # already without gradients (the lean step path runs in inference mode)
             g, g_rival = self.model(state)
         action = mu
         rounds = self.iterations if g_rival is not None else 1

@@ -217,11 +217,10 @@ class ConstraintModel(LinearSignalModel):
 
     def _heads(self, z: Tensor) -> Tensor:
         batch, n = z.shape[:-2], z.shape[-2]
+        if self.shared:  # every agent's rows in one group: (1, M N, in) -> (1, M N, K, d)
+            return self.heads(z.reshape(1, -1, z.shape[-1])).view(*batch, n, self.n_signals, -1)
         rows = z.reshape(-1, n, z.shape[-1])  # (M, N, in)
-        if self.shared:
-            out = self.heads(rows.reshape(1, -1, rows.shape[-1]))[0]  # (M N, K, d)
-        else:
-            out = self.heads(rows.transpose(0, 1).contiguous()).transpose(0, 1)  # (N, M, K, d) -> (M, N, K, d)
+        out = self.heads(rows.transpose(0, 1).contiguous()).transpose(0, 1)  # (N, M, K, d) -> (M, N, K, d)
         return out.reshape(*batch, n, self.n_signals, -1)
 
     def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
