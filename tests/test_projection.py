@@ -152,6 +152,32 @@ def test_closed_form_finite_with_zero_rows(problem, data):
     assert torch.equal(closed_form_correction(mu, torch.zeros_like(g), c)[0], mu)
 
 
+def _closed_form_by_the_formula(mu, g, c, eps=1e-8):
+    """Eq. 2.8-2.9 op by op, as the layer computed it before its ops were cut (the reference of the test below)."""
+    v = torch.addcmul(torch.addcmul(c, g[..., 0], mu[..., :1]), g[..., 1], mu[..., 1:])
+    gg = torch.addcmul(g[..., 0] * g[..., 0], g[..., 1], g[..., 1])
+    lam = v.clamp_min(0.0) * torch.sign((gg - eps).clamp_min(0.0)) / gg.clamp_min(eps)
+    lam_max, k = lam.max(-1, keepdim=True)
+    g_k = g.gather(-2, k.unsqueeze(-1).expand(*k.shape, 2)).squeeze(-2)
+    return torch.addcmul(mu, lam_max, g_k, value=-1.0), torch.zeros_like(lam).scatter(-1, k, lam_max)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_closed_form_is_the_formula_bit_for_bit(dtype):
+    """Same floats as the formula op by op, degenerate rows and norms at eps included (long runs must repeat)."""
+    gen = torch.Generator().manual_seed(0)
+    mu = torch.randn(500, 3, 2, generator=gen, dtype=dtype)
+    g = torch.randn(500, 3, 6, 2, generator=gen, dtype=dtype) * 10.0 ** torch.randint(-5, 1, (500, 1, 1, 1), generator=gen)
+    g[:, :, 0] = 0.0  # cannot be acted on
+    g[:, 0, 1] = torch.tensor([1e-8, 0.0], dtype=dtype).sqrt()  # g^T g at eps
+    c = 0.1 * torch.randn(500, 3, 6, generator=gen, dtype=dtype)
+    for got, want in zip(closed_form_correction(mu, g, c), _closed_form_by_the_formula(mu, g, c)):
+        assert got.dtype == want.dtype and torch.equal(got.view(-1).view(torch.int64 if dtype == torch.float64
+                                                                        else torch.int32),
+                                                       want.view(-1).view(torch.int64 if dtype == torch.float64
+                                                                          else torch.int32))
+
+
 # ----------------------------------------------------------------------------- exact solver
 
 
