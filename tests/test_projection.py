@@ -167,15 +167,14 @@ def test_closed_form_is_the_formula_bit_for_bit(dtype):
     """Same floats as the formula op by op, degenerate rows and norms at eps included (long runs must repeat)."""
     gen = torch.Generator().manual_seed(0)
     mu = torch.randn(500, 3, 2, generator=gen, dtype=dtype)
-    g = torch.randn(500, 3, 6, 2, generator=gen, dtype=dtype) * 10.0 ** torch.randint(-5, 1, (500, 1, 1, 1), generator=gen)
+    scale = 10.0 ** torch.randint(-5, 1, (500, 1, 1, 1), generator=gen)
+    g = torch.randn(500, 3, 6, 2, generator=gen, dtype=dtype) * scale
     g[:, :, 0] = 0.0  # cannot be acted on
     g[:, 0, 1] = torch.tensor([1e-8, 0.0], dtype=dtype).sqrt()  # g^T g at eps
     c = 0.1 * torch.randn(500, 3, 6, generator=gen, dtype=dtype)
+    bits = torch.int64 if dtype == torch.float64 else torch.int32  # compares the sign of zero too
     for got, want in zip(closed_form_correction(mu, g, c), _closed_form_by_the_formula(mu, g, c)):
-        assert got.dtype == want.dtype and torch.equal(got.view(-1).view(torch.int64 if dtype == torch.float64
-                                                                        else torch.int32),
-                                                       want.view(-1).view(torch.int64 if dtype == torch.float64
-                                                                          else torch.int32))
+        assert got.dtype == want.dtype and torch.equal(got.view(-1).view(bits), want.view(-1).view(bits))
 
 
 # ----------------------------------------------------------------------------- exact solver

@@ -141,7 +141,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         self._geometry = geo.ArenaGeometry(params, device)
         # The step's constants as 0-dim tensors (a Python number is wrapped into a new tensor on every op; the
         # kernels read either as the same scalar) and its switches as plain flags, resolved once.
-        self._dt, self._noise_std = (torch.tensor(float(v), device=device) for v in (params.dt, params.target_noise_std))
+        self._dt, self._noise_std = (torch.tensor(float(v), device=device)
+                                     for v in (params.dt, params.target_noise_std))
         self._one_step, self._max_steps, self._respawn_every, self._respawn_window = (
             torch.tensor(int(v), device=device)
             for v in (1, params.max_steps, params.respawn_every, params.respawn_window))

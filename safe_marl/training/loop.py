@@ -103,7 +103,8 @@ class StepPath:
     """Steps a :class:`~safe_marl.envs.ReachEnv` batch under a policy, noise and an optional safety layer.
 
     Args:
-        env: the env (its ``_step``/``_reset`` are driven directly).
+        env: the env (its ``_step``/``_reset`` are driven directly; ``_step_tensors``, plain tensors in and out,
+            in place of ``_step`` where the env has it, as :class:`~safe_marl.envs.ReachEnv` does).
         act: the deterministic policy ``(B, N, D) -> (B, N, 2)`` (see :func:`actor_of`).
         safety: the safety layer, or ``None``.
         noise_std: std of the exploration noise (``explore=True`` steps).
