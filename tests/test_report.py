@@ -1,6 +1,7 @@
 """The report on synthetic runs: every figure is drawn and the claim verdicts follow the numbers."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -266,3 +267,11 @@ def test_single_agent_dalal_runs_feed_c1_and_c2(tmp_path):
     single = {s: r for (a, s), r in group(find_runs([tmp_path])).items() if a == 1}
     c1, c2 = all_claims(single, {})[:2]
     assert c1.verdict == HOLDS and c2.verdict == HOLDS
+
+
+def test_ordering_headline_shows_the_measured_relation(tmp_path):
+    for s in range(2):
+        for setting, length in (("none", 100.0), ("rsgsm", 300.0), ("rasm", 200.0)):
+            make_run(tmp_path, setting, 2, s, length=length)
+    claim = c3_episode_length({s: r for (a, s), r in group(find_runs([tmp_path])).items()})
+    assert claim.verdict == FAILS and re.fullmatch(r"none [\d.]+ < rsgsm [\d.]+ > rasm [\d.]+", claim.headline)

@@ -126,7 +126,10 @@ def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[s
     summary = (f"claimed {' > '.join(order)}; measured (means over seeds) "
                + ", ".join(f"{name} {means[name]:.3g}" for name in order)
                + f"; the full ordering holds in {sum(checks)}/{len(checks)} seeds")
-    headline = " > ".join(f"{name} {means[name]:.3g}" for name in order)
+    # the measured relation between neighbours, so a cell never shows a claimed ">" that the numbers deny
+    headline = f"{order[0]} {means[order[0]]:.3g}" + "".join(
+        f" {'>' if means[a] > means[b] else '<' if means[a] < means[b] else '='} {b} {means[b]:.3g}"
+        for a, b in zip(order, order[1:]))
     return Claim(claim, text, _verdict(aggregate, checks), summary, per_seed, headline)
 
 
