@@ -195,9 +195,9 @@ def test_protocol_variants_side_by_side_and_ablation_table(tmp_path):
     c3 = next(line for line in table if line.startswith("| **C3**"))
     assert c3.count("**holds**") == 1 and c3.count("**does not hold**") == 1 and "none 300 > rsgsm 200" in c3
     ablation = ablation_table(claims, "code")
-    assert ablation[0].startswith("| variant | rows | C3 | C4 | C5 | C6 |")  # C1-C2 need single-agent runs
+    assert ablation[0].startswith("| variant | rows | seeds | C3 | C4 | C5 | C6 |")  # C1-C2 need single-agent runs
     flipped = next(line for line in ablation if line.startswith("| code, reward=text"))
-    assert "| 1 |" in flipped and "**holds**: none 300" in flipped
+    assert flipped.startswith("| code, reward=text | 1 | 3 |") and "**holds**: none 300" in flipped
     assert ablation_table(claims, "text") == []  # no text-based ablations here
 
 
@@ -236,7 +236,7 @@ def test_protocol_report_puts_variants_side_by_side_with_ablation_quality_and_co
     c3 = next(line for line in side.splitlines() if line.startswith("| **C3**"))
     assert c3.count("**holds**") == 1 and c3.count("**does not hold**") == 1
     ablation = report.split("## Ablation: protocol=code", 1)[1]
-    assert next(line for line in ablation.splitlines() if line.startswith("| code, reward=text")).count("| 1 |") == 1
+    assert any(line.startswith("| code, reward=text | 1 | 2 |") for line in ablation.splitlines())
     drive = next(line for line in ablation.splitlines() if line.startswith("- **C3**"))
     assert "**does not hold**" in drive and "Changed by 1 of 2 flips: reward=text gives **holds**" in drive
     quality = report.split("## Constraint-model quality after pre-training", 1)[1].split("##", 1)[0]

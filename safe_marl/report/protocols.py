@@ -82,11 +82,12 @@ def ablation_table(claims: dict[str, list[Claim]], base: str) -> list[str]:
     measured = [i for i in range(len(claims[rows[0]]))
                 if any(not claims[v][i].verdict.startswith("not measured") for v in rows)]
     keys = [claims[rows[0]][i].key for i in measured]
-    lines = ["| variant | rows | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    lines = ["| variant | rows | seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 3) + "|"]
     for v in rows:
         flipped = v.split(", ")[1:]
         rows_cell = ", ".join(ROWS.get(f.split("=")[0], "?") for f in flipped) or "–"
-        lines.append(f"| {v} | {rows_cell} | " + " | ".join(_cell(claims[v][i]) for i in measured) + " |")
+        seeds = max((len(claims[v][i].per_seed) for i in measured), default=0)  # seeds with every setting
+        lines.append(f"| {v} | {rows_cell} | {seeds} | " + " | ".join(_cell(claims[v][i]) for i in measured) + " |")
     return lines
 
 
