@@ -31,15 +31,24 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"where report.md and figures/ go "
                         f"(default: {DEFAULT_OUT})")
     parser.add_argument("--notes", default="", help="free text for the report's head (e.g. the sweeps' wall time)")
+    parser.add_argument("--notes-file", type=Path, help="a markdown file whose text goes to the report's head "
+                        "(after --notes); the regenerate command names it")
     args = parser.parse_args(argv)
     runs = find_runs(args.runs)
     check_distinct(runs, variant)
+    notes = args.notes
+    if args.notes_file is not None:
+        if not args.notes_file.is_file():
+            raise FileNotFoundError(f"--notes-file {str(args.notes_file)!r} is not a file")
+        notes = "\n\n".join(t for t in (notes, args.notes_file.read_text().strip()) if t)
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
+    if args.notes_file is not None:
+        command += f" --notes-file {shlex.quote(str(args.notes_file))}"
     members = by_variant(runs)
     if len(members) == 1:
         groups, single, two = split(runs)
         figures = draw_all(single, two, args.out / "figures")
-        report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, args.notes)
+        report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, notes)
         print(f"{len(runs)} runs, {len(figures)} figures -> {report}")
         for line in report.read_text().splitlines():
             if line.startswith("| **C"):
@@ -50,7 +59,7 @@ def main(argv: list[str] | None = None) -> Path:
         groups, single, two = split(chosen)
         figures = draw_all(single, two, args.out / "figures" / name) if name in BASES else {}
         variants[name] = Variant(all_claims(single, two), groups, figures)
-    report = write_protocol_report(args.out / "report.md", variants, command, args.notes, BASES)
+    report = write_protocol_report(args.out / "report.md", variants, command, notes, BASES)
     print(f"{len(runs)} runs in {len(variants)} protocol variants -> {report}")
     for name, v in variants.items():
         verdicts = ", ".join(f"{c.key} {c.verdict}" for c in v.claims if not c.verdict.startswith("not measured"))

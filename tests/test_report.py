@@ -275,3 +275,18 @@ def test_ordering_headline_shows_the_measured_relation(tmp_path):
             make_run(tmp_path, setting, 2, s, length=length)
     claim = c3_episode_length({s: r for (a, s), r in group(find_runs([tmp_path])).items()})
     assert claim.verdict == FAILS and re.fullmatch(r"none [\d.]+ < rsgsm [\d.]+ > rasm [\d.]+", claim.headline)
+
+
+def test_notes_file_goes_to_the_head_and_into_the_regenerate_command(tmp_path):
+    make_run(tmp_path / "runs", "rsgsm", 2, 0)
+    notes = tmp_path / "notes.md"
+    notes.write_text("Ran on 2 cores; seeds 0-4.\n")
+    script = [sys.executable, str(ROOT / "scripts" / "report.py"), str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
+    missing = subprocess.run([*script, "--notes-file", str(tmp_path / "nope.md")], capture_output=True, text=True,
+                             timeout=120)
+    assert missing.returncode == 2 and "nope.md" in missing.stderr and "Traceback" not in missing.stderr
+    assert not (tmp_path / "out").exists()
+    res = subprocess.run([*script, "--notes-file", str(notes)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    head = (tmp_path / "out" / "report.md").read_text().split("## Runs", 1)[0]
+    assert "Ran on 2 cores; seeds 0-4." in head and f"--notes-file {notes}`" in head
