@@ -27,12 +27,20 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("runs", nargs="+", help="run directories, or folders above them (e.g. a multirun sweep)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where scaling.md and figures/ go "
                         f"(default: {DEFAULT_OUT})")
+    parser.add_argument("--notes-file", type=Path, help="a markdown file whose text goes to the page's head; the "
+                        "regenerate command names it")
     args = parser.parse_args(argv)
+    if args.notes_file is not None and not args.notes_file.is_file():
+        raise FileNotFoundError(f"--notes-file {str(args.notes_file)!r} is not a file")
     runs = find_runs(args.runs)  # raises the one-line error before anything is written
     check_distinct(runs)
     figure = draw_scaling(scaling_rows(runs), args.out / "figures" / "scaling.png")
     command = "python scripts/scaling_report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
-    report = write_scaling_report(args.out / "scaling.md", runs, figure, command)
+    notes = ""
+    if args.notes_file is not None:
+        command += f" --notes-file {shlex.quote(str(args.notes_file))}"
+        notes = args.notes_file.read_text().strip()
+    report = write_scaling_report(args.out / "scaling.md", runs, figure, command, notes)
     print(f"{len(runs)} runs -> {report}, {figure}")
     return report
 

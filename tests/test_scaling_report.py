@@ -124,3 +124,14 @@ def test_two_runs_of_one_seed_are_refused(sweep, tmp_path, capsys):
     err = report_error(capsys, sweep, tmp_path / "copy", "--out", out)
     assert "share a (agents, setting, seed)" in err and len(err.splitlines()) == 1
     assert not out.exists()
+
+
+def test_notes_file_heads_the_page_and_joins_the_regenerate_command(sweep, tmp_path, capsys):
+    out = tmp_path / "report"
+    err = report_error(capsys, sweep, "--out", out, "--notes-file", tmp_path / "missing.md")
+    assert "missing.md" in err and len(err.splitlines()) == 1 and not out.exists()
+    notes = tmp_path / "notes.md"
+    notes.write_text("Three epochs, seed 0.\n")
+    scaling_report.main([str(sweep), "--out", str(out), "--notes-file", str(notes)])
+    head = (out / "scaling.md").read_text().split("## Protocol", 1)[0]
+    assert "Three epochs, seed 0." in head and f"--notes-file {notes}`" in head

@@ -233,11 +233,13 @@ def draw_scaling(rows: list[ScalingRow], path: Path) -> Path:
     return path
 
 
-def write_scaling_report(path: Path, runs: list[Run], figure: Path, command: str) -> Path:
-    """Write ``path`` (markdown): how to regenerate, the sweep, the protocol, the table and the figure."""
+def write_scaling_report(path: Path, runs: list[Run], figure: Path, command: str, notes: str = "") -> Path:
+    """Write ``path`` (markdown): how to regenerate, notes, the sweep, the protocol, the table and the figure."""
     rows = scaling_rows(runs)
-    lines = ["# The N-agent study", "", f"Regenerate this page: `{command}`", "",
-             "Sweep that made the runs (add `hydra/launcher=joblib hydra.launcher.n_jobs=2` to run two at once):", ""]
+    lines = ["# The N-agent study", "", f"Regenerate this page: `{command}`", ""]
+    if notes:
+        lines += [notes, ""]
+    lines += ["Sweep that made the runs (add `hydra/launcher=joblib hydra.launcher.n_jobs=2` to run two at once):", ""]
     for cmd, present, made in sweep_commands(runs):
         note = "" if present == made else f" ({present} of its {made} runs are here)"
         lines.append(f"- `{cmd}`{note}")
