@@ -107,7 +107,9 @@ def drivers(claims: dict[str, list[Claim]], base: str) -> list[str]:
                     if not claims[v][i].verdict.startswith("not measured")]
         changed = [(flip, c) for flip, c in measured if c.verdict != claim.verdict]
         head = f"- **{claim.key}** under protocol={base}: **{claim.verdict}** ({claim.headline})."
-        if changed:
+        if not measured:
+            out.append(f"{head} The ablation has no runs that measure it.")
+        elif changed:
             out.append(f"{head} Changed by {len(changed)} of {len(measured)} flips: "
                        + "; ".join(f"{flip} gives **{c.verdict}** ({c.headline})" for flip, c in changed) + ".")
         else:
