@@ -19,6 +19,7 @@ from pathlib import Path
 from safe_marl.cli import user_errors_exit
 from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, draw_all, find_runs, group,
                               variant, write_protocol_report, write_report)
+from safe_marl.report.markdown import read_notes
 
 DEFAULT_OUT = Path("outputs/report")
 BASES = ("text", "code")  # the protocols that get a full section with figures
@@ -36,11 +37,7 @@ def main(argv: list[str] | None = None) -> Path:
     args = parser.parse_args(argv)
     runs = find_runs(args.runs)
     check_distinct(runs, variant)
-    notes = args.notes
-    if args.notes_file is not None:
-        if not args.notes_file.is_file():
-            raise FileNotFoundError(f"--notes-file {str(args.notes_file)!r} is not a file")
-        notes = "\n\n".join(t for t in (notes, args.notes_file.read_text().strip()) if t)
+    notes = "\n\n".join(t for t in (args.notes, read_notes(args.notes_file)) if t)
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
 from safe_marl.report import check_distinct, find_runs
+from safe_marl.report.markdown import read_notes
 from safe_marl.report.scaling import draw_scaling, scaling_rows, write_scaling_report
 
 DEFAULT_OUT = Path("outputs/report")
@@ -30,16 +31,13 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--notes-file", type=Path, help="a markdown file whose text goes to the page's head; the "
                         "regenerate command names it")
     args = parser.parse_args(argv)
-    if args.notes_file is not None and not args.notes_file.is_file():
-        raise FileNotFoundError(f"--notes-file {str(args.notes_file)!r} is not a file")
+    notes = read_notes(args.notes_file)  # a missing file fails before anything is written
     runs = find_runs(args.runs)  # raises the one-line error before anything is written
     check_distinct(runs)
     figure = draw_scaling(scaling_rows(runs), args.out / "figures" / "scaling.png")
     command = "python scripts/scaling_report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
-    notes = ""
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"
-        notes = args.notes_file.read_text().strip()
     report = write_scaling_report(args.out / "scaling.md", runs, figure, command, notes)
     print(f"{len(runs)} runs -> {report}, {figure}")
     return report

@@ -30,6 +30,15 @@ class Variant:
     figures: dict[str, Path] = field(default_factory=dict)
 
 
+def read_notes(path: Path | None) -> str:
+    """The text of a ``--notes-file`` (``""`` for ``None``); a missing file is a one-line error."""
+    if path is None:
+        return ""
+    if not path.is_file():
+        raise FileNotFoundError(f"--notes-file {str(path)!r} is not a file")
+    return path.read_text().strip()
+
+
 def mean_of(values: list[float]) -> float:
     values = [v for v in values if not (isinstance(v, float) and math.isnan(v))]
     return sum(values) / len(values) if values else math.nan

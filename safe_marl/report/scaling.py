@@ -23,10 +23,10 @@ from safe_marl.report.claims import deep_violation_share  # noqa: E402
 from safe_marl.report.figures import label  # noqa: E402
 from safe_marl.report.markdown import fmt, mean_of, pct  # noqa: E402
 from safe_marl.report.runs import Run, group  # noqa: E402
+from safe_marl.report.walltime import read_timing  # noqa: E402
 from safe_marl.training.records import flatten  # noqa: E402
 from safe_marl.training.settings import VIOLATION_DEPTH  # noqa: E402
 
-TIMING_FILE = "timing.json"
 MARKERS = ["o", "s", "^", "D", "v", "P", "X", "*"]  # lines that coincide (several layers at 0 failures) stay apart
 # Table and legend order: the sweep's layers first (conf/experiment/scaling.yaml), any other setting after them.
 SETTING_ORDER = ("none", "rasm", "rsgsm", "rgsm", "joint", "joint_analytic")
@@ -70,16 +70,6 @@ class ScalingRow:
     ms_per_step: float
     collection_ms_per_step: float
     ms_per_update: float
-
-
-def read_timing(run: Run) -> dict | None:
-    """The run's ``timing.json`` (seconds per phase, written when training ends), or ``None`` without one.
-
-    A resumed run's file covers only the last segment; its per-step times stay right (they divide by that
-    segment's iterations and updates).
-    """
-    path = run.path / TIMING_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def _per(timing: dict | None, seconds: str, count: str) -> float:

@@ -17,12 +17,21 @@ from safe_marl.report.runs import Run
 TIMING_FILE = "timing.json"
 
 
+def read_timing(run: Run) -> dict | None:
+    """The run's ``timing.json`` (seconds per phase, written when training ends), or ``None`` without one.
+
+    A resumed run's file covers only the last segment; its per-step times stay right (they divide by that
+    segment's iterations and updates).
+    """
+    path = Path(run.path) / TIMING_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def run_times(run: Run) -> dict[str, float] | None:
     """``{"loop": s, "before_loop": s}`` of one run, ``None`` without a ``timing.json``."""
-    path = Path(run.path) / TIMING_FILE
-    if not path.is_file():
+    timing = read_timing(run)
+    if timing is None:
         return None
-    timing = json.loads(path.read_text())
     before = math.nan
     info = Path(run.path) / "run.json"
     if "run_started_at" in timing and info.is_file():
