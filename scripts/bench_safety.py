@@ -96,7 +96,8 @@ def throughput(repeats: int, budget: float) -> dict:
         layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, env.params.dt), dedupe=True)
         data = env.rollout(20, TensorDictSequential(RandomPolicy(env.full_action_spec), layer),
                            break_when_any_done=False)
-        st, sig = data["agents", "state"][:, -1], data["agents", "constraint"][:, -1]
+        # contiguous, as the env hands them to the layer (a slice of the rollout would be strided)
+        st, sig = data["agents", "state"][:, -1].contiguous(), data["agents", "constraint"][:, -1].contiguous()
         prop = torch.rand(batch, n_agents, 2, generator=gen) * 2 - 1
         reps = repeats if n_agents <= 4 else 1
         out[f"layer/joint/analytic/{n_agents} agents"] = rate(
@@ -224,8 +225,8 @@ def main() -> None:
     if args.skip_random_actor and args.out.exists():  # keep the table of an earlier run
         rows = json.loads(args.out.read_text()).get("random_actor", [])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"throughput_stat": "best" if args.best else "median", "steps": args.steps, "num_envs": args.num_envs, "pretrain": {"epochs": settings.epochs,
-            "steps_per_epoch": settings.steps_per_epoch}, "threads": 1}
+    meta = {"throughput_stat": "best" if args.best else "median", "steps": args.steps, "num_envs": args.num_envs,
+            "pretrain": {"epochs": settings.epochs, "steps_per_epoch": settings.steps_per_epoch}, "threads": 1}
     args.out.write_text(json.dumps({"meta": meta, "throughput": speed, "random_actor": rows}, indent=2))
     print(f"written {args.out}")
 

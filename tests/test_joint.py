@@ -14,7 +14,7 @@ from safe_marl.envs import ReachEnv
 from safe_marl.envs.geometry import ArenaGeometry
 from safe_marl.envs.params import ArenaParams
 from safe_marl.safety import AnalyticSignalModel, ConstraintModel, JointSafetyLayer, joint_projection
-from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT
+from safe_marl.safety.joint import _REG, HARD_WEIGHT, SOFT_WEIGHT, _dual_active_set, _held_multipliers
 
 osqp = pytest.importorskip("osqp")
 sparse = pytest.importorskip("scipy.sparse")
@@ -155,6 +155,48 @@ def test_matches_reference_solver_on_feasible_and_infeasible_problems():
 def test_matches_reference_solver_on_ten_thousand_problems():
     cases = [(make, n, 750) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4, 5, 6, 8)]  # 10,500
     check_against_reference(cases, seed=1)
+
+
+@pytest.mark.parametrize("most", [0, 1, 3])
+def test_held_multipliers_equal_the_full_gram_solve(most):
+    """The closed forms (one and two held rows) and the LU block equal one LU solve of the whole padded system."""
+    gen = torch.Generator().manual_seed(most)
+    m, n, p = 10, 4, 300
+    g = torch.randn(m, n, p, generator=gen, dtype=torch.float64)
+    g[1] = g[0]  # a duplicate row (each agent's copy of a pair's row): the ridge alone keeps the Gram regular
+    c, mu = torch.randn(m, p, generator=gen, dtype=torch.float64), torch.randn(n, p, generator=gen, dtype=torch.float64)
+    c[1] = c[0]
+    act = torch.zeros(m, p, dtype=torch.float64)
+    for j in range(p):  # up to `most` generic rows (independent: most < n), and the duplicate pair now and then
+        rows = 2 + torch.randperm(m - 2, generator=gen)[: int(torch.randint(0, most + 1, (1,), generator=gen))]
+        act[rows, j] = 1.0
+        act[:2, j] = float(j % 3 == 0)
+    lam = _held_multipliers(g, c, mu, act)
+    gf, cf = g.permute(2, 0, 1), c.T  # the reference on the full m x m system, as the solver once did
+    on = act.T
+    gram = (gf @ gf.transpose(1, 2)) * on.unsqueeze(-1) * on.unsqueeze(-2) + torch.diag_embed(1.0 - on + _REG)
+    rhs = on * (cf + (gf @ mu.T.unsqueeze(-1)).squeeze(-1))
+    ref = torch.linalg.solve(gram, rhs.unsqueeze(-1)).squeeze(-1) * on
+    # the ridge makes a duplicate pair's split ill-conditioned; what moves the action is G^T lam
+    torch.testing.assert_close((g * lam.unsqueeze(1)).sum(0), (g * ref.T.unsqueeze(1)).sum(0), rtol=0, atol=1e-6)
+    single = act[1] + act[0] < 2  # problems without both copies of the duplicate: the multipliers themselves
+    torch.testing.assert_close(lam[:, single], ref.T[:, single], rtol=1e-9, atol=1e-9)
+    assert (lam[act == 0] == 0).all()
+
+
+def test_dual_active_set_finds_every_feasible_projection():
+    """The solver's last resort, run on whole batches: where the projection is feasible it finds the same a*."""
+    gen = torch.Generator().manual_seed(4)
+    for make, n_agents in ((joint_rows, 2), (joint_rows, 3), (random_rows, 2), (random_rows, 3)):
+        mu, g, c, priority = make(n_agents, 150, gen)
+        out = joint_projection(mu, g, c, priority)
+        norm = g.norm(dim=-1)
+        gn, cn = g / norm.clamp_min(1e-300).unsqueeze(-1), torch.where(norm > 0, c / norm.clamp_min(1e-300), -1.0)
+        last = lambda t: t.movedim(0, -1).contiguous()  # noqa: E731  (batch-last)
+        bound = torch.ones(mu.shape[-1], 1, dtype=torch.float64)
+        x, _, ok = _dual_active_set(last(mu), last(gn), last(cn), -bound, bound, 1e-7, 4 * (c.shape[-1] + mu.shape[-1]))
+        assert out.feasible.sum() > 20 and ok[out.feasible].all(), make.__name__
+        torch.testing.assert_close(x.T[out.feasible], out.action[out.feasible], rtol=0, atol=1e-9)
 
 
 def test_hard_solution_is_feasible_optimal_and_keeps_safe_proposals():

@@ -19,28 +19,32 @@ Method, batched over ``*batch`` with no loop over it:
 
 1. ``clip(mu)`` settles every problem it satisfies (it is then the projection).
 2. Guessed active sets: the rows ``clip(mu)`` violates and the bounds ``mu`` crosses are held as equalities and
-   the projection onto them solved; rows and bounds it still violates are added, up to three rounds. A guess is
+   the projection onto them solved; for up to three rounds, rows and bounds the last projection violates are
+   then added and those whose multiplier came out negative let go (a primal-dual active-set step). A guess is
    kept only if it meets the hard KKT conditions (primal feasible, multipliers >= 0) within ``tol``, so it is
    then ``a*`` exactly. Most problems end here.
 3. The rest: the soft problem is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
    along the projection arc, with the weights raised in stages (continuation), at most 40 iterations a stage;
-   the objective is piecewise quadratic, so Newton normally ends on its exact minimiser ``a_soft``. Known
-   limitation: on rare ill-conditioned learned-like rows it stalls short of it (1 case in the first ~6,900 of
-   the slow reference test); a feasible problem is then reported infeasible, its action ~4e-3 from ``a*``.
+   the objective is piecewise quadratic, so Newton normally ends on its exact minimiser ``a_soft``. On rare
+   ill-conditioned learned-like rows it stalls a little short of it, which step 4 absorbs.
 4. Polish: the rows violated at ``a_soft`` and the bounds it touches are the active set of the hard problem; its
-   projection is kept if it meets the hard KKT conditions. Otherwise the problem is reported infeasible and
-   ``a_soft`` is returned. A feasible problem fails to polish only when it is degenerate at the tolerance; then
-   ``a_soft`` is within ``|lambda| / soft_weight`` of ``a*`` and the case is counted as infeasible.
+   projection is kept if it meets the hard KKT conditions. Failing that, guesses as in step 2 start from that
+   set, and last the dual active-set method of Goldfarb and Idnani (finite, one projection per change of the
+   active set, at most ``4 (m + n)``). Where none meets the KKT conditions the problem is reported infeasible
+   and ``a_soft`` is returned.
 
 With the analytic signal model (:mod:`safe_marl.safety.analytic`) the rows are exact only for actions inside the
 bounds (the env clips), which is why the bounds are hard constraints here and every returned action lies inside
 them. Tested against OSQP on the same problems (``tests/test_joint.py``).
 
-All maths runs in float64 (the weights make the Newton systems ill-conditioned in float32).
+All maths after the screen runs in float64 (the weights make the Newton systems ill-conditioned in float32), and
+the active-set steps run batch-last (problems along the last dim, see ``_rows_at``); each projection solves only
+its held rows' Gram block, in closed form for one or two rows (most problems), by LU for more.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -122,39 +126,87 @@ def _newton(a: Tensor, mu: Tensor, g: Tensor, c: Tensor, w: Tensor, lo: Tensor, 
     return a
 
 
+# The active-set steps run batch-last: ``mu (n, P)``, ``g (m, n, P)``, ``c (m, P)``, bounds ``(n, P)`` or
+# ``(n, 1)``. Their tensors are small in m and n, and PyTorch's CPU kernels reduce and broadcast over a short
+# inner dimension many times slower than over a long contiguous one (the problems), so this layout runs each op
+# several times faster.
+
+
+def _rows_at(g: Tensor, x: Tensor) -> Tensor:
+    """Row values ``G x`` for ``g (m, n, P)``, ``x (n, P)`` -> ``(m, P)``."""
+    return (g * x).sum(1)
+
+
+def _held_multipliers(gf: Tensor, cf: Tensor, mu_free: Tensor, act: Tensor) -> Tensor:
+    """Multipliers ``lam (m, P)`` of the rows ``act`` held as equalities (0 on the others).
+
+    Solves ``(G_A G_A^T + reg I) lam_A = c_A + G_A mu`` on the held rows only (free columns ``gf``): they are
+    moved to the front, ``k`` wide (the most rows any problem holds), padded with identity rows. Problems that hold
+    one or two rows (most) are solved in closed form, the others by LU.
+    """
+    m, n, p = gf.shape
+    count = act.sum(0)
+    k = int(count.amax().item()) if p else 0
+    if k == 0:
+        return torch.zeros_like(cf)
+    if k == 1:  # one row at most: lam = (c + g.mu) / |g|^2, the held row picked by a sum over the one-hot act
+        ga = (gf * act.unsqueeze(1)).sum(0)  # (n, P)
+        rhs = (cf * act).sum(0) + (ga * mu_free).sum(0)
+        return act * (rhs / (ga.square().sum(0) + (1.0 - count + _REG)))
+    slot = torch.where(act > 0, act.cumsum(0) - 1, k).long()  # (m, P): the held rows' place; k: dropped
+    ga = gf.new_zeros(k + 1, n, p).scatter_(0, slot.unsqueeze(1).expand(m, n, p), gf)[:k]  # (k, n, P)
+    ca = cf.new_zeros(k + 1, p).scatter_(0, slot, cf)[:k]
+    on = (torch.arange(k, device=gf.device).unsqueeze(1) < count).to(gf.dtype)  # (k, P)
+    rhs = on * (ca + (ga * mu_free).sum(1))
+    gram = (ga.unsqueeze(1) * ga.unsqueeze(0)).sum(2) * on.unsqueeze(1) * on.unsqueeze(0)  # (k, k, P)
+    diag = 1.0 - on + _REG
+    # the first two slots by LDL^T (the Gram block is SPD; unlike Cramer's rule this keeps the sum of two
+    # near-duplicate rows' multipliers accurate): the solution of every problem holding at most two rows
+    a00, a01, a11 = gram[0, 0] + diag[0], gram[0, 1], gram[1, 1] + diag[1]
+    ratio = a01 / a00
+    lam1 = (rhs[1] - ratio * rhs[0]) / (a11 - ratio * a01)
+    held = torch.stack(((rhs[0] - a01 * lam1) / a00, lam1))
+    if k > 2:
+        held = torch.cat((held, held.new_zeros(k - 2, p)))
+        more = (count > 2).nonzero().squeeze(1)
+        block = gram.index_select(-1, more) + torch.eye(k, dtype=gf.dtype, device=gf.device).unsqueeze(-1) \
+            * diag.index_select(-1, more)
+        solved = torch.linalg.solve(block.permute(2, 0, 1), rhs.index_select(-1, more).T.unsqueeze(-1))
+        held.index_copy_(1, more, solved.squeeze(-1).T)
+    return act * (held * on).gather(0, slot.clamp_max(k - 1))
+
+
 def _project(
     mu: Tensor, g: Tensor, c: Tensor, act: Tensor, fix: Tensor, val: Tensor, lo: Tensor, hi: Tensor, tol: float
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Projection onto the rows ``act`` held as equalities with the variables ``fix`` held at ``val``.
 
-    Returns ``(x, multiplier, ok)`` (``x`` not clipped to the bounds); ``ok`` where ``x`` meets the hard KKT
-    conditions within ``tol``: then it is the hard problem's solution. ``act (P, m)`` and ``fix (P, n)`` are 0/1 floats.
+    Batch-last (see above). Returns ``(x (n, P), multiplier (m, P), nu (n, P), ok (P,))`` (``x`` not clipped to
+    the bounds; ``nu`` the held bounds' multipliers, 0 on free variables); ``ok`` where ``x`` meets the hard KKT
+    conditions within ``tol``: then it is the hard problem's solution.
+    ``act (m, P)`` and ``fix (n, P)`` are 0/1 floats.
     """
     free = 1.0 - fix
-    gf = g * free.unsqueeze(-2)
-    cf = c + (g @ (val * fix).unsqueeze(-1)).squeeze(-1)  # the fixed variables' share of each row
-    gram = (gf @ gf.transpose(1, 2)) * act.unsqueeze(-1) * act.unsqueeze(-2)
-    gram = gram + torch.diag_embed(1.0 - act + _REG)
-    rhs = act * (cf + (gf @ (mu * free).unsqueeze(-1)).squeeze(-1))
-    lam = torch.linalg.solve(gram, rhs.unsqueeze(-1)).squeeze(-1) * act
-    pull = (g.transpose(1, 2) @ lam.unsqueeze(-1)).squeeze(-1)
+    cf = c + _rows_at(g, val * fix)  # the fixed variables' share of each row
+    lam = _held_multipliers(g * free, cf, mu * free, act)
+    pull = (g * lam.unsqueeze(1)).sum(0)  # G^T lam
     x = free * (mu - pull) + fix * val
     # KKT: x - mu + G^T lam + nu_hi - nu_lo = 0 with nu >= 0 on the bound that is held
-    nu = (mu - x - pull) * torch.where(val >= hi, 1.0, -1.0)
-    res = c + (g @ x.unsqueeze(-1)).squeeze(-1)
-    scale = 1.0 + c.abs() + (g.abs() @ x.abs().unsqueeze(-1)).squeeze(-1)
-    ok = (res <= tol * scale).all(-1) & (lam >= -tol).all(-1)
-    ok &= ((nu >= -tol) | (fix == 0)).all(-1) & ((x >= lo - tol) & (x <= hi + tol)).all(-1)
-    return x, lam, ok
+    nu = (mu - x - pull) * ((val >= hi).to(x.dtype) * 2.0 - 1.0) * fix
+    res = c + _rows_at(g, x)
+    scale = 1.0 + c.abs() + _rows_at(g.abs(), x.abs())
+    ok = (res <= tol * scale).all(0) & (lam >= -tol).all(0) & (nu >= -tol).all(0)
+    ok &= ((x >= lo - tol) & (x <= hi + tol)).all(0)
+    return x, lam, nu, ok
 
 
 def _polish(
     a: Tensor, mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Hard projection on the active set read off the soft solution ``a``."""
-    act = (c + (g @ a.unsqueeze(-1)).squeeze(-1) > 0).to(a.dtype)
+    """Hard projection on the active set read off the soft solution ``a`` (batch-last)."""
+    act = (c + _rows_at(g, a) > 0).to(a.dtype)
     fix = ((a <= lo) | (a >= hi)).to(a.dtype)
-    x, lam, ok = _project(mu, g, c, act, fix, a, lo, hi, tol)
+    x, lam, _, ok = _project(mu, g, c, act, fix, a, lo, hi, tol)
     return torch.minimum(torch.maximum(x, lo), hi), lam, ok
 
 
@@ -162,43 +214,120 @@ def _guess(
     mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor,
     start: Tensor | None = None,
 ) -> Tensor:
-    """Hard projections on guessed active sets; writes the solved rows of ``x_out``, ``lam_out``, returns them.
+    """Hard projections on guessed active sets (batch-last); writes the solved columns of ``x_out``, ``lam_out``.
 
     The first guess holds the rows that ``clip(mu)`` violates and the bounds ``mu`` crosses (or, from a point
-    ``start`` inside the bounds, the rows it violates and the bounds it touches); each next one adds the rows and
-    bounds that the last projection still violates (nothing is dropped), for the rows not solved.
+    ``start`` inside the bounds, every row it violates and the bounds it touches); each next one adds the rows and
+    bounds that the last projection violates and lets go of those whose multiplier came out negative (a primal-dual
+    active-set step), for the problems not solved. A guess is kept only where it meets the KKT conditions, so a
+    step that cycles costs time, never correctness.
+    Returns ``solved (P,)``.
     """
-    solved = torch.zeros(mu.shape[0], dtype=torch.bool, device=mu.device)
-    idx = torch.arange(mu.shape[0], device=mu.device)
+    p = mu.shape[-1]
+    solved = torch.zeros(p, dtype=torch.bool, device=mu.device)
+    idx = torch.arange(p, device=mu.device)
     if start is None:
         x = torch.minimum(torch.maximum(mu, lo), hi)
-        act, fix, val = torch.zeros_like(c), ((mu < lo) | (mu > hi)).to(mu.dtype), x
-    else:
+        fix = ((mu < lo) | (mu > hi)).to(mu.dtype)
+        act = torch.zeros_like(c)
+    else:  # from the soft solution's active set (every row it violates, however little), as _polish
         x = start
-        act, fix, val = torch.zeros_like(c), ((x <= lo) | (x >= hi)).to(mu.dtype), x
+        fix = ((x <= lo) | (x >= hi)).to(mu.dtype)
+        act = (c + _rows_at(g, x) > 0).to(c.dtype)
+    val = x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
+    pick = lambda t, i: t if t.shape[-1] == 1 else t.index_select(-1, i)  # noqa: E731  (bounds may be (n, 1))
+    lam, nu = torch.zeros_like(c), torch.zeros_like(mu)
     for _ in range(_GUESSES):
-        r = c_ + (g_ @ x.unsqueeze(-1)).squeeze(-1)
-        act = torch.maximum(act, (r > tol * (1.0 + c_.abs())).to(act.dtype))
-        out = ((x < lo_) | (x > hi_)) & (fix == 0)
+        r = c_ + _rows_at(g_, x)
+        # held rows and bounds whose multiplier came out negative are let go; violated ones are added
+        act = torch.maximum(act * (lam >= -tol), (r > tol * (1.0 + c_.abs())).to(act.dtype))
+        out = ((x < lo_) | (x > hi_)) & ((fix == 0) | (nu < -tol))
+        fix = fix * (nu >= -tol)
         val = torch.where(out, torch.minimum(torch.maximum(x, lo_), hi_), val)
         fix = torch.maximum(fix, out.to(fix.dtype))
-        x, lam, ok = _project(m_, g_, c_, act, fix, val, lo_, hi_, tol)
-        done = idx[ok]
-        x_out[done] = torch.minimum(torch.maximum(x[ok], lo_ if lo_.shape[0] == 1 else lo_[ok]),
-                                    hi_ if hi_.shape[0] == 1 else hi_[ok])
-        lam_out[done] = lam[ok]
-        solved[done] = True
-        keep = ~ok
-        if not keep.any():
+        x, lam, nu, ok = _project(m_, g_, c_, act, fix, val, lo_, hi_, tol)
+        # index_select with one nonzero per round: boolean masks would each run their own
+        good = ok.nonzero().squeeze(1)
+        done = idx.index_select(0, good)
+        x_out.index_copy_(1, done, torch.minimum(torch.maximum(x.index_select(1, good), pick(lo_, good)),
+                                                 pick(hi_, good)))
+        lam_out.index_copy_(1, done, lam.index_select(1, good))
+        solved.index_fill_(0, done, True)
+        keep = (~ok).nonzero().squeeze(1)
+        if keep.numel() == 0:
             break
-        idx, x, act, fix, val = idx[keep], x[keep], act[keep], fix[keep], val[keep]
-        m_, g_, c_ = m_[keep], g_[keep], c_[keep]
-        lo_, hi_ = (lo_ if lo_.shape[0] == 1 else lo_[keep]), (hi_ if hi_.shape[0] == 1 else hi_[keep])
+        idx, x, act, fix, val, lam, nu = (t.index_select(-1, keep) for t in (idx, x, act, fix, val, lam, nu))
+        m_, g_, c_, lo_, hi_ = m_.index_select(1, keep), g_.index_select(2, keep), c_.index_select(1, keep), \
+            pick(lo_, keep), pick(hi_, keep)
     return solved
 
 
+def _dual_active_set(
+    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, iters: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The hard problem by the dual active-set method of Goldfarb and Idnani (1983), batch-last.
+
+    The last resort for the few problems whose guesses and polish failed: slow (one projection per change of the
+    active set) but finite. From the unconstrained minimum ``x = mu``, the most violated row or bound is
+    enforced step by step along the path on which the solution and its multipliers move linearly; where a held
+    row's or bound's multiplier would turn negative first, that one is let go and the step goes on. Multipliers
+    stay >= 0 all along, so the point where nothing is violated is ``a*``. Returns ``(x, multiplier, ok)`` with
+    ``ok`` where it ended within ``iters`` steps and passes the KKT check.
+    """
+    n, p = mu.shape
+    m = c.shape[0]
+    x, lam, nu = mu.clone(), torch.zeros_like(c), torch.zeros_like(mu)
+    act, fix, val = torch.zeros_like(c), torch.zeros_like(mu), torch.zeros_like(mu)
+    part_r, part_b, part_v = torch.zeros_like(c), torch.zeros_like(mu), torch.zeros_like(mu)  # being enforced
+    done = torch.zeros(p, dtype=torch.bool, device=mu.device)
+    rows = torch.arange(m, device=mu.device).unsqueeze(1)
+    cols = torch.arange(n, device=mu.device).unsqueeze(1)
+    for _ in range(iters):
+        busy = (part_r.amax(0) > 0) | (part_b.amax(0) > 0)
+        over_r, at_r = torch.where(act > 0, -1.0, (c + _rows_at(g, x)) / (1.0 + c.abs())).max(0)
+        up, down = torch.where(fix > 0, -1.0, x - hi), torch.where(fix > 0, -1.0, lo - x)
+        over_b, at_b = torch.maximum(up, down).max(0)
+        pick = ~busy & ~done & (torch.maximum(over_r, over_b) > tol)
+        done |= ~busy & ~pick
+        if bool(done.all()):
+            break
+        by_row = pick & (over_r >= over_b)
+        by_bound = pick & ~by_row
+        part_r = torch.where((rows == at_r) & by_row, 1.0, part_r)
+        hold = (cols == at_b) & by_bound
+        part_b = torch.where(hold, 1.0, part_b)
+        part_v = torch.where(hold, torch.where(up.gather(0, at_b.unsqueeze(0)) > 0, hi, lo).expand(n, p), part_v)
+        act_t, fix_t = torch.maximum(act, part_r), torch.maximum(fix, part_b)
+        val_t = torch.where(part_b > 0, part_v, val)
+        x_t, lam_t, nu_t, _ = _project(mu, g, c, act_t, fix_t, val_t, lo, hi, tol)
+        # the first held multiplier to reach 0 along lam + t (lam_t - lam), t in [0, 1]
+        inf = torch.full_like(lam, float("inf"))
+        t_r = torch.where((act > 0) & (lam_t < 0), lam / (lam - lam_t).clamp_min(1e-300), inf)
+        t_b = torch.where((fix > 0) & (nu_t < 0), nu / (nu - nu_t).clamp_min(1e-300), inf[:n])
+        block_r, j_r = t_r.min(0)
+        block_b, j_b = t_b.min(0)
+        t = torch.minimum(torch.minimum(block_r, block_b), torch.ones_like(block_r)).clamp_min(0.0)
+        t = torch.where(done, 0.0, t)
+        x, lam, nu = x + t * (x_t - x), lam + t * (lam_t - lam), nu + t * (nu_t - nu)
+        full = (t >= 1.0) & ~done
+        drop_r = ~full & ~done & (block_r <= block_b)
+        drop_b = ~full & ~done & ~drop_r
+        act = torch.where(full, act_t, torch.where((rows == j_r) & drop_r, 0.0, act))
+        fix = torch.where(full, fix_t, torch.where((cols == j_b) & drop_b, 0.0, fix))
+        val = torch.where(full, val_t, val)
+        lam, nu = lam * torch.maximum(act, part_r), nu * torch.maximum(fix, part_b)
+        part_r, part_b = torch.where(full, 0.0, part_r), torch.where(full, 0.0, part_b)
+    x_f, lam_f, _, ok = _project(mu, g, c, act, fix, val, lo, hi, tol)
+    return torch.minimum(torch.maximum(x_f, lo), hi), lam_f, ok & done
+
+
 def _bounds(value: float | Tensor, n: int, ref: Tensor, name: str) -> Tensor:
+    """``value`` as float64 bounds ``(1, n)`` (a number) or ``(P, n)``."""
+    if isinstance(value, (int, float)):  # the common case, checked in Python: no tensor ops
+        if not math.isfinite(value):
+            raise ValueError(f"non-finite values in {name}")
+        return torch.full((1, n), float(value), dtype=torch.float64, device=ref.device)
     b = torch.as_tensor(value, dtype=torch.float64, device=ref.device)
     if not torch.isfinite(b).all():
         raise ValueError(f"non-finite values in {name}")
@@ -219,6 +348,7 @@ def joint_projection(
     hard_weight: float = HARD_WEIGHT,
     soft_weight: float = SOFT_WEIGHT,
     tol: float = 1e-7,
+    check: bool = True,
 ) -> JointProjection:
     """Nearest joint action meeting every row and the bounds, or the soft problem's solution (module docstring).
 
@@ -231,6 +361,7 @@ def joint_projection(
         low, high: action bounds, floats or broadcastable to ``(*batch, n)``.
         hard_weight, soft_weight: soft-problem weights of the priority and the other rows.
         tol: relative tolerance of the hard KKT check.
+        check: raise on non-finite ``mu``, ``g``, ``c`` (``False``: the caller has checked them).
 
     Returns:
         :class:`JointProjection`: ``action (*batch, n)``, ``multiplier (*batch, m)``, ``feasible (*batch,)``.
@@ -240,14 +371,14 @@ def joint_projection(
             f"shape mismatch: mu {tuple(mu.shape)}, g {tuple(g.shape)}, c {tuple(c.shape)}; "
             "expected (*batch, n), (*batch, m, n), (*batch, m)"
         )
-    for name, x in (("mu", mu), ("g", g), ("c", c)):
+    for name, x in (("mu", mu), ("g", g), ("c", c)) if check else ():
         if not all_finite(x):
             raise ValueError(f"non-finite values in {name}")
     if not 0 < soft_weight <= hard_weight:
         raise ValueError(f"need 0 < soft_weight <= hard_weight, got {soft_weight} and {hard_weight}")
     batch, (m, n) = mu.shape[:-1], g.shape[-2:]
     lo, hi = _bounds(low, n, mu, "low"), _bounds(high, n, mu, "high")
-    if (lo > hi).any():
+    if (low > high) if isinstance(low, (int, float)) and isinstance(high, (int, float)) else (lo > hi).any():
         raise ValueError("low must not exceed high")
     # Screen in the input precision: clip(mu) solves every problem it satisfies; float64 only for the rest.
     dtype = mu.dtype if mu.dtype in (torch.float32, torch.float64) else torch.float32
@@ -260,44 +391,54 @@ def joint_projection(
         r = torch.addcmul(r, g2[..., j], action[:, j : j + 1])
     rows = (r > tol * (1.0 + c2.abs())).any(-1).nonzero().squeeze(-1)
     if rows.numel():
-        take = lambda t: t if t.shape[0] == 1 else t[rows]  # noqa: E731
-        f64 = lambda t: t[rows].to(torch.float64)  # noqa: E731
-        mu_p, g_p, c_p, lo_p, hi_p = f64(mu2), f64(g2), f64(c2), take(lo), take(hi)
-        norm = g_p.norm(dim=-1)
-        live = norm > _NULL * norm.amax(-1, keepdim=True).clamp_min(1e-300)
+        # the rest in float64 and batch-last (see _rows_at): the problems along the last dim
+        last = lambda t: t.index_select(0, rows).movedim(0, -1).to(  # noqa: E731
+            torch.float64, memory_format=torch.contiguous_format)
+        mu_t, c_t = last(mu2), last(c2)  # (n, P), (m, P)
+        g_p = g2.index_select(0, rows).to(torch.float64)  # (P, m, n)
+        norm = g_p.norm(dim=-1).T  # (m, P); over the contiguous dim: linalg.vector_norm is slow over others
+        g_t = g_p.permute(1, 2, 0).contiguous()  # (m, n, P)
+        lo_t, hi_t = (b.T if b.shape[0] == 1 else last(b) for b in (lo, hi))  # (n, 1) or (n, P)
+        live = norm > _NULL * norm.amax(0, keepdim=True).clamp_min(1e-300)
         inv = torch.where(live, 1.0 / norm.clamp_min(1e-300), 0.0)
-        gn, cn = g_p * inv.unsqueeze(-1), torch.where(live, c_p * inv, -1.0)
+        gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, -1.0)
         w = torch.full((m,), float(soft_weight), dtype=torch.float64, device=mu.device)
         if priority is not None:
             if priority.shape != (m,):
                 raise ValueError(f"priority must have shape ({m},), got {tuple(priority.shape)}")
             w = torch.where(priority.to(mu.device), float(hard_weight), w)
-        # Guessed active sets first: the rows clip(mu) violates, then those each projection still violates
-        # (rows are only added); most problems settle in one or two cheap projections.
-        hard, lam = torch.empty_like(mu_p), torch.empty_like(c_p)
-        solved = _guess(mu_p, gn, cn, lo_p, hi_p, tol, hard, lam)
-        w = w.expand(rows.numel(), m)
+        # Guessed active sets first (step 2); most problems settle in one or two cheap projections.
+        hard, lam = torch.empty_like(mu_t), torch.empty_like(c_t)
+        solved = _guess(mu_t, gn, cn, lo_t, hi_t, tol, hard, lam)
         rest = (~solved).nonzero().squeeze(-1)
         if rest.numel():
-            take_r = lambda t: t if t.shape[0] == 1 else t[rest]  # noqa: E731
-            soft = _soft_newton(mu_p[rest], gn[rest], cn[rest], w[rest], take_r(lo_p), take_r(hi_p))
-            h_, l_, ok_ = _polish(soft, mu_p[rest], gn[rest], cn[rest], take_r(lo_p), take_r(hi_p), tol)
+            pick = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, rest)  # noqa: E731
+            mu_r, g_r, c_r, lo_r, hi_r = pick(mu_t), pick(gn), pick(cn), pick(lo_t), pick(hi_t)
+            first = lambda t: t.movedim(-1, 0).contiguous()  # noqa: E731  (Newton runs batch-first)
+            soft = _soft_newton(first(mu_r), first(g_r), first(c_r), w.expand(rest.numel(), m), first(lo_r),
+                                first(hi_r)).T.contiguous()
+            h_, l_, ok_ = _polish(soft, mu_r, g_r, c_r, lo_r, hi_r, tol)
             # a feasible problem whose soft solution missed some of the hard active set: grow that set from it
             again = (~ok_).nonzero().squeeze(-1)
             if again.numel():
-                take_a = lambda t: t if t.shape[0] == 1 else t[again]  # noqa: E731
-                r_ = rest[again]
-                x2, l2 = torch.empty_like(soft[again]), torch.empty_like(l_[again])
-                ok2 = _guess(mu_p[r_], gn[r_], cn[r_], take_a(take_r(lo_p)), take_a(take_r(hi_p)), tol, x2, l2,
-                             start=soft[again])
-                h_[again[ok2]], l_[again[ok2]], ok_[again[ok2]] = x2[ok2], l2[ok2], True
-            soft_lam = w[rest] * (cn[rest] + (gn[rest] @ soft.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-            hard[rest] = torch.where(ok_.unsqueeze(-1), h_, soft)
-            lam[rest] = torch.where(ok_.unsqueeze(-1), l_, soft_lam)
+                pick_a = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, again)  # noqa: E731
+                x2, l2 = torch.empty_like(pick_a(soft)), torch.empty_like(pick_a(l_))
+                ok2 = _guess(pick_a(mu_r), pick_a(g_r), pick_a(c_r), pick_a(lo_r), pick_a(hi_r), tol, x2, l2,
+                             start=pick_a(soft))
+                h_[:, again[ok2]], l_[:, again[ok2]], ok_[again[ok2]] = x2[:, ok2], l2[:, ok2], True
+                last = again[~ok2]
+                if last.numel():
+                    pick_l = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, last)  # noqa: E731
+                    x3, l3, ok3 = _dual_active_set(pick_l(mu_r), pick_l(g_r), pick_l(c_r), pick_l(lo_r),
+                                                   pick_l(hi_r), tol, 4 * (m + n))
+                    h_[:, last[ok3]], l_[:, last[ok3]], ok_[last[ok3]] = x3[:, ok3], l3[:, ok3], True
+            soft_lam = w.unsqueeze(1) * (c_r + _rows_at(g_r, soft)).clamp_min(0.0)
+            hard[:, rest] = torch.where(ok_, h_, soft)
+            lam[:, rest] = torch.where(ok_, l_, soft_lam)
             solved[rest] = ok_
-        solved &= ~((~live) & (c_p > 0)).any(-1)  # a row that cannot be acted on is violated at every a
-        action[rows] = hard.to(dtype)
-        multiplier[rows] = (lam * inv).to(dtype)  # back to the rows' own scale
+        solved &= ~((~live) & (c_t > 0)).any(0)  # a row that cannot be acted on is violated at every a
+        action[rows] = hard.T.to(dtype)
+        multiplier[rows] = (lam * inv).T.to(dtype)  # back to the rows' own scale
         feasible[rows] = solved
     return JointProjection(
         action.reshape(mu.shape).to(mu.dtype), multiplier.reshape(c.shape).to(mu.dtype), feasible.reshape(batch)

@@ -13,6 +13,7 @@ from safe_marl.safety.layer import SafetyLayer, check_inputs
 
 AGENTS = "agents"
 N_BOX = 4  # the first four signals of every agent are its safe-box rows
+_MATMUL_ROWS = 8  # the analytic rows by one matmul up to this many separation rows (N <= 3)
 
 
 class JointSafetyLayer(TensorDictModuleBase):
@@ -96,15 +97,27 @@ class JointSafetyLayer(TensorDictModuleBase):
         sep = sig >= N_BOX
         rival = rivals[agent, ((sig - N_BOX) // 2).clamp_min(0)] if n > 1 else agent
         axis = torch.where(sep, (sig - N_BOX) % 2, sig % 2)
-        pattern = torch.zeros(len(keep), 2 * n)
+        pattern = torch.zeros(len(keep), 2 * n, dtype=torch.float64)
         rows = torch.arange(len(keep))
-        pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0)
+        pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0).double()
         pattern[rows[sep], (2 * rival + axis)[sep]] = 1.0
-        self.register_buffer("pattern", pattern, persistent=False)
-        self.register_buffer("sep_own", (2 * agent + axis)[sep], persistent=False)
-        self.register_buffer("sep_rival", (2 * rival + axis)[sep], persistent=False)
-        self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
+        pattern = pattern * float(model.dt) if isinstance(model, AnalyticSignalModel) else pattern
+        # With few separation rows (N <= 3) one matmul builds the flat rows, ``base + sign @ per_sign`` (each
+        # entry is one exact product, the others add zeros), several times faster than a broadcast multiply of
+        # the pattern; with many, the matmul grows with rows^2 and the multiply is cheaper.
+        base = pattern.clone()
+        base[sep] = 0.0
+        per_sign = torch.zeros(int(sep.sum()), len(keep), 2 * n, dtype=torch.float64)
+        per_sign[torch.arange(per_sign.shape[0]), rows[sep]] = pattern[sep]
+        self.by_matmul = 0 < per_sign.shape[0] <= _MATMUL_ROWS
+        self.register_buffer("pattern", pattern, persistent=False)  # float64: cast to the states' dtype
+        self.register_buffer("rows_base", base.flatten(), persistent=False)
+        self.register_buffer("rows_per_sign", per_sign.flatten(1), persistent=False)
         self.register_buffer("sep_rows", rows[sep], persistent=False)
+        # positions in state.flatten(-2) ((*B, N * 4): agent j's axis d at 4 j + d), a view for strided states
+        self.register_buffer("sep_own", (4 * agent + axis)[sep], persistent=False)
+        self.register_buffer("sep_rival", (4 * rival + axis)[sep], persistent=False)
+        self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
         self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
         self.out_keys = [
             (AGENTS, "action"), (AGENTS, "action_proposed"),
@@ -123,13 +136,18 @@ class JointSafetyLayer(TensorDictModuleBase):
 
     def analytic_rows(self, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor]:
         """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``."""
-        pos = state[..., :2].flatten(-2)
-        delta = pos.index_select(-1, self.sep_own) - pos.index_select(-1, self.sep_rival)
-        sign = torch.where(delta == 0, self.sep_tie, torch.sign(delta))
-        scale = torch.ones(*pos.shape[:-1], self.keep.numel(), dtype=pos.dtype, device=pos.device)
-        scale[..., self.sep_rows] = sign
-        big = (self.model.dt * scale).unsqueeze(-1) * self.pattern
-        return big, constraint.flatten(-2).index_select(-1, self.keep)
+        flat = state.flatten(-2)
+        delta = flat.index_select(-1, self.sep_own) - flat.index_select(-1, self.sep_rival)
+        sign = torch.where(delta == 0, self.sep_tie, torch.sign(delta))  # (*B, separation rows)
+        m, width = self.keep.numel(), self.rows_base.numel() // self.keep.numel()
+        if self.by_matmul:
+            sign = sign.reshape(-1, sign.shape[-1])
+            big = torch.addmm(self.rows_base.to(sign.dtype), sign, self.rows_per_sign.to(sign.dtype))
+        else:
+            scale = torch.ones(*sign.shape[:-1], m, dtype=sign.dtype, device=sign.device)
+            scale[..., self.sep_rows] = sign
+            big = scale.unsqueeze(-1) * self.pattern.to(sign.dtype)
+        return big.view(*delta.shape[:-1], m, width), constraint.flatten(-2).index_select(-1, self.keep)
 
     def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
                 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -145,12 +163,14 @@ class JointSafetyLayer(TensorDictModuleBase):
         if check:
             check_inputs(mu, state, constraint)
         with torch.no_grad():
-            if isinstance(self.model, AnalyticSignalModel):
+            analytic = isinstance(self.model, AnalyticSignalModel)
+            if analytic:
                 big, c = self.analytic_rows(state, constraint)
             else:
                 big, c = self.rows(*self.model(state), constraint)
-            out = joint_projection(
-                mu.flatten(-2), big, c + self.margin, self.priority, self.low, self.high, self.hard_weight, self.soft_weight
+            out = joint_projection(  # the analytic rows are finite where the checked states are
+                mu.flatten(-2), big, c + self.margin, self.priority, self.low, self.high, self.hard_weight,
+                self.soft_weight, check=check and not analytic,
             )
         multiplier = out.multiplier.index_select(-1, self.row_of).view(constraint.shape)
         infeasible = (~out.feasible).unsqueeze(-1).expand(*mu.shape[:-1])
