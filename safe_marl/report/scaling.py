@@ -185,23 +185,25 @@ def protocol_lines(runs: list[Run]) -> list[str]:
 def draw_scaling(rows: list[ScalingRow], path: Path) -> Path:
     """One figure, three panels against N: hard failures per run (symlog), deep-violation share, ms per step.
 
-    One line per setting: the mean over seeds, with the seeds' range as error bars where there are several.
+    One line per setting: the mean over seeds, with the seeds' range as error bars where there are several;
+    settings are dodged sideways so that equal values (several layers at 0 failures) do not hide each other.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, axes = plt.subplots(1, 3, figsize=(13.5, 4.0), dpi=110)
     by_setting: dict[str, list[ScalingRow]] = {}
     for row in rows:
         by_setting.setdefault(row.setting, []).append(row)
-    for (setting, cells), marker in zip(by_setting.items(), MARKERS * len(by_setting)):
+    for i, ((setting, cells), marker) in enumerate(zip(by_setting.items(), MARKERS * len(by_setting))):
         n = np.array([c.agents for c in cells])
+        x = n + 0.07 * (i - (len(by_setting) - 1) / 2)  # dodged: settings with equal values stay visible
         failures = [np.array(c.failures, dtype=float) for c in cells]
         mean = np.array([np.nanmean(f) if np.isfinite(f).any() else np.nan for f in failures])
         low = mean - np.array([np.nanmin(f) if np.isfinite(f).any() else np.nan for f in failures])
         high = np.array([np.nanmax(f) if np.isfinite(f).any() else np.nan for f in failures]) - mean
         name = label(setting, int(n[0]))
-        axes[0].errorbar(n, mean, yerr=[low, high], marker=marker, capsize=3, label=name)
-        axes[1].plot(n, [100 * c.deep_share for c in cells], marker=marker, label=name)
-        axes[2].plot(n, [c.ms_per_step for c in cells], marker=marker, label=name)
+        axes[0].errorbar(x, mean, yerr=[low, high], marker=marker, capsize=3, label=name)
+        axes[1].plot(x, [100 * c.deep_share for c in cells], marker=marker, label=name)
+        axes[2].plot(x, [c.ms_per_step for c in cells], marker=marker, label=name)
     axes[0].set_yscale("symlog", linthresh=1)  # zero failures stays on the plot
     axes[0].set_ylabel("hard failures per run (symlog)")
     axes[1].set_ylabel(f"agent-steps with a signal > {VIOLATION_DEPTH:g} (%)")
