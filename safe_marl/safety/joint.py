@@ -24,7 +24,7 @@ Method, batched over ``*batch`` with no loop over it:
    kept only if it meets the hard KKT conditions (primal feasible, multipliers >= 0) within ``tol``, so it is
    then ``a*`` exactly. Most problems end here.
 3. The rest: the soft problem is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
-   along the projection arc, with the weights raised in stages (continuation), at most 40 iterations a stage;
+   along the projection arc, with the weights raised in stages (continuation), at most 200 iterations a stage;
    the objective is piecewise quadratic, so Newton normally ends on its exact minimiser ``a_soft``. On rare
    ill-conditioned learned-like rows it stalls a little short of it, which step 4 absorbs.
 4. Polish: the rows violated at ``a_soft`` and the bounds it touches are the active set of the hard problem; its
@@ -56,7 +56,7 @@ HARD_WEIGHT = 1e8
 SOFT_WEIGHT = 1e4
 _STEPS = torch.tensor([2.0**-i for i in range(30)], dtype=torch.float64)  # Armijo step sizes, tried at once
 _SIGMA = 1e-4  # Armijo's sufficient-decrease fraction
-_NEWTON_ITERS = 40
+_NEWTON_ITERS = 200  # a stage ends early where Newton has converged; a few learned-like problems crawl to ~200
 _CONTINUATION = (1e-6, 1e-4, 1e-2, 1.0)
 _GUESSES = 3
 _REG = 1e-11  # ridge on the polish Gram matrix: dependent active rows (three agents in a row) stay solvable
