@@ -237,13 +237,18 @@ def _guess(
     val = x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
     pick = lambda t, i: t if t.shape[-1] == 1 else t.index_select(-1, i)  # noqa: E731  (bounds may be (n, 1))
-    lam, nu = torch.zeros_like(c), torch.zeros_like(mu)
+    lam = nu = None  # no multipliers before the first projection: nothing to let go of
+    thr = tol * (1.0 + c.abs())  # a row counts as violated above this
     for _ in range(_GUESSES):
         r = c_ + _rows_at(g_, x)
-        # held rows and bounds whose multiplier came out negative are let go; violated ones are added
-        act = torch.maximum(act * (lam >= -tol), (r > tol * (1.0 + c_.abs())).to(act.dtype))
-        out = ((x < lo_) | (x > hi_)) & ((fix == 0) | (nu < -tol))
-        fix = fix * (nu >= -tol)
+        violated = (r > thr).to(act.dtype)
+        if lam is None:
+            act = torch.maximum(act, violated)
+            out = ((x < lo_) | (x > hi_)) & (fix == 0)
+        else:  # held rows and bounds whose multiplier came out negative are let go; violated ones are added
+            act = torch.maximum(act * (lam >= -tol), violated)
+            out = ((x < lo_) | (x > hi_)) & ((fix == 0) | (nu < -tol))
+            fix = fix * (nu >= -tol)
         val = torch.where(out, torch.minimum(torch.maximum(x, lo_), hi_), val)
         fix = torch.maximum(fix, out.to(fix.dtype))
         x, lam, nu, ok = _project(m_, g_, c_, act, fix, val, lo_, hi_, tol)
@@ -257,7 +262,7 @@ def _guess(
         keep = (~ok).nonzero().squeeze(1)
         if keep.numel() == 0:
             break
-        idx, x, act, fix, val, lam, nu = (t.index_select(-1, keep) for t in (idx, x, act, fix, val, lam, nu))
+        idx, x, act, fix, val, lam, nu, thr = (t.index_select(-1, keep) for t in (idx, x, act, fix, val, lam, nu, thr))
         m_, g_, c_, lo_, hi_ = m_.index_select(1, keep), g_.index_select(2, keep), c_.index_select(1, keep), \
             pick(lo_, keep), pick(hi_, keep)
     return solved
