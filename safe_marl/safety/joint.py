@@ -26,7 +26,8 @@ Method, batched over ``*batch`` with no loop over it:
 3. The rest: the soft problem is minimised by projected Newton (Bertsekas 1982) with a batched Armijo search
    along the projection arc, with the weights raised in stages (continuation), at most 200 iterations a stage;
    the objective is piecewise quadratic, so Newton normally ends on its exact minimiser ``a_soft``. On rare
-   ill-conditioned learned-like rows it stalls a little short of it, which step 4 absorbs.
+   ill-conditioned learned-like rows it crawls (one problem of the slow reference test needs ~200 iterations);
+   where it stops short on a feasible problem, step 4 still finds ``a*``.
 4. Polish: the rows violated at ``a_soft`` and the bounds it touches are the active set of the hard problem; its
    projection is kept if it meets the hard KKT conditions. Failing that, guesses as in step 2 start from that
    set, and last the dual active-set method of Goldfarb and Idnani (finite, one projection per change of the
