@@ -133,6 +133,11 @@ def _newton(a: Tensor, mu: Tensor, g: Tensor, c: Tensor, w: Tensor, lo: Tensor, 
 # several times faster.
 
 
+def _cols(t: Tensor, i: Tensor) -> Tensor:
+    """The problems ``i`` of a batch-last tensor; bounds shared by every problem (``(n, 1)``) stay as they are."""
+    return t if t.shape[-1] == 1 else t.index_select(-1, i)
+
+
 def _rows_at(g: Tensor, x: Tensor) -> Tensor:
     """Row values ``G x`` for ``g (m, n, P)``, ``x (n, P)`` -> ``(m, P)``."""
     return (g * x).sum(1)
@@ -201,16 +206,6 @@ def _project(
     return x, lam, nu, ok
 
 
-def _polish(
-    a: Tensor, mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Hard projection on the active set read off the soft solution ``a`` (batch-last)."""
-    act = (c + _rows_at(g, a) > 0).to(a.dtype)
-    fix = ((a <= lo) | (a >= hi)).to(a.dtype)
-    x, lam, _, ok = _project(mu, g, c, act, fix, a, lo, hi, tol)
-    return torch.minimum(torch.maximum(x, lo), hi), lam, ok
-
-
 def _guess(
     mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, x_out: Tensor, lam_out: Tensor,
     start: Tensor | None = None,
@@ -231,13 +226,12 @@ def _guess(
         x = torch.minimum(torch.maximum(mu, lo), hi)
         fix = ((mu < lo) | (mu > hi)).to(mu.dtype)
         act = torch.zeros_like(c)
-    else:  # from the soft solution's active set (every row it violates, however little), as _polish
+    else:  # from the soft solution's active set (every row it violates, however little) (step 4)
         x = start
         fix = ((x <= lo) | (x >= hi)).to(mu.dtype)
         act = (c + _rows_at(g, x) > 0).to(c.dtype)
     val = x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
-    pick = lambda t, i: t if t.shape[-1] == 1 else t.index_select(-1, i)  # noqa: E731  (bounds may be (n, 1))
     lam = nu = None  # no multipliers before the first projection: nothing to let go of
     thr = tol * (1.0 + c.abs())  # a row counts as violated above this
     for _ in range(_GUESSES):
@@ -256,8 +250,8 @@ def _guess(
         # index_select with one nonzero per round: boolean masks would each run their own
         good = ok.nonzero().squeeze(1)
         done = idx.index_select(0, good)
-        x_out.index_copy_(1, done, torch.minimum(torch.maximum(x.index_select(1, good), pick(lo_, good)),
-                                                 pick(hi_, good)))
+        x_out.index_copy_(1, done, torch.minimum(torch.maximum(x.index_select(1, good), _cols(lo_, good)),
+                                                 _cols(hi_, good)))
         lam_out.index_copy_(1, done, lam.index_select(1, good))
         solved.index_fill_(0, done, True)
         keep = (~ok).nonzero().squeeze(1)
@@ -265,7 +259,7 @@ def _guess(
             break
         idx, x, act, fix, val, lam, nu, thr = (t.index_select(-1, keep) for t in (idx, x, act, fix, val, lam, nu, thr))
         m_, g_, c_, lo_, hi_ = m_.index_select(1, keep), g_.index_select(2, keep), c_.index_select(1, keep), \
-            pick(lo_, keep), pick(hi_, keep)
+            _cols(lo_, keep), _cols(hi_, keep)
     return solved
 
 
@@ -418,26 +412,18 @@ def joint_projection(
         solved = _guess(mu_t, gn, cn, lo_t, hi_t, tol, hard, lam)
         rest = (~solved).nonzero().squeeze(-1)
         if rest.numel():
-            pick = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, rest)  # noqa: E731
-            mu_r, g_r, c_r, lo_r, hi_r = pick(mu_t), pick(gn), pick(cn), pick(lo_t), pick(hi_t)
+            mu_r, g_r, c_r, lo_r, hi_r = (_cols(t, rest) for t in (mu_t, gn, cn, lo_t, hi_t))
             first = lambda t: t.movedim(-1, 0).contiguous()  # noqa: E731  (Newton runs batch-first)
             soft = _soft_newton(first(mu_r), first(g_r), first(c_r), w.expand(rest.numel(), m), first(lo_r),
                                 first(hi_r)).T.contiguous()
-            h_, l_, ok_ = _polish(soft, mu_r, g_r, c_r, lo_r, hi_r, tol)
-            # a feasible problem whose soft solution missed some of the hard active set: grow that set from it
-            again = (~ok_).nonzero().squeeze(-1)
-            if again.numel():
-                pick_a = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, again)  # noqa: E731
-                x2, l2 = torch.empty_like(pick_a(soft)), torch.empty_like(pick_a(l_))
-                ok2 = _guess(pick_a(mu_r), pick_a(g_r), pick_a(c_r), pick_a(lo_r), pick_a(hi_r), tol, x2, l2,
-                             start=pick_a(soft))
-                h_[:, again[ok2]], l_[:, again[ok2]], ok_[again[ok2]] = x2[:, ok2], l2[:, ok2], True
-                last = again[~ok2]
-                if last.numel():
-                    pick_l = lambda t: t if t.shape[-1] == 1 else t.index_select(-1, last)  # noqa: E731
-                    x3, l3, ok3 = _dual_active_set(pick_l(mu_r), pick_l(g_r), pick_l(c_r), pick_l(lo_r),
-                                                   pick_l(hi_r), tol, 4 * (m + n))
-                    h_[:, last[ok3]], l_[:, last[ok3]], ok_[last[ok3]] = x3[:, ok3], l3[:, ok3], True
+            # polish (step 4): guesses from the soft solution's active set, the first of them its projection
+            h_, l_ = torch.empty_like(soft), torch.empty_like(c_r)
+            ok_ = _guess(mu_r, g_r, c_r, lo_r, hi_r, tol, h_, l_, start=soft)
+            left = (~ok_).nonzero().squeeze(-1)
+            if left.numel():
+                x3, l3, ok3 = _dual_active_set(*(_cols(t, left) for t in (mu_r, g_r, c_r, lo_r, hi_r)), tol,
+                                               4 * (m + n))
+                h_[:, left[ok3]], l_[:, left[ok3]], ok_[left[ok3]] = x3[:, ok3], l3[:, ok3], True
             soft_lam = w.unsqueeze(1) * (c_r + _rows_at(g_r, soft)).clamp_min(0.0)
             hard[:, rest] = torch.where(ok_, h_, soft)
             lam[:, rest] = torch.where(ok_, l_, soft_lam)
