@@ -1,4 +1,4 @@
-"""Time of one learner update (every agent, batch 256, thesis networks), single thread.
+"""Time of one learner update (every agent, batch 256, thesis networks), on one and on two threads.
 
     python scripts/bench_update.py            # full grid, writes bench_results/bench_update.json
     python scripts/bench_update.py --quick    # fewer repeats, for a smoke run
@@ -8,7 +8,11 @@ Rows: iddpg and maddpg, update_order critic_first and simultaneous, N = 2, 4, 8 
 reference rows, on the same machine and batch: ``torchrl_ddpgloss`` is the former implementation (TorchRL's
 DDPGLoss + SoftUpdate + foreach Adam; iddpg, simultaneous, which is what DDPGLoss computes) and
 ``autograd_fused`` the same stacked losses through autograd. Each cell: median and min over repeats of wall ms
-per update, and the thread's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
+per update, and the process's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
+
+The last rows run the default update on two threads (``update_threads``, what a single run uses on this
+2-core machine). The floor line counts the update's matmul FLOPs (from the network sizes) and divides them by
+this machine's rate on the thesis critic's 128x128 layer: what the arithmetic alone costs, at 1 and 2 threads.
 """
 
 from __future__ import annotations
@@ -45,11 +49,11 @@ def timed(step, updates: int, repeats: int) -> dict:
         step()
     wall, cpu = [], []
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(updates):
             step()
         wall.append((time.perf_counter() - t0) / updates * 1e3)
-        cpu.append((time.thread_time() - c0) / updates * 1e3)
+        cpu.append((time.process_time() - c0) / updates * 1e3)
     return {"ms_median": statistics.median(wall), "ms_min": min(wall), "cpu_ms_median": statistics.median(cpu)}
 
 
@@ -116,6 +120,31 @@ def ddpgloss_cell(n_agents: int, updates: int, repeats: int) -> dict:
     return timed(step, updates, repeats)
 
 
+def update_flops(agents: DDPGAgents, m: int) -> float:
+    """Matmul FLOPs of one update: forwards, weight gradients and the input gradients the update computes.
+
+    With ``F`` a network's forward (``2 N m sum in*out``) and ``F'`` the same without its first layer: the critic
+    runs 3 forwards (TD target, critic loss, actor loss), one weight-gradient pass ``F`` and two input-gradient
+    passes ``F'`` (plus the action rows of its first layer); the actor 2 forwards, one ``F`` and one ``F'``.
+    """
+    def forward(params):
+        weights = params[0::2]
+        return [2.0 * w.shape[0] * m * w.shape[1] * w.shape[2] for w in weights]
+
+    critic, actor = forward(agents._critic_params), forward(agents._actor_params)
+    act_rows = agents.critic.module.act_in / agents._critic_params[0].shape[1]
+    return 4 * sum(critic) + 2 * sum(critic[1:]) + act_rows * critic[0] + 3 * sum(actor) + sum(actor[1:])
+
+
+def matmul_rate(threads: int, n_agents: int = 2, m: int = BATCH, width: int = 128) -> float:
+    """FLOP/s of ``bmm`` on the thesis critic's widest layer, ``(N, m, 128) @ (N, 128, 128)``, at ``threads``."""
+    torch.set_num_threads(threads)
+    x, w = torch.randn(n_agents, m, width), torch.randn(n_agents, width, width)
+    cell = timed(lambda: torch.bmm(x, w), 200, 5)
+    torch.set_num_threads(1)
+    return 2.0 * n_agents * m * width * width / (cell["ms_min"] * 1e-3)
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer updates and repeats")
@@ -124,11 +153,11 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     updates, repeats = (20, 3) if args.quick else (50, 5)
     rows = []
-    print(f"{'impl':<28}{'algo':<8}{'order':<14}{'N':>3}{'ms med':>9}{'ms min':>9}{'cpu ms':>9}")
+    print(f"{'impl':<28}{'algo':<8}{'order':<14}{'N':>3}{'thr':>4}{'ms med':>9}{'ms min':>9}{'cpu ms':>9}")
 
-    def record(impl, algo, order, n, cell):
-        rows.append({"impl": impl, "algo": algo, "update_order": order, "n_agents": n, **cell})
-        print(f"{impl:<28}{algo:<8}{order:<14}{n:>3}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
+    def record(impl, algo, order, n, cell, threads=1):
+        rows.append({"impl": impl, "algo": algo, "update_order": order, "n_agents": n, "threads": threads, **cell})
+        print(f"{impl:<28}{algo:<8}{order:<14}{n:>3}{threads:>4}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
               f"{cell['cpu_ms_median']:>9.2f}", flush=True)
 
     record("torchrl_ddpgloss", "iddpg", "simultaneous", 2, ddpgloss_cell(2, updates, repeats))
@@ -139,14 +168,30 @@ def main(argv: list[str] | None = None) -> dict:
                 for adam in ("fused", "foreach") if n == 2 else ("fused",):
                     cell = fused_cell(n, algo, order, adam, updates, repeats)
                     record(f"fused_update/adam_{adam}", algo, order, n, cell)
-    default = next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2
-                   and r["algo"] == "iddpg" and r["update_order"] == "critic_first")
+    torch.set_num_threads(2)
+    for algo in ("iddpg", "maddpg"):
+        record("fused_update/adam_fused", algo, "critic_first", 2,
+               fused_cell(2, algo, "critic_first", "fused", updates, repeats), threads=2)
+    torch.set_num_threads(1)
+    pick = lambda threads: next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2  # noqa: E731
+                                and r["algo"] == "iddpg" and r["update_order"] == "critic_first"
+                                and r["threads"] == threads)
+    default, two = pick(1), pick(2)
     reference = rows[0]
+    flops = update_flops(DDPGAgents(ReachEnv(n_agents=2, num_envs=1, seed=0), DDPGSettings(batch_size=BATCH)), BATCH)
+    rates = {t: matmul_rate(t) for t in (1, 2)}
+    floors = {t: flops / rates[t] * 1e3 for t in (1, 2)}
     summary = {"target_ms": TARGET_MS, "default_ms_median": default["ms_median"],
-               "meets_target": default["ms_median"] <= TARGET_MS,
-               "speedup_vs_ddpgloss": reference["ms_median"] / default["ms_median"]}
-    print(f"two agents, iddpg, critic_first: {default['ms_median']:.2f} ms per update (target <= {TARGET_MS} ms), "
-          f"{summary['speedup_vs_ddpgloss']:.1f}x the DDPGLoss update on this machine")
+               "two_threads_ms_median": two["ms_median"],
+               "meets_target": min(default["ms_median"], two["ms_median"]) <= TARGET_MS,
+               "speedup_vs_ddpgloss": reference["ms_median"] / default["ms_median"],
+               "update_matmul_mflop": flops / 1e6, "matmul_gflops": {str(t): r / 1e9 for t, r in rates.items()},
+               "matmul_floor_ms": {str(t): f for t, f in floors.items()}}
+    print(f"two agents, iddpg, critic_first: {default['ms_median']:.2f} ms per update on 1 thread, "
+          f"{two['ms_median']:.2f} ms on 2 (target <= {TARGET_MS} ms); {summary['speedup_vs_ddpgloss']:.1f}x the "
+          f"DDPGLoss update on this machine")
+    print(f"matmul floor: {flops / 1e6:.0f} MFLOP per update at {rates[1] / 1e9:.1f} GFLOP/s (1 thread) = "
+          f"{floors[1]:.2f} ms, at {rates[2] / 1e9:.1f} GFLOP/s (2 threads) = {floors[2]:.2f} ms")
     result = {"batch_size": BATCH, "threads": 1, "machine": platform.processor() or platform.machine(),
               "torch": torch.__version__, "rows": rows, "summary": summary}
     args.out.parent.mkdir(parents=True, exist_ok=True)

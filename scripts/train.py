@@ -19,6 +19,7 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -29,8 +30,7 @@ from safe_marl.safety import PretrainSettings
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings, make_logger
 from safe_marl.training.checkpoint import SETTINGS_FILE, Checkpoint, read_checkpoint
 from safe_marl.training.logging import METRICS_FILE, check_logger
-from safe_marl.report.protocols import FAMILIES
-from safe_marl.training.records import (code_version, plain_settings, resume_mismatches, setting_name,
+from safe_marl.training.records import (FAMILIES, code_version, plain_settings, resume_mismatches, setting_name,
                                        write_json_atomic)
 from safe_marl.validation import require_int
 
@@ -57,6 +57,22 @@ def resolve_device(name: str) -> torch.device:
     elif device.type != "cpu":
         raise ValueError(f"unknown device {name!r}; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'")
     return device
+
+
+def resolve_update_threads(value) -> int:
+    """``update_threads``: an integer >= 1, or ``auto``: the CPU cores this process may use, divided by the jobs a
+    joblib multirun runs at once (``hydra.launcher.n_jobs``; negative counts as joblib reads it, -1 = all cores)."""
+    if value != "auto":
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"update_threads must be 'auto' or an integer >= 1, got {value!r}")
+        return value
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    jobs = 1
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        n_jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=None)
+        if isinstance(n_jobs, int) and n_jobs != 0:
+            jobs = n_jobs if n_jobs > 0 else max(cores + 1 + n_jobs, 1)
+    return max(cores // jobs, 1)
 
 
 def writable_run_dir() -> Path:
@@ -104,6 +120,7 @@ class Plan:
     checkpoint: Checkpoint | None
     info: dict
     wandb_mode: str | None
+    update_threads: int
 
 
 def check_resume(checkpoint: Checkpoint, settings: dict, epochs: int) -> None:
@@ -133,6 +150,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     settings = plain_settings(OmegaConf.to_container(cfg, resolve=True))
     train = TrainSettings(**OmegaConf.to_container(cfg.train))
     require_int("threads", cfg.threads)
+    update_threads = resolve_update_threads(cfg.update_threads)
     device = resolve_device(cfg.device)
     if cfg.collector.kind not in COLLECTORS:
         raise ValueError(f"unknown collector {cfg.collector.kind!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
@@ -159,7 +177,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
               f"(env.max_steps={env.params.max_steps}): evaluations whose episodes do not end report no eval reward",
               file=sys.stderr)
     return Plan(train, env, eval_env, algo, build_safety, safety if checkpoint else None, checkpoint,
-                run_info(cfg, settings), wandb_mode)
+                run_info(cfg, settings), wandb_mode, update_threads)
 
 
 def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict, Trainer]:
@@ -179,7 +197,8 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
     logger = make_logger(cfg.logger.kind, run_dir, name, cfg.logger.project, cfg.study, plan.wandb_mode)
     sink = MetricsSink(run_dir, logger, history=history)
     trainer = Trainer(plan.env, plan.eval_env, agents, safety, plan.settings, run_dir, sink, seed=cfg.seed,
-                      collector=cfg.collector.kind, workers=cfg.collector.workers, progress=cfg.progress)
+                      collector=cfg.collector.kind, workers=cfg.collector.workers, progress=cfg.progress,
+                      update_threads=plan.update_threads)
     if pretrain_log is not None:
         trainer.log_pretraining(pretrain_log)
     try:

@@ -111,6 +111,22 @@ def test_same_seed_same_metrics(tmp_path):
     assert _comparable(a) != _comparable(c)
 
 
+def test_update_threads_change_only_the_speed(tmp_path):
+    """The updates' batched matmuls give the same floats on 1 and 2 threads, and the thread count is restored."""
+    big = ("algo.batch_size=256", "safety=rsgsm")
+    _, _, one = tiny_run(tmp_path / "one", *big, "update_threads=1")
+    _, trainer, two = tiny_run(tmp_path / "two", *big, "update_threads=2")
+    assert trainer.update_threads == 2 and trainer.counters["updates"] > 0
+    assert torch.get_num_threads() == 1  # the rest of the run stays on `threads`
+    assert _comparable(one) == _comparable(two)
+
+
+def test_update_threads_auto_is_the_cores_of_this_process():
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert train_script.resolve_update_threads("auto") == cores  # no multirun: one job has every core
+    assert train_script.resolve_update_threads(3) == 3
+
+
 def test_resume_continues_to_the_same_result(tmp_path):
     _, _, full = tiny_run(tmp_path / "full", "safety=rgsm", "train.epochs=3")
     tiny_run(tmp_path / "part", "safety=rgsm", "train.epochs=1")
@@ -133,6 +149,7 @@ def run_cli(tmp_path, *overrides):
         (["agents=0"], "error: n_agents must be an integer >= 1, got 0"),
         (["train.steps_per_epoch=0"], "error: train.steps_per_epoch must be an integer >= 1, got 0"),
         (["train.epochs=-2"], "error: train.epochs must be an integer >= 1, got -2"),
+        (["update_threads=0"], "error: update_threads must be 'auto' or an integer >= 1, got 0"),
         (["safety=rgsm", "safety.iterations=-1"], "error: safety.iterations must be an integer >= 1, got -1"),
         (["safety=rsgsm", "safety.pretrain.steps_per_epoch=-5"], "safety.pretrain.steps_per_epoch must be"),
         (["resume=/nonexistent/run"], "error: resume='/nonexistent/run' is neither a checkpoint directory"),

@@ -12,7 +12,7 @@ from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
-from safe_marl.algorithms.nets import Actor, Critic
+from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
 from safe_marl.envs import ReachEnv
@@ -81,8 +81,13 @@ class DDPGAgents:
 
     @torch.no_grad()
     def act(self, observation: Tensor) -> Tensor:
-        """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient."""
-        return self.actor.module(observation)
+        """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient.
+
+        The actor's forward on the parameter list kept at construction (the same tensors), without the module's
+        per-call attribute lookups.
+        """
+        out = actor_forward(self._actor_params, to_agent_major(observation))
+        return from_agent_major(out, observation.shape[:-2])
 
     # ------------------------------------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> tuple[Tensor, Tensor]:

@@ -11,8 +11,8 @@ from collections import defaultdict
 
 from safe_marl.report.claims import Claim, all_claims
 from safe_marl.report.runs import Run, group
+from safe_marl.training.records import FAMILIES
 
-FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner")
 ROWS = {"reward": "1", "clipping": "2", "geometry": "3-6", "observation": "7", "stored_observation": "8",
         "init": "9", "safety_model": "10-11", "learner": "12-15"}
 

@@ -14,7 +14,9 @@ from pathlib import Path
 
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
-                     "threads", "progress", "logger", "study", "resume")
+                     "threads", "update_threads", "progress", "logger", "study", "resume")
+# The families of DESIGN §6 rows that conf/protocol switches between text and code; run.json records each choice.
+FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner")
 # Keys that say how Hydra builds an object, not what it is.
 _HYDRA_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
 

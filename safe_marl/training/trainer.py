@@ -6,6 +6,8 @@ import json
 import time
 import warnings
 from collections import Counter, defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -23,8 +25,20 @@ from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, up
 from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
 from safe_marl.training.timing import PhaseTimes
+from safe_marl.validation import require_int
 
 COLLECTORS = ("sync", "multisync")
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block on ``n`` torch CPU threads, then restore the previous count (a switch costs under 1 us)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def observation_position_index(env: ReachEnv) -> torch.Tensor:
@@ -55,6 +69,8 @@ class Trainer:
         collector: ``"sync"`` or ``"multisync"``.
         workers: processes of the multisync collector.
         progress: show a tqdm bar.
+        update_threads: torch CPU threads for the learner's updates (their batched matmuls are the one part
+            that more threads speed up; the rest runs on the caller's thread count).
     """
 
     def __init__(
@@ -70,9 +86,11 @@ class Trainer:
         collector: str = "sync",
         workers: int = 2,
         progress: bool = True,
+        update_threads: int = 1,
     ):
         if collector not in COLLECTORS:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
+        require_int("update_threads", update_threads)
         hp = agents.settings
         replay = getattr(hp, "replay", "shared")
         if replay == "per_agent" and hp.centralised:
@@ -80,7 +98,7 @@ class Trainer:
                              "centralised (MADDPG) critic cannot use; allowed with algo=maddpg: 'shared'")
         self.env, self.eval_env, self.agents, self.safety = env, eval_env, agents, safety
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
-        self.progress = progress
+        self.progress, self.update_threads = progress, update_threads
         act = actor_of(agents)
         self._update = updater_of(agents)
         if collector == "sync":
@@ -219,8 +237,10 @@ class Trainer:
                 self._store(step)
                 returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1))
                 t1 = clock()
-                n_updates = self._n_updates(lengths, frames)
-                losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(n_updates)]
+                n_updates, losses = self._n_updates(lengths, frames), []
+                if n_updates:
+                    with torch_threads(self.update_threads):
+                        losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(n_updates)]
                 self.counters["updates"] += len(losses)
                 self.schedule[len(losses)] += 1
                 if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
