@@ -14,7 +14,8 @@ from safe_marl.envs import ReachEnv
 from safe_marl.envs.geometry import ArenaGeometry
 from safe_marl.envs.params import ArenaParams
 from safe_marl.safety import AnalyticSignalModel, ConstraintModel, JointSafetyLayer, joint_projection
-from safe_marl.safety.joint import _REG, HARD_WEIGHT, SOFT_WEIGHT, _dual_active_set, _held_multipliers
+from safe_marl.safety.joint import (_REG, HARD_WEIGHT, SOFT_WEIGHT, _dual_active_set, _held_multipliers,
+                                   joint_projection_batch_last)
 
 osqp = pytest.importorskip("osqp")
 sparse = pytest.importorskip("scipy.sparse")
@@ -241,6 +242,22 @@ def test_bad_inputs_raise():
         joint_projection(mu, torch.zeros(2, 6, 4), c, soft_weight=0.0)
 
 
+def test_batch_last_entry_is_the_same_solver():
+    """The layer's batch-last entry gives exactly what the batch-first one does, bounds per problem included."""
+    gen = torch.Generator().manual_seed(7)
+    mu, g, c, priority = random_rows(3, 200, gen)
+    low = -torch.rand(200, 6, generator=gen, dtype=torch.float64) * 0.5 - 0.5
+    first = joint_projection(mu, g, c, priority, low=low, high=0.8)
+    last = joint_projection_batch_last(mu.T.contiguous(), g.permute(1, 2, 0).contiguous(), c.T.contiguous(),
+                                       priority, low=low.T.contiguous(), high=0.8)
+    assert torch.equal(last.action.T, first.action) and torch.equal(last.multiplier.T, first.multiplier)
+    assert torch.equal(last.feasible, first.feasible) and (~first.feasible).any() and first.feasible.any()
+    with pytest.raises(ValueError, match=r"low of shape \(200, 6\): expected \(6, 1\) or \(6, 200\)"):
+        joint_projection_batch_last(mu.T, g.permute(1, 2, 0), c.T, priority, low=low)
+    with pytest.raises(ValueError, match="expected \\(n, P\\), \\(m, n, P\\), \\(m, P\\)"):
+        joint_projection_batch_last(mu, g, c)
+
+
 @pytest.mark.parametrize("n_agents", [1, 2, 3, 5, 8])
 def test_analytic_rows_equal_the_generic_assembly(n_agents):
     state = torch.rand(6, n_agents, 4)
@@ -248,9 +265,9 @@ def test_analytic_rows_equal_the_generic_assembly(n_agents):
     constraint = torch.rand(6, n_agents, 4 + 2 * (n_agents - 1))
     for dedupe in (False, True):
         layer = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01), dedupe=dedupe)
-        fast, generic = layer.analytic_rows(state, constraint), layer.rows(*layer.model(state), constraint)
-        assert fast[0].shape == (6, layer.keep.numel(), 2 * n_agents)
-        torch.testing.assert_close(fast, generic, rtol=0, atol=0)
+        (g, c), generic = layer.analytic_rows(state, constraint), layer.rows(*layer.model(state), constraint)
+        assert g.shape == (layer.keep.numel(), 2 * n_agents, 6) and c.shape == (layer.keep.numel(), 6)  # batch-last
+        torch.testing.assert_close((g.permute(2, 0, 1), c.T), generic, rtol=0, atol=0)
     # each agent's copy of a pair's separation row is the same joint row
     full = JointSafetyLayer(AnalyticSignalModel("rgsm", n_agents, 0.01))
     g_all, _ = full.rows(*full.model(state), constraint)

@@ -38,9 +38,13 @@ With the analytic signal model (:mod:`safe_marl.safety.analytic`) the rows are e
 bounds (the env clips), which is why the bounds are hard constraints here and every returned action lies inside
 them. Tested against OSQP on the same problems (``tests/test_joint.py``).
 
-All maths after the screen runs in float64 (the weights make the Newton systems ill-conditioned in float32), and
-the active-set steps run batch-last (problems along the last dim, see ``_rows_at``); each projection solves only
-its held rows' Gram block, in closed form for one or two rows (most problems), by LU for more.
+All maths after the screen runs in float64 (the weights make the Newton systems ill-conditioned in float32).
+Everything, the screen included, runs batch-last (problems along the last dim, see ``_rows_at``):
+:func:`joint_projection` transposes its batch-first arguments for :func:`joint_projection_batch_last`, which a
+caller that builds its rows batch-last (the joint layer) calls directly. Each projection solves only its held rows'
+Gram block, in closed form for one or two rows (most problems), by LU for more. On these small tensors an op costs
+a few microseconds whatever its size, so the steps avoid Python numbers as operands and bool -> float casts
+(``_k``, ``torch.where``).
 """
 
 from __future__ import annotations
@@ -138,6 +142,23 @@ def _cols(t: Tensor, i: Tensor) -> Tensor:
     return t if t.shape[-1] == 1 else t.index_select(-1, i)
 
 
+_CONSTANTS: dict[tuple, Tensor] = {}
+
+
+def _k(value: float, like: Tensor) -> Tensor:
+    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
+
+    A Python number in an op is wrapped into a new tensor on every call (about 2 us here, as much as the op on
+    these small tensors); a 0-dim tensor is the same operand, so every result is bitwise the same.
+    """
+    key = (value, like.dtype, like.device)
+    t = _CONSTANTS.get(key)
+    if t is None:
+        with torch.inference_mode(False):  # a plain tensor, usable in and out of inference mode
+            t = _CONSTANTS[key] = torch.tensor(value, dtype=like.dtype, device=like.device)
+    return t
+
+
 def _rows_at(g: Tensor, x: Tensor) -> Tensor:
     """Row values ``G x`` for ``g (m, n, P)``, ``x (n, P)`` -> ``(m, P)``."""
     return (g * x).sum(1)
@@ -158,14 +179,15 @@ def _held_multipliers(gf: Tensor, cf: Tensor, mu_free: Tensor, act: Tensor) -> T
     if k == 1:  # one row at most: lam = (c + g.mu) / |g|^2, the held row picked by a sum over the one-hot act
         ga = (gf * act.unsqueeze(1)).sum(0)  # (n, P)
         rhs = (cf * act).sum(0) + (ga * mu_free).sum(0)
-        return act * (rhs / (ga.square().sum(0) + (1.0 - count + _REG)))
-    slot = torch.where(act > 0, act.cumsum(0) - 1, k).long()  # (m, P): the held rows' place; k: dropped
+        return act * (rhs / (ga.square().sum(0) + (_k(1.0, count) - count).add_(_k(_REG, count))))
+    one, zero = _k(1.0, gf), _k(0.0, gf)
+    slot = torch.where(act > zero, act.cumsum(0) - one, k).long()  # (m, P): the held rows' place; k: dropped
     ga = gf.new_zeros(k + 1, n, p).scatter_(0, slot.unsqueeze(1).expand(m, n, p), gf)[:k]  # (k, n, P)
     ca = cf.new_zeros(k + 1, p).scatter_(0, slot, cf)[:k]
-    on = (torch.arange(k, device=gf.device).unsqueeze(1) < count).to(gf.dtype)  # (k, P)
+    on = torch.where(torch.arange(k, device=gf.device).unsqueeze(1) < count, one, zero)  # (k, P)
     rhs = on * (ca + (ga * mu_free).sum(1))
     gram = (ga.unsqueeze(1) * ga.unsqueeze(0)).sum(2) * on.unsqueeze(1) * on.unsqueeze(0)  # (k, k, P)
-    diag = 1.0 - on + _REG
+    diag = (one - on).add_(_k(_REG, gf))
     # the first two slots by LDL^T (the Gram block is SPD; unlike Cramer's rule this keeps the sum of two
     # near-duplicate rows' multipliers accurate): the solution of every problem holding at most two rows
     a00, a01, a11 = gram[0, 0] + diag[0], gram[0, 1], gram[1, 1] + diag[1]
@@ -174,7 +196,7 @@ def _held_multipliers(gf: Tensor, cf: Tensor, mu_free: Tensor, act: Tensor) -> T
     held = torch.stack(((rhs[0] - a01 * lam1) / a00, lam1))
     if k > 2:
         held = torch.cat((held, held.new_zeros(k - 2, p)))
-        more = (count > 2).nonzero().squeeze(1)
+        more = (count > _k(2.0, gf)).nonzero().squeeze(1)
         block = gram.index_select(-1, more) + torch.eye(k, dtype=gf.dtype, device=gf.device).unsqueeze(-1) \
             * diag.index_select(-1, more)
         solved = torch.linalg.solve(block.permute(2, 0, 1), rhs.index_select(-1, more).T.unsqueeze(-1))
@@ -192,17 +214,19 @@ def _project(
     conditions within ``tol``: then it is the hard problem's solution.
     ``act (m, P)`` and ``fix (n, P)`` are 0/1 floats.
     """
-    free = 1.0 - fix
+    one, tol_t = _k(1.0, mu), _k(tol, mu)
+    free = one - fix
     cf = c + _rows_at(g, val * fix)  # the fixed variables' share of each row
     lam = _held_multipliers(g * free, cf, mu * free, act)
     pull = (g * lam.unsqueeze(1)).sum(0)  # G^T lam
     x = free * (mu - pull) + fix * val
     # KKT: x - mu + G^T lam + nu_hi - nu_lo = 0 with nu >= 0 on the bound that is held
-    nu = (mu - x - pull) * ((val >= hi).to(x.dtype) * 2.0 - 1.0) * fix
+    nu = (mu - x - pull) * torch.where(val >= hi, one, _k(-1.0, mu)) * fix
     res = c + _rows_at(g, x)
-    scale = 1.0 + c.abs() + _rows_at(g.abs(), x.abs())
-    ok = (res <= tol * scale).all(0) & (lam >= -tol).all(0) & (nu >= -tol).all(0)
-    ok &= ((x >= lo - tol) & (x <= hi + tol)).all(0)
+    scale = c.abs().add_(one) + _rows_at(g.abs(), x.abs())
+    neg_tol = _k(-tol, mu)
+    ok = (res <= scale * tol_t).all(0) & (lam >= neg_tol).all(0) & (nu >= neg_tol).all(0)
+    ok &= ((x >= lo - tol_t) & (x <= hi + tol_t)).all(0)
     return x, lam, nu, ok
 
 
@@ -233,19 +257,20 @@ def _guess(
     val = x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
     lam = nu = None  # no multipliers before the first projection: nothing to let go of
-    thr = tol * (1.0 + c.abs())  # a row counts as violated above this
+    one, zero, neg_tol = _k(1.0, mu), _k(0.0, mu), _k(-tol, mu)
+    thr = c.abs().add_(one).mul_(_k(tol, mu))  # a row counts as violated above this
     for _ in range(_GUESSES):
         r = c_ + _rows_at(g_, x)
-        violated = (r > thr).to(act.dtype)
+        # act and fix are 0/1 floats: torch.where sets and clears them without a bool -> float cast
         if lam is None:
-            act = torch.maximum(act, violated)
-            out = ((x < lo_) | (x > hi_)) & (fix == 0)
+            act = torch.where(r > thr, one, act)
+            out = ((x < lo_) | (x > hi_)) & (fix == zero)
         else:  # held rows and bounds whose multiplier came out negative are let go; violated ones are added
-            act = torch.maximum(act * (lam >= -tol), violated)
-            out = ((x < lo_) | (x > hi_)) & ((fix == 0) | (nu < -tol))
-            fix = fix * (nu >= -tol)
+            act = torch.where(r > thr, one, torch.where(lam >= neg_tol, act, zero))
+            out = ((x < lo_) | (x > hi_)) & ((fix == zero) | (nu < neg_tol))
+            fix = torch.where(nu >= neg_tol, fix, zero)
         val = torch.where(out, torch.minimum(torch.maximum(x, lo_), hi_), val)
-        fix = torch.maximum(fix, out.to(fix.dtype))
+        fix = torch.where(out, one, fix)
         x, lam, nu, ok = _project(m_, g_, c_, act, fix, val, lo_, hi_, tol)
         # index_select with one nonzero per round: boolean masks would each run their own
         good = ok.nonzero().squeeze(1)
@@ -322,19 +347,33 @@ def _dual_active_set(
     return torch.minimum(torch.maximum(x_f, lo), hi), lam_f, ok & done
 
 
-def _bounds(value: float | Tensor, n: int, ref: Tensor, name: str) -> Tensor:
-    """``value`` as float64 bounds ``(1, n)`` (a number) or ``(P, n)``."""
+def _bounds(value: float | Tensor, n: int, batch: tuple[int, ...], device: torch.device, name: str) -> Tensor:
+    """Batch-first bounds ``value`` (a number, or broadcastable to ``(*batch, n)``) as batch-last float64: ``(n, 1)``
+    when one bound per variable serves every problem, else ``(n, P)``."""
     if isinstance(value, (int, float)):  # the common case, checked in Python: no tensor ops
         if not math.isfinite(value):
             raise ValueError(f"non-finite values in {name}")
-        return torch.full((1, n), float(value), dtype=torch.float64, device=ref.device)
-    b = torch.as_tensor(value, dtype=torch.float64, device=ref.device)
+        return torch.full((n, 1), float(value), dtype=torch.float64, device=device)
+    b = torch.as_tensor(value, dtype=torch.float64, device=device)
     if not torch.isfinite(b).all():
         raise ValueError(f"non-finite values in {name}")
     try:
-        return torch.broadcast_to(b, (*ref.shape[:-1], n)).reshape(-1, n) if b.dim() > 1 else b.expand(1, n)
+        if b.dim() <= 1:
+            return torch.broadcast_to(b, (n,)).reshape(n, 1)
+        return torch.broadcast_to(b, (*batch, n)).reshape(-1, n).T.contiguous()
     except RuntimeError as err:
-        raise ValueError(f"{name} of shape {tuple(b.shape)} does not broadcast to {(*ref.shape[:-1], n)}") from err
+        raise ValueError(f"{name} of shape {tuple(b.shape)} does not broadcast to {(*batch, n)}") from err
+
+
+def _batch_last_bounds(value: float | Tensor, n: int, p: int, device: torch.device, name: str) -> Tensor:
+    """Bounds given to :func:`joint_projection_batch_last`: a number, or float64 ``(n, 1)`` / ``(n, P)``."""
+    if isinstance(value, (int, float)):
+        return _bounds(value, n, (p,), device, name)
+    if value.shape not in ((n, 1), (n, p)):
+        raise ValueError(f"{name} of shape {tuple(value.shape)}: expected ({n}, 1) or ({n}, {p}) (batch-last)")
+    if not torch.isfinite(value).all():
+        raise ValueError(f"non-finite values in {name}")
+    return value.to(device=device, dtype=torch.float64)
 
 
 @torch.no_grad()
@@ -365,43 +404,83 @@ def joint_projection(
 
     Returns:
         :class:`JointProjection`: ``action (*batch, n)``, ``multiplier (*batch, m)``, ``feasible (*batch,)``.
+        The work runs batch-last (:func:`joint_projection_batch_last`); this wrapper transposes in and out.
     """
     if g.dim() < 2 or mu.shape != g.shape[:-2] + g.shape[-1:] or c.shape != g.shape[:-1]:
         raise ValueError(
             f"shape mismatch: mu {tuple(mu.shape)}, g {tuple(g.shape)}, c {tuple(c.shape)}; "
             "expected (*batch, n), (*batch, m, n), (*batch, m)"
         )
+    batch, (m, n) = mu.shape[:-1], g.shape[-2:]
+    p = math.prod(batch)
+    if not isinstance(low, (int, float)):
+        low = _bounds(low, n, tuple(batch), mu.device, "low")
+    if not isinstance(high, (int, float)):
+        high = _bounds(high, n, tuple(batch), mu.device, "high")
+    out = joint_projection_batch_last(
+        mu.reshape(p, n).T.contiguous(), g.reshape(p, m, n).permute(1, 2, 0).contiguous(),
+        c.reshape(p, m).T.contiguous(), priority, low, high, hard_weight, soft_weight, tol, check)
+    return JointProjection(out.action.T.reshape(mu.shape).to(mu.dtype), out.multiplier.T.reshape(c.shape).to(mu.dtype),
+                           out.feasible.reshape(batch))
+
+
+@torch.no_grad()
+def joint_projection_batch_last(
+    mu: Tensor,
+    g: Tensor,
+    c: Tensor,
+    priority: Tensor | None = None,
+    low: float | Tensor = -1.0,
+    high: float | Tensor = 1.0,
+    hard_weight: float = HARD_WEIGHT,
+    soft_weight: float = SOFT_WEIGHT,
+    tol: float = 1e-7,
+    check: bool = True,
+) -> JointProjection:
+    """:func:`joint_projection` on problems laid out along the last dim: what a caller that builds its rows
+    batch-last (the joint layer) passes without a transpose.
+
+    Args:
+        mu: ``(n, P)``; g: ``(m, n, P)``; c: ``(m, P)``, float32 or float64 (contiguous is fastest).
+        priority, hard_weight, soft_weight, tol, check: as :func:`joint_projection`.
+        low, high: floats, or batch-last float64 bounds ``(n, 1)`` / ``(n, P)``.
+
+    Returns:
+        :class:`JointProjection` batch-last: ``action (n, P)``, ``multiplier (m, P)``, ``feasible (P,)``.
+    """
+    if mu.dim() != 2 or g.dim() != 3 or g.shape[1:] != mu.shape or c.shape != (g.shape[0], mu.shape[1]):
+        raise ValueError(
+            f"shape mismatch: mu {tuple(mu.shape)}, g {tuple(g.shape)}, c {tuple(c.shape)}; "
+            "expected (n, P), (m, n, P), (m, P)"
+        )
     for name, x in (("mu", mu), ("g", g), ("c", c)) if check else ():
         if not all_finite(x):
             raise ValueError(f"non-finite values in {name}")
     if not 0 < soft_weight <= hard_weight:
         raise ValueError(f"need 0 < soft_weight <= hard_weight, got {soft_weight} and {hard_weight}")
-    batch, (m, n) = mu.shape[:-1], g.shape[-2:]
-    lo, hi = _bounds(low, n, mu, "low"), _bounds(high, n, mu, "high")
+    (m, n), p = g.shape[:2], mu.shape[1]
+    lo, hi = _batch_last_bounds(low, n, p, mu.device, "low"), _batch_last_bounds(high, n, p, mu.device, "high")
     if (low > high) if isinstance(low, (int, float)) and isinstance(high, (int, float)) else (lo > hi).any():
         raise ValueError("low must not exceed high")
     # Screen in the input precision: clip(mu) solves every problem it satisfies; float64 only for the rest.
     dtype = mu.dtype if mu.dtype in (torch.float32, torch.float64) else torch.float32
-    mu2, g2, c2 = mu.reshape(-1, n).to(dtype), g.reshape(-1, m, n).to(dtype), c.reshape(-1, m).to(dtype)
-    action = torch.minimum(torch.maximum(mu2, lo.to(dtype)), hi.to(dtype))
-    multiplier = torch.zeros_like(c2)
-    feasible = torch.ones(mu2.shape[0], dtype=torch.bool, device=mu.device)
-    r = c2
-    for j in range(n):  # n small addcmuls beat one batched matmul of tiny matrices on the CPU
-        r = torch.addcmul(r, g2[..., j], action[:, j : j + 1])
-    rows = (r > tol * (1.0 + c2.abs())).any(-1).nonzero().squeeze(-1)
+    mu, g, c = mu.to(dtype), g.to(dtype), c.to(dtype)
+    action = torch.minimum(torch.maximum(mu, lo.to(dtype)), hi.to(dtype))
+    multiplier = torch.zeros_like(c)
+    feasible = torch.ones(p, dtype=torch.bool, device=mu.device)
+    r = c
+    for j in range(n):  # each a contiguous (m, P) multiply-add
+        r = torch.addcmul(r, g[:, j], action[j])
+    rows = (r > c.abs().add_(_k(1.0, c)).mul_(_k(tol, c))).any(0).nonzero().squeeze(-1)
     if rows.numel():
-        # the rest in float64 and batch-last (see _rows_at): the problems along the last dim
-        last = lambda t: t.index_select(0, rows).movedim(0, -1).to(  # noqa: E731
-            torch.float64, memory_format=torch.contiguous_format)
-        mu_t, c_t = last(mu2), last(c2)  # (n, P), (m, P)
-        g_p = g2.index_select(0, rows).to(torch.float64)  # (P, m, n)
-        norm = g_p.norm(dim=-1).T  # (m, P); over the contiguous dim: linalg.vector_norm is slow over others
-        g_t = g_p.permute(1, 2, 0).contiguous()  # (m, n, P)
-        lo_t, hi_t = (b.T if b.shape[0] == 1 else last(b) for b in (lo, hi))  # (n, 1) or (n, P)
-        live = norm > _NULL * norm.amax(0, keepdim=True).clamp_min(1e-300)
-        inv = torch.where(live, 1.0 / norm.clamp_min(1e-300), 0.0)
-        gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, -1.0)
+        last = lambda t: t.index_select(-1, rows).to(torch.float64)  # noqa: E731
+        mu_t, c_t, g_t = last(mu), last(c), last(g)  # (n, P'), (m, P'), (m, n, P')
+        norm = g_t.square().sum(1).sqrt_()  # (m, P')
+        lo_t, hi_t = _cols(lo, rows), _cols(hi, rows)  # (n, 1) or (n, P')
+        tiny = _k(1e-300, norm)
+        live = norm > norm.amax(0, keepdim=True).clamp_min_(tiny).mul_(_k(_NULL, norm))
+        inv = torch.where(live, norm.clamp_min(tiny).reciprocal_(), _k(0.0, norm))
+        gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, _k(-1.0, norm))
         w = torch.full((m,), float(soft_weight), dtype=torch.float64, device=mu.device)
         if priority is not None:
             if priority.shape != (m,):
@@ -429,9 +508,7 @@ def joint_projection(
             lam[:, rest] = torch.where(ok_, l_, soft_lam)
             solved[rest] = ok_
         solved &= ~((~live) & (c_t > 0)).any(0)  # a row that cannot be acted on is violated at every a
-        action[rows] = hard.T.to(dtype)
-        multiplier[rows] = (lam * inv).T.to(dtype)  # back to the rows' own scale
-        feasible[rows] = solved
-    return JointProjection(
-        action.reshape(mu.shape).to(mu.dtype), multiplier.reshape(c.shape).to(mu.dtype), feasible.reshape(batch)
-    )
+        action.index_copy_(1, rows, hard.to(dtype))
+        multiplier.index_copy_(1, rows, (lam * inv).to(dtype))  # back to the rows' own scale
+        feasible.index_copy_(0, rows, solved)
+    return JointProjection(action, multiplier, feasible)

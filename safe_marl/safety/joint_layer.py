@@ -8,12 +8,11 @@ from torch import Tensor, nn
 
 from safe_marl.envs.geometry import rival_index
 from safe_marl.safety.analytic import AnalyticSignalModel
-from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection
+from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection_batch_last
 from safe_marl.safety.layer import SafetyLayer, check_inputs
 
 AGENTS = "agents"
 N_BOX = 4  # the first four signals of every agent are its safe-box rows
-_MATMUL_ROWS = 8  # the analytic rows by one matmul up to this many separation rows (N <= 3)
 
 
 class JointSafetyLayer(TensorDictModuleBase):
@@ -25,10 +24,11 @@ class JointSafetyLayer(TensorDictModuleBase):
         ``c_{i,k}(s) + g_{i,k}^T a_i + g^R_{i,k}^T a^R_i <= 0``
 
     and the layer solves ``min sum_i ||a_i - mu_i||^2 / 2`` over these rows and ``low <= a <= high``
-    (:func:`~safe_marl.safety.joint.joint_projection`). A pair's separation signal is a row of both agents; with
-    ``dedupe`` (exact for the analytic model, whose two copies are the same row) only the copy of the
-    lower-indexed agent is kept. Where the rows admit no action, the soft problem is solved: the box rows (hard
-    failures) weigh ``hard_weight``, the separation rows ``soft_weight``; such envs are counted as infeasible.
+    (:func:`~safe_marl.safety.joint.joint_projection`, on rows built batch-last). A pair's separation signal is a
+    row of both agents; with ``dedupe`` (exact for the analytic model, whose two copies are the same row) only the
+    copy of the lower-indexed agent is kept. Where the rows admit no action, the soft problem is solved: the box
+    rows (hard failures) weigh ``hard_weight``, the separation rows ``soft_weight``; such envs are counted as
+    infeasible.
 
     Reads and writes the keys of :class:`~safe_marl.safety.layer.SafetyLayer`: ``("agents", "action")``
     ``(*B, N, 2)`` (corrected), ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``:
@@ -102,19 +102,9 @@ class JointSafetyLayer(TensorDictModuleBase):
         pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0).double()
         pattern[rows[sep], (2 * rival + axis)[sep]] = 1.0
         pattern = pattern * float(model.dt) if isinstance(model, AnalyticSignalModel) else pattern
-        # With few separation rows (N <= 3) one matmul builds the flat rows, ``base + sign @ per_sign`` (each
-        # entry is one exact product, the others add zeros), several times faster than a broadcast multiply of
-        # the pattern; with many, the matmul grows with rows^2 and the multiply is cheaper.
-        base = pattern.clone()
-        base[sep] = 0.0
-        per_sign = torch.zeros(int(sep.sum()), len(keep), 2 * n, dtype=torch.float64)
-        per_sign[torch.arange(per_sign.shape[0]), rows[sep]] = pattern[sep]
-        self.by_matmul = 0 < per_sign.shape[0] <= _MATMUL_ROWS
         self.register_buffer("pattern", pattern, persistent=False)  # float64: cast to the states' dtype
-        self.register_buffer("rows_base", base.flatten(), persistent=False)
-        self.register_buffer("rows_per_sign", per_sign.flatten(1), persistent=False)
         self.register_buffer("sep_rows", rows[sep], persistent=False)
-        # positions in state.flatten(-2) ((*B, N * 4): agent j's axis d at 4 j + d), a view for strided states
+        # rows of the states transposed to (N * 4, P): agent j's axis d at 4 j + d
         self.register_buffer("sep_own", (4 * agent + axis)[sep], persistent=False)
         self.register_buffer("sep_rival", (4 * rival + axis)[sep], persistent=False)
         self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
@@ -135,19 +125,18 @@ class JointSafetyLayer(TensorDictModuleBase):
         return big, constraint.reshape(*batch, n * k).index_select(-1, self.keep)
 
     def analytic_rows(self, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``."""
-        flat = state.flatten(-2)
-        delta = flat.index_select(-1, self.sep_own) - flat.index_select(-1, self.sep_rival)
-        sign = torch.where(delta == 0, self.sep_tie, torch.sign(delta))  # (*B, separation rows)
-        m, width = self.keep.numel(), self.rows_base.numel() // self.keep.numel()
-        if self.by_matmul:
-            sign = sign.reshape(-1, sign.shape[-1])
-            big = torch.addmm(self.rows_base.to(sign.dtype), sign, self.rows_per_sign.to(sign.dtype))
-        else:
-            scale = torch.ones(*sign.shape[:-1], m, dtype=sign.dtype, device=sign.device)
-            scale[..., self.sep_rows] = sign
-            big = scale.unsqueeze(-1) * self.pattern.to(sign.dtype)
-        return big.view(*delta.shape[:-1], m, width), constraint.flatten(-2).index_select(-1, self.keep)
+        """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``, batch-last:
+        ``G`` ``(m, 2N, P)`` and ``c`` ``(m, P)`` with ``P = prod(*B)``."""
+        flat = state.reshape(-1, state.shape[-2] * state.shape[-1]).T  # (4N, P), agent j's axis d at 4 j + d
+        delta = flat.index_select(0, self.sep_own) - flat.index_select(0, self.sep_rival)  # (S, P)
+        sign = torch.where(delta == 0, self.sep_tie.unsqueeze(-1), torch.sign(delta))
+        m, p = self.keep.numel(), delta.shape[-1]
+        # every row is the fixed +-dt pattern, times its sign on the separation rows: one multiply along P
+        scale = torch.ones(m, p, dtype=sign.dtype, device=sign.device)
+        scale.index_copy_(0, self.sep_rows, sign)
+        big = self.pattern.to(sign.dtype).unsqueeze(-1) * scale.unsqueeze(1)  # (m, 2N, P)
+        c = constraint.reshape(p, -1).T.index_select(0, self.keep)  # (m, P)
+        return big, c
 
     def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
                 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -168,13 +157,15 @@ class JointSafetyLayer(TensorDictModuleBase):
                 big, c = self.analytic_rows(state, constraint)
             else:
                 big, c = self.rows(*self.model(state), constraint)
-            out = joint_projection(  # the analytic rows are finite where the checked states are
-                mu.flatten(-2), big, c + self.margin, self.priority, self.low, self.high, self.hard_weight,
-                self.soft_weight, check=check and not analytic,
+                big, c = big.reshape(-1, *big.shape[-2:]).permute(1, 2, 0), c.reshape(-1, c.shape[-1]).T
+            mu_t = mu.reshape(-1, mu.shape[-2] * mu.shape[-1]).T.contiguous()  # (2N, P)
+            out = joint_projection_batch_last(  # the analytic rows are finite where the checked states are
+                mu_t, big.contiguous(), (c + self.margin).contiguous(), self.priority, self.low, self.high,
+                self.hard_weight, self.soft_weight, check=check and not analytic,
             )
-        multiplier = out.multiplier.index_select(-1, self.row_of).view(constraint.shape)
-        infeasible = (~out.feasible).unsqueeze(-1).expand(*mu.shape[:-1])
-        return out.action.view(mu.shape), multiplier, infeasible
+        multiplier = out.multiplier.index_select(0, self.row_of).T.reshape(constraint.shape)
+        infeasible = (~out.feasible).view(*mu.shape[:-2], 1).expand(*mu.shape[:-1])
+        return out.action.T.reshape(mu.shape), multiplier, infeasible
 
     # the same keys as the per-agent layer: the corrected action, the proposal and the safety diagnostics
     forward = SafetyLayer.forward
