@@ -173,9 +173,10 @@ def main(argv: list[str] | None = None) -> dict:
         record("fused_update/adam_fused", algo, "critic_first", 2,
                fused_cell(2, algo, "critic_first", "fused", updates, repeats), threads=2)
     torch.set_num_threads(1)
-    pick = lambda threads: next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2  # noqa: E731
-                                and r["algo"] == "iddpg" and r["update_order"] == "critic_first"
-                                and r["threads"] == threads)
+    def pick(threads: int) -> dict:
+        return next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2
+                    and r["algo"] == "iddpg" and r["update_order"] == "critic_first" and r["threads"] == threads)
+
     default, two = pick(1), pick(2)
     reference = rows[0]
     flops = update_flops(DDPGAgents(ReachEnv(n_agents=2, num_envs=1, seed=0), DDPGSettings(batch_size=BATCH)), BATCH)
