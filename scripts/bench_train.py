@@ -62,6 +62,7 @@ def bench(num_envs: int, safety: str, agents: int, overrides: list[str], env: di
     row["ms_per_iteration_collection"] = 1e3 * timing["collection"] / max(timing.get("iterations") or 1, 1)
     row["updates"] = timing.get("updates_run")
     row["ms_per_update"] = 1e3 * timing["updates"] / max(timing.get("updates_run") or 1, 1)
+    row["update_threads"] = timing.get("update_threads")
     row["updates_per_iteration"] = timing.get("updates_per_iteration", {})
     return row
 
@@ -190,7 +191,7 @@ def main() -> None:
         print(f"{r['num_envs']:>4} | " + " | ".join(f"{r[n + '_s']:>10.2f}s" for n in names)
               + f" | {r['wall_s']:>6.1f}s | {r['speedup_vs_thesis_code']:>6.1f}x | {verdict}")
         print(f"     collection {r['ms_per_iteration_collection']:.3f} ms per iteration of {r['num_envs']} env(s), "
-              f"{r['updates']} updates at {r['ms_per_update']:.2f} ms")
+              f"{r['updates']} updates at {r['ms_per_update']:.2f} ms on {r['update_threads']} thread(s)")
         print(f"     {histogram(r)}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),

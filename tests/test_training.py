@@ -1,6 +1,7 @@
 """Training pipeline: every config option composes, tiny runs of every safety model x algo, resume, determinism."""
 
 import importlib.util
+import json
 import math
 import os
 import subprocess
@@ -219,6 +220,10 @@ def test_multirun_with_joblib_launcher(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     runs = sorted(p.parent.name for p in sweep.glob("*/metrics.jsonl"))
     assert runs == ["000__none__iddpg__0", "001__rasm__iddpg__0"]
+    # update_threads=auto shares the cores between the two parallel jobs
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    for run in runs:
+        assert json.loads((sweep / run / "timing.json").read_text())["update_threads"] == max(cores // 2, 1)
 
 
 def test_render_gif_of_a_trained_policy(tmp_path):

@@ -276,6 +276,7 @@ class Trainer:
         times.total += time.perf_counter() - run_start
         self.run_dir.mkdir(parents=True, exist_ok=True)
         record = {**times.as_dict(), "run_started_at": started_at, "iterations": iterations,
+                  "update_threads": self.update_threads,
                   "updates_run": self.counters["updates"] - updates_before,
                   "updates_per_iteration": {str(k): v for k, v in sorted(self.schedule.items())}}
         (self.run_dir / "timing.json").write_text(json.dumps(record, indent=2))
