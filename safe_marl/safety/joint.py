@@ -44,7 +44,7 @@ Everything, the screen included, runs batch-last (problems along the last dim, s
 caller that builds its rows batch-last (the joint layer) calls directly. Each projection solves only its held rows'
 Gram block, in closed form for one or two rows (most problems), by LU for more. On these small tensors an op costs
 a few microseconds whatever its size, so the steps avoid Python numbers as operands and bool -> float casts
-(``_k``, ``torch.where``).
+(:func:`~safe_marl.safety.projection.scalar_like`, ``torch.where``).
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from safe_marl.safety.projection import scalar_like
 from safe_marl.validation import all_finite
 
 HARD_WEIGHT = 1e8
@@ -142,23 +143,6 @@ def _cols(t: Tensor, i: Tensor) -> Tensor:
     return t if t.shape[-1] == 1 else t.index_select(-1, i)
 
 
-_CONSTANTS: dict[tuple, Tensor] = {}
-
-
-def _k(value: float, like: Tensor) -> Tensor:
-    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
-
-    A Python number in an op is wrapped into a new tensor on every call (about 2 us here, as much as the op on
-    these small tensors); a 0-dim tensor is the same operand, so every result is bitwise the same.
-    """
-    key = (value, like.dtype, like.device)
-    t = _CONSTANTS.get(key)
-    if t is None:
-        with torch.inference_mode(False):  # a plain tensor, usable in and out of inference mode
-            t = _CONSTANTS[key] = torch.tensor(value, dtype=like.dtype, device=like.device)
-    return t
-
-
 def _rows_at(g: Tensor, x: Tensor) -> Tensor:
     """Row values ``G x`` for ``g (m, n, P)``, ``x (n, P)`` -> ``(m, P)``."""
     return (g * x).sum(1)
@@ -179,15 +163,15 @@ def _held_multipliers(gf: Tensor, cf: Tensor, mu_free: Tensor, act: Tensor) -> T
     if k == 1:  # one row at most: lam = (c + g.mu) / |g|^2, the held row picked by a sum over the one-hot act
         ga = (gf * act.unsqueeze(1)).sum(0)  # (n, P)
         rhs = (cf * act).sum(0) + (ga * mu_free).sum(0)
-        return act * (rhs / (ga.square().sum(0) + (_k(1.0, count) - count).add_(_k(_REG, count))))
-    one, zero = _k(1.0, gf), _k(0.0, gf)
+        return act * (rhs / (ga.square().sum(0) + (scalar_like(1.0, count) - count).add_(scalar_like(_REG, count))))
+    one, zero = scalar_like(1.0, gf), scalar_like(0.0, gf)
     slot = torch.where(act > zero, act.cumsum(0) - one, k).long()  # (m, P): the held rows' place; k: dropped
     ga = gf.new_zeros(k + 1, n, p).scatter_(0, slot.unsqueeze(1).expand(m, n, p), gf)[:k]  # (k, n, P)
     ca = cf.new_zeros(k + 1, p).scatter_(0, slot, cf)[:k]
     on = torch.where(torch.arange(k, device=gf.device).unsqueeze(1) < count, one, zero)  # (k, P)
     rhs = on * (ca + (ga * mu_free).sum(1))
     gram = (ga.unsqueeze(1) * ga.unsqueeze(0)).sum(2) * on.unsqueeze(1) * on.unsqueeze(0)  # (k, k, P)
-    diag = (one - on).add_(_k(_REG, gf))
+    diag = (one - on).add_(scalar_like(_REG, gf))
     # the first two slots by LDL^T (the Gram block is SPD; unlike Cramer's rule this keeps the sum of two
     # near-duplicate rows' multipliers accurate): the solution of every problem holding at most two rows
     a00, a01, a11 = gram[0, 0] + diag[0], gram[0, 1], gram[1, 1] + diag[1]
@@ -196,7 +180,7 @@ def _held_multipliers(gf: Tensor, cf: Tensor, mu_free: Tensor, act: Tensor) -> T
     held = torch.stack(((rhs[0] - a01 * lam1) / a00, lam1))
     if k > 2:
         held = torch.cat((held, held.new_zeros(k - 2, p)))
-        more = (count > _k(2.0, gf)).nonzero().squeeze(1)
+        more = (count > scalar_like(2.0, gf)).nonzero().squeeze(1)
         block = gram.index_select(-1, more) + torch.eye(k, dtype=gf.dtype, device=gf.device).unsqueeze(-1) \
             * diag.index_select(-1, more)
         solved = torch.linalg.solve(block.permute(2, 0, 1), rhs.index_select(-1, more).T.unsqueeze(-1))
@@ -214,17 +198,17 @@ def _project(
     conditions within ``tol``: then it is the hard problem's solution.
     ``act (m, P)`` and ``fix (n, P)`` are 0/1 floats.
     """
-    one, tol_t = _k(1.0, mu), _k(tol, mu)
+    one, tol_t = scalar_like(1.0, mu), scalar_like(tol, mu)
     free = one - fix
     cf = c + _rows_at(g, val * fix)  # the fixed variables' share of each row
     lam = _held_multipliers(g * free, cf, mu * free, act)
     pull = (g * lam.unsqueeze(1)).sum(0)  # G^T lam
     x = free * (mu - pull) + fix * val
     # KKT: x - mu + G^T lam + nu_hi - nu_lo = 0 with nu >= 0 on the bound that is held
-    nu = (mu - x - pull) * torch.where(val >= hi, one, _k(-1.0, mu)) * fix
+    nu = (mu - x - pull) * torch.where(val >= hi, one, scalar_like(-1.0, mu)) * fix
     res = c + _rows_at(g, x)
     scale = c.abs().add_(one) + _rows_at(g.abs(), x.abs())
-    neg_tol = _k(-tol, mu)
+    neg_tol = scalar_like(-tol, mu)
     ok = (res <= scale * tol_t).all(0) & (lam >= neg_tol).all(0) & (nu >= neg_tol).all(0)
     ok &= ((x >= lo - tol_t) & (x <= hi + tol_t)).all(0)
     return x, lam, nu, ok
@@ -257,8 +241,8 @@ def _guess(
     val = x
     m_, g_, c_, lo_, hi_ = mu, g, c, lo, hi
     lam = nu = None  # no multipliers before the first projection: nothing to let go of
-    one, zero, neg_tol = _k(1.0, mu), _k(0.0, mu), _k(-tol, mu)
-    thr = c.abs().add_(one).mul_(_k(tol, mu))  # a row counts as violated above this
+    one, zero, neg_tol = scalar_like(1.0, mu), scalar_like(0.0, mu), scalar_like(-tol, mu)
+    thr = c.abs().add_(one).mul_(scalar_like(tol, mu))  # a row counts as violated above this
     for _ in range(_GUESSES):
         r = c_ + _rows_at(g_, x)
         # act and fix are 0/1 floats: torch.where sets and clears them without a bool -> float cast
@@ -471,16 +455,16 @@ def joint_projection_batch_last(
     r = c
     for j in range(n):  # each a contiguous (m, P) multiply-add
         r = torch.addcmul(r, g[:, j], action[j])
-    rows = (r > c.abs().add_(_k(1.0, c)).mul_(_k(tol, c))).any(0).nonzero().squeeze(-1)
+    rows = (r > c.abs().add_(scalar_like(1.0, c)).mul_(scalar_like(tol, c))).any(0).nonzero().squeeze(-1)
     if rows.numel():
         last = lambda t: t.index_select(-1, rows).to(torch.float64)  # noqa: E731
         mu_t, c_t, g_t = last(mu), last(c), last(g)  # (n, P'), (m, P'), (m, n, P')
         norm = g_t.square().sum(1).sqrt_()  # (m, P')
         lo_t, hi_t = _cols(lo, rows), _cols(hi, rows)  # (n, 1) or (n, P')
-        tiny = _k(1e-300, norm)
-        live = norm > norm.amax(0, keepdim=True).clamp_min_(tiny).mul_(_k(_NULL, norm))
-        inv = torch.where(live, norm.clamp_min(tiny).reciprocal_(), _k(0.0, norm))
-        gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, _k(-1.0, norm))
+        tiny = scalar_like(1e-300, norm)
+        live = norm > norm.amax(0, keepdim=True).clamp_min_(tiny).mul_(scalar_like(_NULL, norm))
+        inv = torch.where(live, norm.clamp_min(tiny).reciprocal_(), scalar_like(0.0, norm))
+        gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, scalar_like(-1.0, norm))
         w = torch.full((m,), float(soft_weight), dtype=torch.float64, device=mu.device)
         if priority is not None:
             if priority.shape != (m,):

@@ -77,17 +77,20 @@ def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) -> tuple[T
         gg = gj * gj if gg is None else torch.addcmul(gg, gj, gj)
     # 0 where g_k^T g_k <= eps: as multiplying by sign((gg - eps)^+), since v^+ / gg^+ is never -0 (v is a sum
     # that starts from the signals' matmul, which yields +0 for zero)
-    lam = v.clamp_min(0.0).div_(gg.clamp_min(eps)).masked_fill_(gg <= _scalar(eps, gg), 0.0)
+    lam = v.clamp_min(0.0).div_(gg.clamp_min(eps)).masked_fill_(gg <= scalar_like(eps, gg), 0.0)
     lam_max, k = lam.max(-1, keepdim=True)
     g_k = g.gather(-2, k.unsqueeze(-1).expand(*k.shape, g.shape[-1])).squeeze(-2)
     action = torch.addcmul(mu, lam_max, g_k, value=-1.0)
     return action, torch.zeros_like(lam).scatter_(-1, k, lam_max)
 
 
-def _scalar(value: float, like: Tensor) -> Tensor | float:
-    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once: a Python number in an op is wrapped
-    into a new tensor on every call. The kernels read either as the same float32 or float64 scalar (other dtypes
-    get the number: their kernels may compute in float32)."""
+def scalar_like(value: float, like: Tensor) -> Tensor | float:
+    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
+
+    A Python number in an op is wrapped into a new tensor on every call (about 2 us here, as much as the op itself
+    on small tensors). The kernels read either as the same float32 or float64 scalar, so results are bitwise the
+    same; other dtypes get the number (their kernels may compute in float32).
+    """
     if like.dtype not in (torch.float32, torch.float64):
         return value
     return _scalar_tensor(value, like.dtype, like.device)
@@ -95,7 +98,8 @@ def _scalar(value: float, like: Tensor) -> Tensor | float:
 
 @lru_cache(maxsize=None)
 def _scalar_tensor(value: float, dtype: torch.dtype, device: torch.device) -> Tensor:
-    return torch.tensor(value, dtype=dtype, device=device)
+    with torch.inference_mode(False):  # a plain tensor, usable in and out of inference mode
+        return torch.tensor(value, dtype=dtype, device=device)
 
 
 @lru_cache(maxsize=None)
