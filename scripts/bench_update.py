@@ -31,6 +31,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from safe_marl.algorithms import DDPGAgents, DDPGSettings
 from safe_marl.algorithms.update import actor_loss, critic_loss, polyak_update, td_target
 from safe_marl.envs import ReachEnv
+from safe_marl.training.trainer import torch_threads
 
 BATCH = 256
 TARGET_MS = 3.0
@@ -138,10 +139,9 @@ def update_flops(agents: DDPGAgents, m: int) -> float:
 
 def matmul_rate(threads: int, n_agents: int = 2, m: int = BATCH, width: int = 128) -> float:
     """FLOP/s of ``bmm`` on the thesis critic's widest layer, ``(N, m, 128) @ (N, 128, 128)``, at ``threads``."""
-    torch.set_num_threads(threads)
     x, w = torch.randn(n_agents, m, width), torch.randn(n_agents, width, width)
-    cell = timed(lambda: torch.bmm(x, w), 200, 5)
-    torch.set_num_threads(1)
+    with torch_threads(threads):
+        cell = timed(lambda: torch.bmm(x, w), 200, 5)
     return 2.0 * n_agents * m * width * width / (cell["ms_min"] * 1e-3)
 
 
@@ -168,11 +168,11 @@ def main(argv: list[str] | None = None) -> dict:
                 for adam in ("fused", "foreach") if n == 2 else ("fused",):
                     cell = fused_cell(n, algo, order, adam, updates, repeats)
                     record(f"fused_update/adam_{adam}", algo, order, n, cell)
-    torch.set_num_threads(2)
-    for algo in ("iddpg", "maddpg"):
-        record("fused_update/adam_fused", algo, "critic_first", 2,
-               fused_cell(2, algo, "critic_first", "fused", updates, repeats), threads=2)
-    torch.set_num_threads(1)
+    with torch_threads(2):
+        for algo in ("iddpg", "maddpg"):
+            record("fused_update/adam_fused", algo, "critic_first", 2,
+                   fused_cell(2, algo, "critic_first", "fused", updates, repeats), threads=2)
+
     def pick(threads: int) -> dict:
         return next(r for r in rows if r["impl"] == "fused_update/adam_fused" and r["n_agents"] == 2
                     and r["algo"] == "iddpg" and r["update_order"] == "critic_first" and r["threads"] == threads)

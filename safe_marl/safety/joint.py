@@ -331,33 +331,29 @@ def _dual_active_set(
     return torch.minimum(torch.maximum(x_f, lo), hi), lam_f, ok & done
 
 
-def _bounds(value: float | Tensor, n: int, batch: tuple[int, ...], device: torch.device, name: str) -> Tensor:
-    """Batch-first bounds ``value`` (a number, or broadcastable to ``(*batch, n)``) as batch-last float64: ``(n, 1)``
-    when one bound per variable serves every problem, else ``(n, P)``."""
+def _bounds(value: float | Tensor, n: int, p: int, device: torch.device, name: str) -> Tensor:
+    """Checked batch-last float64 bounds from a number (``(n, 1)``) or a batch-last tensor ``(n, 1)`` / ``(n, P)``."""
     if isinstance(value, (int, float)):  # the common case, checked in Python: no tensor ops
         if not math.isfinite(value):
             raise ValueError(f"non-finite values in {name}")
         return torch.full((n, 1), float(value), dtype=torch.float64, device=device)
-    b = torch.as_tensor(value, dtype=torch.float64, device=device)
-    if not torch.isfinite(b).all():
+    if value.shape not in ((n, 1), (n, p)):
+        raise ValueError(f"{name} of shape {tuple(value.shape)}: expected ({n}, 1) or ({n}, {p}) (batch-last)")
+    if not torch.isfinite(value).all():
         raise ValueError(f"non-finite values in {name}")
+    return value.to(device=device, dtype=torch.float64)
+
+
+def _transposed_bounds(value: Tensor, n: int, batch: tuple[int, ...], device: torch.device, name: str) -> Tensor:
+    """Batch-first bounds broadcastable to ``(*batch, n)`` laid out batch-last, ``(n, 1)`` or ``(n, P)`` (checked
+    by :func:`_bounds`)."""
+    b = torch.as_tensor(value, dtype=torch.float64, device=device)
     try:
         if b.dim() <= 1:
             return torch.broadcast_to(b, (n,)).reshape(n, 1)
         return torch.broadcast_to(b, (*batch, n)).reshape(-1, n).T.contiguous()
     except RuntimeError as err:
         raise ValueError(f"{name} of shape {tuple(b.shape)} does not broadcast to {(*batch, n)}") from err
-
-
-def _batch_last_bounds(value: float | Tensor, n: int, p: int, device: torch.device, name: str) -> Tensor:
-    """Bounds given to :func:`joint_projection_batch_last`: a number, or float64 ``(n, 1)`` / ``(n, P)``."""
-    if isinstance(value, (int, float)):
-        return _bounds(value, n, (p,), device, name)
-    if value.shape not in ((n, 1), (n, p)):
-        raise ValueError(f"{name} of shape {tuple(value.shape)}: expected ({n}, 1) or ({n}, {p}) (batch-last)")
-    if not torch.isfinite(value).all():
-        raise ValueError(f"non-finite values in {name}")
-    return value.to(device=device, dtype=torch.float64)
 
 
 @torch.no_grad()
@@ -398,9 +394,9 @@ def joint_projection(
     batch, (m, n) = mu.shape[:-1], g.shape[-2:]
     p = math.prod(batch)
     if not isinstance(low, (int, float)):
-        low = _bounds(low, n, tuple(batch), mu.device, "low")
+        low = _transposed_bounds(low, n, tuple(batch), mu.device, "low")
     if not isinstance(high, (int, float)):
-        high = _bounds(high, n, tuple(batch), mu.device, "high")
+        high = _transposed_bounds(high, n, tuple(batch), mu.device, "high")
     out = joint_projection_batch_last(
         mu.reshape(p, n).T.contiguous(), g.reshape(p, m, n).permute(1, 2, 0).contiguous(),
         c.reshape(p, m).T.contiguous(), priority, low, high, hard_weight, soft_weight, tol, check)
@@ -443,7 +439,7 @@ def joint_projection_batch_last(
     if not 0 < soft_weight <= hard_weight:
         raise ValueError(f"need 0 < soft_weight <= hard_weight, got {soft_weight} and {hard_weight}")
     (m, n), p = g.shape[:2], mu.shape[1]
-    lo, hi = _batch_last_bounds(low, n, p, mu.device, "low"), _batch_last_bounds(high, n, p, mu.device, "high")
+    lo, hi = _bounds(low, n, p, mu.device, "low"), _bounds(high, n, p, mu.device, "high")
     if (low > high) if isinstance(low, (int, float)) and isinstance(high, (int, float)) else (lo > hi).any():
         raise ValueError("low must not exceed high")
     # Screen in the input precision: clip(mu) solves every problem it satisfies; float64 only for the rest.
