@@ -11,6 +11,7 @@ from torch import Tensor
 from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.algorithms import backprop
+from safe_marl.algorithms.adam import adam_step
 from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
@@ -26,7 +27,8 @@ class DDPGAgents:
     Every network holds one weight set per agent stacked on a leading agent dimension
     (:mod:`~safe_marl.algorithms.nets`); one update runs the losses of :mod:`~safe_marl.algorithms.update` for
     all agents with a few batched matmuls and their hand-written backward (:mod:`~safe_marl.algorithms.backprop`;
-    no critic weight gradients in the actor step), one fused Adam step per network and one polyak step.
+    no critic weight gradients in the actor step), one fused Adam step per network
+    (:func:`~safe_marl.algorithms.adam.adam_step`) and one polyak step.
 
     ``update_order``: ``critic_first`` steps the critic, then takes the actor loss on the updated critic;
     ``simultaneous`` takes both on the pre-update critic, as TorchRL's ``DDPGLoss``.
@@ -126,7 +128,7 @@ class DDPGAgents:
         backprop.backward(critic, acts, dq, out=self._critic_grads)
         self._critic_grads[0].mul_(self.critic.module.block_mask)  # the two branches stay separate
         if s.update_order == "critic_first":
-            self.critic_optimiser.step()
+            adam_step(self.critic_optimiser)
         # actor: J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i)); no critic weight gradients
         actor_acts = backprop.forward(actor, obs.transpose(0, 1), tanh_out=True)
         mu = actor_acts[-1]
@@ -138,8 +140,8 @@ class DDPGAgents:
             da = torch.diagonal(da.view(n, m, n, act_dim), dim1=0, dim2=2).permute(2, 0, 1)
         backprop.backward(actor, actor_acts, torch.ops.aten.tanh_backward(da, mu), out=self._actor_grads)
         if s.update_order == "simultaneous":
-            self.critic_optimiser.step()
-        self.actor_optimiser.step()
+            adam_step(self.critic_optimiser)
+        adam_step(self.actor_optimiser)
         polyak_update(self._targets, self._online, s.polyak)
         return actor_value, value
 

@@ -1,0 +1,36 @@
+"""One fused Adam step without ``Optimizer.step``'s per-call Python (hooks, grouping, state checks).
+
+``torch.optim.Adam(fused=True).step()`` ends in two kernels: ``_foreach_add_`` on the step counters and
+``_fused_adam_``. Around them it spends ~0.15 ms per call here (profiler hooks, ``_init_group``, grouping by
+device and dtype), as long as the kernel itself on the learner's flat buffers, and the learner calls it twice per
+update. :func:`adam_step` calls the two kernels directly on the optimiser's own state, so the optimiser stays the
+one source of truth (its ``state_dict``, ``load_state_dict`` and ``param_groups`` keep working) and the result
+is bitwise ``optimiser.step()``'s (``tests/test_algorithms.py`` holds the two equal). Anything the direct call does
+not cover (no state yet, AMSGrad, ``maximize``, several groups, tensor learning rates, a torch without the
+kernel) goes through ``optimiser.step()``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+_KERNEL = getattr(torch, "_fused_adam_", None)
+
+
+def adam_step(optimiser: torch.optim.Adam) -> None:
+    """``optimiser.step()`` for a fused Adam, by its two kernels where it can (module docstring)."""
+    groups = optimiser.param_groups
+    group = groups[0]
+    params = group["params"]
+    states = [optimiser.state.get(p) for p in params]
+    if (_KERNEL is None or len(groups) > 1 or not all(states) or any(p.grad is None for p in params)
+            or not group.get("fused") or group["amsgrad"] or group["maximize"] or group.get("differentiable")
+            or isinstance(group["lr"], torch.Tensor) or group.get("decoupled_weight_decay", False)):
+        optimiser.step()
+        return
+    steps = [s["step"] for s in states]
+    beta1, beta2 = group["betas"]
+    torch._foreach_add_(steps, 1)
+    _KERNEL(params, [p.grad for p in params], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
+            [], steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+            eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
