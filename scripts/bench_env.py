@@ -7,7 +7,8 @@ and the raw _step, with the FastStepMixin (safe_marl/envs/fast_step.py) on and, 
 Each cell is the median over repeats of agent-steps/s = num_envs * n_agents * steps / seconds, single thread.
 Targets on a 2-core CPU: torch >= 10 M agent-steps/s at 4096 envs through env.step, step_and_maybe_reset and
 env.rollout (the collector path); pybullet >= 4 k at 1 env. Actions are uniform in [-1, 1], so envs fail and reset
-often: the reset path is part of the number.
+often: the reset path is part of the number. The last lines time the generator calls alone (the step's target
+noise, a full reset's draws on the share of steps that reset): an upper bound on step&reset at each batch size.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from safe_marl.envs import ReachEnv
+from safe_marl.envs import geometry as geo
 
 GRID = {"torch": [1, 64, 1024, 4096], "pybullet": [1, 16]}
 TARGETS = {("torch", 4096, "step"): 10e6, ("torch", 4096, "step_and_maybe_reset"): 10e6,
@@ -70,6 +72,33 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
             carried.set(("agents", "action"), pool[i % 64])
             _, carried = env.step_and_maybe_reset(carried)
 
+    def draws_floor() -> dict:
+        """What the random draws alone cost, as generator calls: the step's target noise, plus a full reset's draws
+        on the steps that reset (the arena draws for every env of the batch whatever the mask, so the stream
+        depends only on the call sequence). Their sum bounds step&reset from above (``rate_cap``). ``spawn_us``
+        is a reset's whole draw (``sample_spawn``, with its sort and shuffle, and ``sample_target``) beside it."""
+        rng, params, shape = env._rng, env.params, (num_envs, n_agents, 2)
+        carried, resetting = env.reset(), 0
+        for i in range(200):
+            carried.set(("agents", "action"), pool[i % 64])
+            _, carried = env.step_and_maybe_reset(carried)
+            resetting += bool(env._s.steps.eq(0).any())
+        fraction = resetting / 200
+
+        def reset_draws():  # sample_spawn's two uniforms, sample_target's, the observed target's noise
+            torch.rand(shape, generator=rng), torch.rand(shape, generator=rng)
+            torch.rand(num_envs, 2, generator=rng)
+            for _ in range(1 + params.reset_zero_step):
+                torch.randn(shape, generator=rng)
+
+        def spawn():
+            geo.sample_spawn(num_envs, params, rng, env.device), geo.sample_target(num_envs, params, rng, env.device)
+
+        per_call = lambda fn: min(_timed(lambda n: [fn() for _ in range(n)], 200, 5)) / 200  # noqa: E731
+        step_s, reset_s = per_call(lambda: torch.randn(shape, generator=rng)), per_call(reset_draws)
+        return {"resetting_fraction": fraction, "step_draws_us": step_s * 1e6, "reset_draws_us": reset_s * 1e6,
+                "spawn_us": per_call(spawn) * 1e6, "rate_cap": num_envs * n_agents / (step_s + fraction * reset_s)}
+
     def torchrl(fn):  # the same with the mixin off: TorchRL's checked path
         def run(n):
             env.fast_step = False
@@ -91,8 +120,21 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
             times = _timed(fn, steps, repeats)
             rates = [num_envs * n_agents * steps / t for t in times]
             out[name] = {"median": statistics.median(rates), "best": max(rates)}
+        if backend == "torch":
+            out["draws"] = draws_floor()
     env.close()
     return out
+
+
+def draws_table(rows: list[dict]) -> str:
+    lines = ["generator calls alone (torch backend): the step's noise, and a full reset's draws on the steps that reset"]
+    for r in rows:
+        d = r.get("draws")
+        if d:
+            lines.append(f"{r['num_envs']:>5} envs: {d['step_draws_us']:7.1f} us per step + {d['reset_draws_us']:7.1f} "
+                         f"us per reset x {d['resetting_fraction']:.2f} of steps -> at most {d['rate_cap']:,.0f} "
+                         f"agent-steps/s through step&reset (a reset's spawn and target draw: {d['spawn_us']:.1f} us)")
+    return "\n".join(lines)
 
 
 def table(rows: list[dict]) -> str:
@@ -125,6 +167,7 @@ def main() -> None:
     ]
     print("agent-steps/s (median of %d repeats, 1 thread, %d agents)" % (args.repeats, args.agents))
     print(table(rows))
+    print(draws_table(rows))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine()}
     args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))

@@ -13,6 +13,8 @@ per update, and the process's CPU ms (less sensitive to a shared machine). Targe
 The last rows run the default update on two threads (``update_threads``, what a single run uses on this
 2-core machine). The floor line counts the update's matmul FLOPs (from the network sizes) and divides them by
 this machine's rate on the thesis critic's 128x128 layer: what the arithmetic alone costs, at 1 and 2 threads.
+The calls floor is the same update at batch 1: its ~100 calls with next to no arithmetic. Their sum bounds the
+two-thread update from below, before any elementwise work (activations, ReLU masks, bias sums, Adam, polyak).
 """
 
 from __future__ import annotations
@@ -58,14 +60,15 @@ def timed(step, updates: int, repeats: int) -> dict:
     return {"ms_median": statistics.median(wall), "ms_min": min(wall), "cpu_ms_median": statistics.median(cpu)}
 
 
-def fused_cell(n_agents: int, algo: str, order: str, adam: str, updates: int, repeats: int) -> dict:
+def fused_cell(n_agents: int, algo: str, order: str, adam: str, updates: int, repeats: int,
+               batch: int = BATCH) -> dict:
     env = ReachEnv(n_agents=n_agents, num_envs=1, seed=0)
-    settings = DDPGSettings(centralised=algo == "maddpg", update_order=order, batch_size=BATCH)
+    settings = DDPGSettings(centralised=algo == "maddpg", update_order=order, batch_size=batch)
     agents = DDPGAgents(env, settings)
     if adam == "foreach":
         agents.actor_optimiser = torch.optim.Adam([agents._online[0]], lr=settings.actor_lr, foreach=True)
         agents.critic_optimiser = torch.optim.Adam([agents._online[1]], lr=settings.critic_lr, foreach=True)
-    data = make_batch(env, BATCH)
+    data = make_batch(env, batch)
     return timed(lambda: agents.update_tensors(*data), updates, repeats)
 
 
@@ -182,17 +185,23 @@ def main(argv: list[str] | None = None) -> dict:
     flops = update_flops(DDPGAgents(ReachEnv(n_agents=2, num_envs=1, seed=0), DDPGSettings(batch_size=BATCH)), BATCH)
     rates = {t: matmul_rate(t) for t in (1, 2)}
     floors = {t: flops / rates[t] * 1e3 for t in (1, 2)}
+    # batch 1: every call of the update with next to no arithmetic, i.e. what its ~100 calls cost by themselves
+    with torch_threads(2):
+        calls_ms = fused_cell(2, "iddpg", "critic_first", "fused", updates * 5, repeats, batch=1)["ms_median"]
     summary = {"target_ms": TARGET_MS, "default_ms_median": default["ms_median"],
                "two_threads_ms_median": two["ms_median"],
                "meets_target": min(default["ms_median"], two["ms_median"]) <= TARGET_MS,
                "speedup_vs_ddpgloss": reference["ms_median"] / default["ms_median"],
                "update_matmul_mflop": flops / 1e6, "matmul_gflops": {str(t): r / 1e9 for t, r in rates.items()},
-               "matmul_floor_ms": {str(t): f for t, f in floors.items()}}
+               "matmul_floor_ms": {str(t): f for t, f in floors.items()}, "calls_floor_ms": calls_ms,
+               "floor_two_threads_ms": calls_ms + floors[2]}
     print(f"two agents, iddpg, critic_first: {default['ms_median']:.2f} ms per update on 1 thread, "
           f"{two['ms_median']:.2f} ms on 2 (target <= {TARGET_MS} ms); {summary['speedup_vs_ddpgloss']:.1f}x the "
           f"DDPGLoss update on this machine")
     print(f"matmul floor: {flops / 1e6:.0f} MFLOP per update at {rates[1] / 1e9:.1f} GFLOP/s (1 thread) = "
           f"{floors[1]:.2f} ms, at {rates[2] / 1e9:.1f} GFLOP/s (2 threads) = {floors[2]:.2f} ms")
+    print(f"calls floor: the same update at batch 1 (its calls, next to no arithmetic) takes {calls_ms:.2f} ms; "
+          f"calls + matmuls on 2 threads = {calls_ms + floors[2]:.2f} ms, before any elementwise work")
     result = {"batch_size": BATCH, "threads": 1, "machine": platform.processor() or platform.machine(),
               "torch": torch.__version__, "rows": rows, "summary": summary}
     args.out.parent.mkdir(parents=True, exist_ok=True)
