@@ -4,6 +4,10 @@ import re
 
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite
+from torchrl.envs.utils import RandomPolicy
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import (
@@ -17,6 +21,43 @@ from safe_marl.safety import (
     save_constraint_model,
 )
 from safe_marl.safety.pretrain import _batches, with_post_step_positions
+
+ACTION = ("agents", "action")
+
+
+def collector_transitions(env: ReachEnv, steps: int) -> TensorDict:
+    """The oracle of ``collect_transitions``: TorchRL's collector under a ``RandomPolicy`` uniform in [-1, 1]."""
+    frames = -(-steps // env.num_envs) * env.num_envs
+    shape = env.full_action_spec[ACTION].shape
+    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape), shape=shape[:-1]), shape=env.batch_size)
+    collector = Collector(env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
+                          auto_register_policy_transforms=False)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown(close_env=False)
+    return TensorDict({"state": batch["agents", "state"], "constraint": batch["agents", "constraint"],
+                       "action": batch["agents", "action"].clamp(-1.0, 1.0),
+                       "next_constraint": batch["next", "agents", "constraint"],
+                       "next_state": batch["next", "agents", "state"]}, batch_size=batch.shape)
+
+
+@pytest.mark.parametrize("num_envs, steps, arena", [(1, 700, {}), (20, 6000, {}), (7, 500, {"clip_actions": False}),
+                                                    (3, 400, {"terminate_on": ("boundary", "collision"),
+                                                              "reset_zero_step": True})])
+def test_collect_transitions_equals_torchrl_collector(num_envs, steps, arena):
+    """The lean collection gives TorchRL's collector's data exactly (episodes end and envs reset on the way), and
+    leaves both random streams (torch's global one and the env's) where the collector leaves them."""
+    data = {}
+    for name, collect in (("lean", collect_transitions), ("torchrl", collector_transitions)):
+        torch.manual_seed(5)
+        env = ReachEnv(n_agents=2, num_envs=num_envs, seed=3, max_steps=60, **arena)
+        data[name] = collect(env, steps)
+        data[name + "_rng"] = (torch.get_rng_state(), env._rng.get_state())
+    lean, oracle = data["lean"], data["torchrl"]
+    assert lean.batch_size == oracle.batch_size == torch.Size([-(-steps // num_envs) * num_envs])
+    for key in oracle.keys():
+        assert torch.equal(lean[key], oracle[key]), key
+    assert not lean["state"].is_inference() and (oracle["state"][1:] != oracle["next_state"][:-1]).any()  # resets
+    assert all(torch.equal(a, b) for a, b in zip(data["lean_rng"], data["torchrl_rng"]))
 
 
 def test_headbank_matches_a_plain_loop_over_heads_and_groups():

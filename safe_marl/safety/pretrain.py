@@ -11,9 +11,6 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
-from torchrl.data import Bounded, Composite
-from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
 from safe_marl.envs import ReachEnv
@@ -108,35 +105,40 @@ class PretrainLog:
 
 
 def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
-    """``steps`` uniform-random transitions of ``env`` through a TorchRL collector.
+    """``steps`` uniform-random transitions of ``env``, from a reset, on the lean step path.
+
+    The actions are uniform in ``[-1, 1]`` whatever the env accepts (with ``clip_actions=false`` the action spec
+    is unbounded, and sampling it would draw normals instead of the thesis's uniform random actions), drawn from
+    torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs reset as a collector resets them.
+    The data equal those of TorchRL's collector with that policy (``tests/test_safety_model.py`` holds the two
+    equal) at about a quarter of its per-step cost (0.39 against 1.44 ms at 20 envs, which the code protocol's
+    pre-training steps 300 times per epoch: DESIGN §6 row 11).
 
     Returns:
         TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and
         ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``,
         env-major (each env's steps in time order; one env: plain time order).
     """
-    frames = -(-steps // env.num_envs) * env.num_envs  # the collector needs a multiple of the env batch
-    # Uniform in [-1, 1] whatever the env accepts: with clip_actions=false the action spec is unbounded, and
-    # sampling it would draw normals instead of the thesis's uniform random actions.
-    shape = env.full_action_spec[ACTION].shape
-    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape, device=env.device), shape=shape[:-1]),
-                        shape=env.batch_size)
-    collector = Collector(
-        env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
-        auto_register_policy_transforms=False,
-    )
-    batch = next(iter(collector)).reshape(-1)
-    collector.shutdown(close_env=False)
-    return TensorDict(
-        {
-            "state": batch["agents", "state"],
-            "constraint": batch["agents", "constraint"],
-            "action": batch["agents", "action"].clamp(-1.0, 1.0),
-            "next_constraint": batch["next", "agents", "constraint"],
-            "next_state": batch["next", "agents", "state"],
-        },
-        batch_size=batch.shape,
-    )
+    from safe_marl.training.loop import StepPath  # imported here: safe_marl.training imports this package
+
+    path = StepPath(env, _no_policy)
+    # TorchRL's collector runs its policy once when it is built (to learn its output keys), which draws one
+    # action; so does this, so that the data equal the collector's, and every earlier run's
+    torch.rand(env.num_envs, env.n_agents, 2)
+    path.reset()
+    columns = {"state": [], "constraint": [], "action": [], "next_constraint": [], "next_state": []}
+    for _ in range(-(-steps // env.num_envs)):
+        step = path.step(random=True, explore=False)
+        for name, values in columns.items():
+            values.append(getattr(step, name))
+    # stacked outside inference mode: plain tensors, which the pre-training's autograd may save
+    data = {name: torch.stack(values, dim=1).flatten(0, 1) for name, values in columns.items()}
+    data["action"] = data["action"].clamp(-1.0, 1.0)
+    return TensorDict(data, batch_size=data["state"].shape[:1])
+
+
+def _no_policy(observation: torch.Tensor) -> torch.Tensor:
+    raise AssertionError("collect_transitions steps uniform random actions only")
 
 
 def signal_errors(model: ConstraintModel, data: TensorDict) -> torch.Tensor:

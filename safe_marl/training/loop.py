@@ -63,6 +63,7 @@ class Step:
     agent_done: Tensor
     infeasible: Tensor | None
     next_constraint: Tensor | None = None  # (B, N, K) signals after the step (before any reset)
+    next_state: Tensor | None = None  # (B, N, 4) states after the step (before any reset)
 
 
 def actor_of(agents) -> Callable[[Tensor], Tensor]:
@@ -208,7 +209,8 @@ class StepPath:
             self._cut.masked_fill_(done.squeeze(-1), _NEVER)
             self._staggering = bool((self._cut < _NEVER).any())
         step = Step(obs, self.state, self.constraint, mu, action, agents["reward"], agents["cost"], next_obs,
-                    terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"])
+                    terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"],
+                    agents["state"])
         self.observation, self.state, self.constraint = next_obs, agents["state"], agents["constraint"]
         if done.any():
             self._reset_done(done)
