@@ -81,13 +81,16 @@ class DDPGAgents:
             modules.append(DirectStart(self.start.random, layer_keys, low=self.start.low, high=self.start.high))
         return TensorDictSequential(*modules)
 
-    @torch.no_grad()
     def act(self, observation: Tensor) -> Tensor:
         """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient.
 
         The actor's forward on the parameter list kept at construction (the same tensors), without the module's
-        per-call attribute lookups.
+        per-call attribute lookups, and without a ``no_grad`` context where gradients are off already (the step
+        path runs in inference mode): entering one costs ~10 us here, a fifth of the forward at one env.
         """
+        if torch.is_grad_enabled():
+            with torch.no_grad():
+                return self.act(observation)
         out = actor_forward(self._actor_params, to_agent_major(observation))
         return from_agent_major(out, observation.shape[:-2])
 

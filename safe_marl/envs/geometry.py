@@ -115,8 +115,8 @@ class ArenaGeometry:
 
     def reward(self, pos: Tensor, target: Tensor) -> Tensor:
         """Thesis reward ``max(1 - 10 ||x_i - x_T||^2, 0)``: ``(B, N, 2)``, target ``(B, N, 2)`` -> ``(B, N, 1)``."""
-        sq = (pos - target).square_()
-        return (self._one - (sq[..., :1] + sq[..., 1:]) * self._ten).clamp_min_(0.0)
+        # the sum of the two squares, in one call (bitwise the sum of the two slices)
+        return (self._one - (pos - target).square_().sum(-1, keepdim=True) * self._ten).clamp_min_(0.0)
 
     def overlapping(self, pos: Tensor) -> Tensor:
         """Whether two axis-aligned cubes of side ``agent_size`` overlap: ``(B, N, 2)`` -> ``(B,)`` bool."""

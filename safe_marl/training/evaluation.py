@@ -29,8 +29,8 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
     env.set_seed(seed)
     path.reset()
     tracker = EpisodeTracker(B, N, env.device, track_extra=True)
-    returns, lengths, abs_means = [], [], []
-    norm, violating, failures = torch.zeros(N), torch.zeros(()), torch.zeros((), dtype=torch.long)
+    returns, lengths, abs_means, costs, terminations = [], [], [], [], []
+    norm = torch.zeros(N)
     T = -(-steps // B)
     for _ in range(T):
         step = path.step(random=False, explore=False)
@@ -38,9 +38,8 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
                                            step.action.abs().mean(-1))
         if length.numel():
             returns.append(r), lengths.append(length), abs_means.append(abs_mean)
-        norm += step.action.norm(dim=-1).sum(0)
-        violating += (step.cost > 0).sum()
-        failures += step.terminated.sum()
+        norm += step.action.norm(dim=-1).sum(0)  # a float sum: added step by step, so its rounding stays as it was
+        costs.append(step.cost), terminations.append(step.terminated)  # counted once at the end (exact integers)
     out: dict[str, float] = {}
     if lengths:
         returns, lengths, abs_means = torch.cat(returns), torch.cat(lengths), torch.cat(abs_means)
@@ -55,6 +54,6 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
             stacklevel=2,
         )
     out.update({f"eval/action_magnitude/agent_{i}": (norm[i] / (T * B)).item() for i in range(N)})
-    out["eval/violations"] = violating.item() / (T * B)
-    out["eval/failures"] = float(failures.item())
+    out["eval/violations"] = int((torch.cat(costs) > 0).sum()) / (T * B)
+    out["eval/failures"] = float(torch.cat(terminations).sum())
     return out
