@@ -127,7 +127,8 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
 
 
 def draws_table(rows: list[dict]) -> str:
-    lines = ["generator calls alone (torch backend): the step's noise, and a full reset's draws on the steps that reset"]
+    lines = ["generator calls alone (torch backend): the step's noise, and a full reset's draws on the steps that "
+             "reset"]
     for r in rows:
         d = r.get("draws")
         if d:
