@@ -131,6 +131,25 @@ def test_replay_ring_wraps_and_restores_exactly():
     assert torch.equal(a["next_observation"], copy.sample(8)["next_observation"])
 
 
+@pytest.mark.parametrize("replay", ["shared", "per_agent"])
+def test_replay_sample_is_one_gather_per_field_of_the_same_draw(replay):
+    """The side-by-side storage samples what a gather of each field at the same random indices gives."""
+    torch.manual_seed(0)
+    buf = ReplayBuffer(50, 2, 3, replay=replay)
+    for b in (20, 20, 17):  # the third write wraps
+        buf.extend(torch.randn(b, 2, 3), torch.randn(b, 2, 2), torch.randn(b, 2, 1), torch.randn(b, 2, 3),
+                   torch.rand(b, 2, 1) < 0.3, torch.rand(b, 2, 1) < 0.5)
+    torch.manual_seed(1)
+    batch = buf.sample(64)
+    torch.manual_seed(1)
+    shape = (64,) if replay == "shared" else (64, 2)
+    index = torch.randint(0, len(buf), shape)
+    for name, field in buf.data.items():
+        expected = field[index] if replay == "shared" else field[index, torch.arange(2)]
+        assert batch[name].dtype == field.dtype and torch.equal(batch[name], expected), name
+    assert set(batch) == {"observation", "action", "reward", "next_observation", "terminated", "done"}
+
+
 def test_per_agent_replay_draws_independent_transitions_per_agent():
     buf = ReplayBuffer(100, 2, 3, replay="per_agent")
     x = torch.arange(100, dtype=torch.float32).view(100, 1, 1).expand(100, 2, 3)

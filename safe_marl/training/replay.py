@@ -15,8 +15,10 @@ FIELDS = ("observation", "action", "reward", "next_observation", "terminated", "
 class ReplayBuffer:
     """Transitions ``(o, a, r, o', terminated, done)`` of ``N`` agents in a ring of ``capacity`` slots.
 
-    Each field is one tensor ``(capacity, N, ...)`` allocated up front (the pages are touched only as they fill),
-    so a write is one indexed copy per field and a sample one gather per field.
+    The float fields lie side by side in one tensor ``(capacity, N, 2 D + act_dim + 1)`` and the two flags in one
+    bool tensor ``(capacity, N, 2)``, allocated up front (the pages are touched only as they fill); ``data`` holds
+    each field as a view of them. A write is one copy per storage and a sample one gather per storage: a sampled
+    transition is one run of memory instead of six (a 256-row sample takes 46-60 us here, six gathers 85-165 us).
 
     ``replay="shared"`` draws one index per batch row for all agents (``torch.randint(len, (batch,))`` on torch's
     global RNG, the draw of TorchRL's ``RandomSampler``); ``"per_agent"`` draws independent indices per agent
@@ -38,11 +40,11 @@ class ReplayBuffer:
         if replay not in REPLAY:
             raise ValueError(f"unknown algo.replay {replay!r}; allowed: {', '.join(map(repr, REPLAY))}")
         self.capacity, self.n_agents, self.replay = capacity, n_agents, replay
-        shapes = {"observation": (obs_dim,), "action": (act_dim,), "reward": (1,), "next_observation": (obs_dim,),
-                  "terminated": (1,), "done": (1,)}
-        self.data = {k: torch.empty(capacity, n_agents, *shape, device=device,
-                                    dtype=torch.bool if k in ("terminated", "done") else torch.float32)
-                     for k, shape in shapes.items()}
+        widths = {"observation": obs_dim, "action": act_dim, "reward": 1, "next_observation": obs_dim}
+        self._floats = torch.empty(capacity, n_agents, sum(widths.values()), device=device)
+        self._flags = torch.empty(capacity, n_agents, 2, dtype=torch.bool, device=device)
+        self._widths = list(widths.values())
+        self.data = dict(zip(FIELDS, (*self._floats.split(self._widths, dim=-1), *self._flags.split(1, dim=-1))))
         self.cursor, self.size = 0, 0
         self._agent = torch.arange(n_agents, device=device)
 
@@ -59,13 +61,12 @@ class ReplayBuffer:
             self.cursor, self.size = (self.cursor + skip) % self.capacity, min(self.size + skip, self.capacity)
         b = values[0].shape[0]
         end = self.cursor + b
-        if end <= self.capacity:  # the common case: one contiguous slice per field
-            for k, v in zip(FIELDS, values):
-                self.data[k][self.cursor:end] = v
+        rows = (torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1))
+        if end <= self.capacity:  # the common case: one contiguous slice per storage
+            self._floats[self.cursor:end], self._flags[self.cursor:end] = rows
         else:
             index = torch.arange(self.cursor, end, device=observation.device) % self.capacity
-            for k, v in zip(FIELDS, values):
-                self.data[k][index] = v
+            self._floats[index], self._flags[index] = rows
         self.cursor = end % self.capacity
         self.size = min(self.size + b, self.capacity)
 
@@ -75,9 +76,13 @@ class ReplayBuffer:
             raise RuntimeError("cannot sample from an empty replay buffer")
         if self.replay == "shared":
             index = torch.randint(0, self.size, (batch_size,), device=self._agent.device)
-            return {k: v[index] for k, v in self.data.items()}
-        index = torch.randint(0, self.size, (batch_size, self.n_agents), device=self._agent.device)
-        return {k: v[index, self._agent] for k, v in self.data.items()}
+            floats, flags = self._floats.index_select(0, index), self._flags.index_select(0, index)
+        else:
+            index = torch.randint(0, self.size, (batch_size, self.n_agents), device=self._agent.device)
+            floats, flags = self._floats[index, self._agent], self._flags[index, self._agent]
+        # split_with_sizes: the views of split() without its Python wrapper (~5 us less per call)
+        fields = (*floats.split_with_sizes(self._widths, dim=-1), *flags.split_with_sizes([1, 1], dim=-1))
+        return dict(zip(FIELDS, fields))
 
     # --------------------------------------------------------------------------------------------- checkpoints
     def content(self) -> TensorDict | None:
