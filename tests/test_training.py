@@ -13,8 +13,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from safe_marl.algorithms import DDPGSettings
-from safe_marl.training import LOGGERS, make_logger, read_metrics
+from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.envs import ReachEnv
+from safe_marl.training import LOGGERS, MetricsSink, Trainer, TrainSettings, make_logger, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -203,11 +204,39 @@ def test_unwritable_output_dir(kind, tmp_path):
 def test_multisync_collector_runs(tmp_path):
     final, trainer, records = tiny_run(tmp_path, "collector=multisync", "collector.workers=2", "env.num_envs=2")
     assert trainer.counters["frames"] >= 400 and "eval/episode_length" in set().union(*records)
-    # the workers act with the learner's current weights (synced after updates), not with stale copies
-    batch = trainer.last_batch
-    with torch.no_grad():
-        local = trainer.agents.actor(batch.clone())["agents", "action"]
-    assert (batch["agents", "action"] - local).abs().max() < 0.1
+    assert trainer.counters["updates"] > 0 and trainer.last_batch.batch_size == (4,)
+
+
+def test_multisync_workers_act_with_the_synced_weights(tmp_path):
+    """After a weight sync the workers' next batch comes from the learner's current actor, not a stale copy.
+
+    (Comparing the last batch of a run with the final actor is not a test of this: that batch was collected before
+    the last iteration's updates, which can move the actor by more than any fixed tolerance.)
+    """
+    torch.manual_seed(0)
+    env, eval_env = ReachEnv(2, 2, seed=0), ReachEnv(2, 1, seed=1)
+    agents = DDPGAgents(env, DDPGSettings(noise_std=0.0))
+    trainer = Trainer(env, eval_env, agents, None, TrainSettings(epochs=1, steps_per_epoch=40, eval_steps=10,
+                                                                 eval_envs=1), tmp_path, MetricsSink(tmp_path, None),
+                      collector="multisync", workers=2, progress=False)
+
+    def gap() -> float:  # the last batch's actions against the local actor's on the same observations
+        batch = trainer.last_batch
+        with torch.no_grad():
+            local = agents.actor(batch.clone())["agents", "action"]
+        return float((batch["agents", "action"] - local).abs().max())
+
+    try:
+        trainer.path.step(random=False)
+        assert gap() < 1e-5
+        with torch.no_grad():
+            agents.actor.module.layers[-1].bias.add_(0.7)  # as an update would: in place, in the flat buffer
+        assert gap() > 0.1  # the batch came from the old weights
+        trainer.collector.update_policy_weights_()
+        trainer.path.step(random=False)
+        assert gap() < 1e-5
+    finally:
+        trainer.collector.shutdown()
 
 
 def test_multirun_with_joblib_launcher(tmp_path):
