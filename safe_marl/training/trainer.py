@@ -154,7 +154,7 @@ class Trainer:
     def _record(self, step: Step, returns, lengths, losses) -> None:
         w = self._window  # references only: the reductions run once per record in _flush
         w["cost"].append(step.cost)
-        w["depth"].append(step.next_constraint.amax(-1))  # deepest signal per agent-step, (B, N)
+        w["signals"].append(step.next_constraint)  # (B, N, K); its deepest signal per agent-step is taken in _flush
         w["terminated"].append(step.terminated)
         if lengths.numel():
             w["returns"].append(returns)
@@ -174,7 +174,7 @@ class Trainer:
         violating = int((cost > 0).sum())
         self.counters["violations"] += violating
         self.counters["failures"] += int(torch.cat(w["terminated"]).sum())
-        depth = torch.cat(w["depth"])
+        depth = torch.cat(w["signals"]).amax(-1)  # deepest signal per agent-step (a max: exact in any order)
         self.counters["deep_violations"] += int((depth > VIOLATION_DEPTH).sum())
         self.counters["depth_max"] = max(self.counters["depth_max"], float(depth.max()))
         out = {"train/violations": violating / frames, "train/violations_cumulative": self.counters["violations"],
