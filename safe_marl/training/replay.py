@@ -17,8 +17,9 @@ class ReplayBuffer:
 
     The float fields lie side by side in one tensor ``(capacity, N, 2 D + act_dim + 1)`` and the two flags in one
     bool tensor ``(capacity, N, 2)``, allocated up front (the pages are touched only as they fill); ``data`` holds
-    each field as a view of them. A write is one copy per storage and a sample one gather per storage: a sampled
-    transition is one run of memory instead of six (a 256-row sample takes 46-60 us here, six gathers 85-165 us).
+    each field as a view of them. A write is one concatenation into each storage and a sample one gather per
+    storage: a sampled transition is one run of memory instead of six (a 256-row sample takes 46-60 us here, six
+    gathers 85-165 us; a one-env write 20 us, six copies 34 us).
 
     ``replay="shared"`` draws one index per batch row for all agents (``torch.randint(len, (batch,))`` on torch's
     global RNG, the draw of TorchRL's ``RandomSampler``); ``"per_agent"`` draws independent indices per agent
@@ -61,12 +62,12 @@ class ReplayBuffer:
             self.cursor, self.size = (self.cursor + skip) % self.capacity, min(self.size + skip, self.capacity)
         b = values[0].shape[0]
         end = self.cursor + b
-        rows = (torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1))
-        if end <= self.capacity:  # the common case: one contiguous slice per storage
-            self._floats[self.cursor:end], self._flags[self.cursor:end] = rows
+        if end <= self.capacity:  # the common case: each storage's rows are one block, concatenated into in place
+            torch.cat(values[:4], dim=-1, out=self._floats[self.cursor:end])
+            torch.cat(values[4:], dim=-1, out=self._flags[self.cursor:end])
         else:
             index = torch.arange(self.cursor, end, device=observation.device) % self.capacity
-            self._floats[index], self._flags[index] = rows
+            self._floats[index], self._flags[index] = torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1)
         self.cursor = end % self.capacity
         self.size = min(self.size + b, self.capacity)
 
