@@ -41,11 +41,10 @@ class ReplayBuffer:
         if replay not in REPLAY:
             raise ValueError(f"unknown algo.replay {replay!r}; allowed: {', '.join(map(repr, REPLAY))}")
         self.capacity, self.n_agents, self.replay = capacity, n_agents, replay
-        widths = {"observation": obs_dim, "action": act_dim, "reward": 1, "next_observation": obs_dim}
-        self._floats = torch.empty(capacity, n_agents, sum(widths.values()), device=device)
+        self._widths = [obs_dim, act_dim, 1, obs_dim]  # the float fields, in FIELDS order
+        self._floats = torch.empty(capacity, n_agents, sum(self._widths), device=device)
         self._flags = torch.empty(capacity, n_agents, 2, dtype=torch.bool, device=device)
-        self._widths = list(widths.values())
-        self.data = dict(zip(FIELDS, (*self._floats.split(self._widths, dim=-1), *self._flags.split(1, dim=-1))))
+        self.data = dict(zip(FIELDS, self._split(self._floats, self._flags)))
         self.cursor, self.size = 0, 0
         self._agent = torch.arange(n_agents, device=device)
 
@@ -81,9 +80,12 @@ class ReplayBuffer:
         else:
             index = torch.randint(0, self.size, (batch_size, self.n_agents), device=self._agent.device)
             floats, flags = self._floats[index, self._agent], self._flags[index, self._agent]
+        return dict(zip(FIELDS, self._split(floats, flags)))
+
+    def _split(self, floats: Tensor, flags: Tensor) -> tuple[Tensor, ...]:
+        """The six fields as views of the two storages (or of rows gathered from them), in FIELDS order."""
         # split_with_sizes: the views of split() without its Python wrapper (~5 us less per call)
-        fields = (*floats.split_with_sizes(self._widths, dim=-1), *flags.split_with_sizes([1, 1], dim=-1))
-        return dict(zip(FIELDS, fields))
+        return (*floats.split_with_sizes(self._widths, dim=-1), *flags.split_with_sizes([1, 1], dim=-1))
 
     # --------------------------------------------------------------------------------------------- checkpoints
     def content(self) -> TensorDict | None:
