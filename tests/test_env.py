@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from safe_marl.envs import ArenaParams, ReachEnv
+from safe_marl.envs.geometry import ArenaGeometry
 
 from arena_helpers import make, scripted_rollout
 
@@ -99,6 +100,33 @@ def test_constraint_values_match_geometry():
     torch.testing.assert_close(obs[1, :4], torch.tensor([0.50, 0.55, 0.0, 0.0]))
     torch.testing.assert_close(obs[1, 4:8], torch.tensor([0.15, 0.95, 0.0, 0.0]))  # first rival: agent 0
     torch.testing.assert_close(obs[1, 8:12], torch.tensor([0.56, 0.20, 0.0, 0.0]))  # then agent 2
+
+
+@pytest.mark.parametrize("n_agents", [1, 2, 3])
+@pytest.mark.parametrize("observe_velocity", [True, False])
+def test_measure_gives_signals_observations_and_states_by_their_definitions(n_agents, observe_velocity):
+    """The one fused product against each quantity written out: signals, cost, boundary, observation, state."""
+    params = ArenaParams(n_agents=n_agents, observe_velocity=observe_velocity)
+    geometry = ArenaGeometry(params)
+    gen = torch.Generator().manual_seed(n_agents)
+    pos = torch.rand(7, n_agents, 2, generator=gen) * 1.2 - 0.1  # some centres outside [0, 1]^2
+    vel, seen = torch.rand(7, n_agents, 2, generator=gen) * 2 - 1, torch.rand(7, n_agents, 2, generator=gen)
+    signals, cost, outside, obs, state = geometry.measure(pos, vel, seen)
+    low, high = params.safe_box
+    for i in range(n_agents):
+        rivals = [r for r in range(n_agents) if r != i]
+        want = [low - pos[:, i, 0], low - pos[:, i, 1], pos[:, i, 0] - high, pos[:, i, 1] - high]
+        for r in rivals:
+            want += [params.separation - (pos[:, i, d] - pos[:, r, d]).abs() for d in range(2)]
+        torch.testing.assert_close(signals[:, i], torch.stack(want, -1), atol=1e-6, rtol=0)
+        own = lambda j: [pos[:, j], vel[:, j]] if observe_velocity else [pos[:, j]]  # noqa: E731
+        row = torch.cat([*own(i), *[x for r in rivals for x in own(r)], seen[:, i]], -1)
+        assert torch.equal(obs[:, i], row)  # a selection: exact
+        assert torch.equal(state[:, i], torch.cat((pos[:, i], vel[:, i]), -1))
+    assert torch.equal(cost.squeeze(-1), (signals > 0).sum(-1).float())
+    assert torch.equal(outside, ((pos < 0) | (pos > 1)).flatten(1).any(-1))
+    assert obs.shape == (7, n_agents, params.obs_dim)
+    assert torch.equal(geometry.signals(pos), signals)
 
 
 def test_reward_absolute_and_delta():

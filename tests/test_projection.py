@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.optimize import linprog, minimize
 
-from safe_marl.safety.projection import ExactProjection, closed_form_correction, exact_correction
+from safe_marl.safety.projection import ExactProjection, _closed_form, closed_form_correction, exact_correction
 
 FAST = settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
 ORACLE = settings(deadline=None, max_examples=40, suppress_health_check=[HealthCheck.too_slow])
@@ -175,6 +175,10 @@ def test_closed_form_is_the_formula_bit_for_bit(dtype):
     bits = torch.int64 if dtype == torch.float64 else torch.int32  # compares the sign of zero too
     for got, want in zip(closed_form_correction(mu, g, c), _closed_form_by_the_formula(mu, g, c)):
         assert got.dtype == want.dtype and torch.equal(got.view(-1).view(bits), want.view(-1).view(bits))
+    # without multipliers (the lean step path drops them) the action is the same bits, and no multiplier is made
+    action, multiplier = _closed_form(mu, g, c, multipliers=False)
+    want = _closed_form_by_the_formula(mu, g, c)[0]
+    assert multiplier is None and torch.equal(action.view(-1).view(bits), want.view(-1).view(bits))
 
 
 # ----------------------------------------------------------------------------- exact solver

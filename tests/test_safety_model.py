@@ -74,6 +74,27 @@ def test_headbank_matches_a_plain_loop_over_heads_and_groups():
             torch.testing.assert_close(out[g, :, h], x)
 
 
+def test_headbank_inference_cache_follows_every_parameter_change():
+    """Without gradients the bank reuses its block matrices; an optimiser step, a load or a dtype move must show."""
+    bank = HeadBank(n_heads=4, in_dim=3, out_dim=2, hidden=(6,))
+    z = torch.randn(1, 9, 3)
+    fresh = lambda: bank(z.to(bank.weights[0].dtype))  # noqa: E731  (with gradients: no cache)
+    with torch.no_grad():
+        assert torch.equal(bank(z), fresh()) and torch.equal(bank(z), fresh())  # the second call is the cached one
+        before = bank(z).clone()
+        optimiser = torch.optim.SGD(bank.parameters(), lr=0.1)
+    bank(z).square().sum().backward()
+    optimiser.step()  # in place: bumps the versions
+    with torch.no_grad():
+        stepped = bank(z)
+        assert not torch.equal(stepped, before) and torch.equal(stepped, fresh())
+        bank.load_state_dict(HeadBank(n_heads=4, in_dim=3, out_dim=2, hidden=(6,)).state_dict())
+        loaded = bank(z)
+        assert not torch.equal(loaded, stepped) and torch.equal(loaded, fresh())
+        bank.double()
+        assert bank(z.double()).dtype == torch.float64 and torch.equal(bank(z.double()), fresh())
+
+
 def test_last_layer_initialised_small():
     bank = HeadBank(6, 4, 2)
     assert bank.weights[-1].abs().max() <= 3e-3 and bank.biases[-1].abs().max() <= 3e-3

@@ -61,7 +61,6 @@ class ArenaGeometry:
                     lin[2 * i + d, 0, c], lin[2 * r + d, 0, c] = -1.0, 1.0
                     lin[2 * i + d, 1, c], lin[2 * r + d, 1, c] = 1.0, -1.0
                     lin[one, :, c] = params.separation
-        self._signal_maps = lin.to(torch.float32).to(device).unbind(1)
         # Counts of positive columns: each agent's K signals, then all boundary columns: (N K + 4N, N + 1).
         self._count_map = torch.block_diag(*[torch.ones(k, 1)] * n, torch.ones(4 * n, 1)).to(device)
         # Pairwise per-axis differences x_i - x_r for every (agent, rival) slot: (2N, 2 N (N-1)).
@@ -81,37 +80,50 @@ class ArenaGeometry:
                 obs_cols += seen(r)
             obs_cols += own(i, 4 * n)
             state_cols += own(i, 0) + own(i, 2 * n)
-        select = lambda cols: torch.eye(6 * n)[:, cols].contiguous().to(device)  # noqa: E731
-        self._obs_map, self._state_map = select(obs_cols), select(state_cols)
+        select = lambda cols: torch.eye(6 * n)[:, cols]  # noqa: E731
+        # One map for everything a step reports, applied to [x (2N) | 1 | v (2N) | seen target (2N)]: the signal
+        # columns of both maps (on the rows of x and 1, which come first, so each column sums the same terms in
+        # the same order as on [x, 1] alone: bitwise the same), then the observation and state selections.
+        width = lin.shape[2]
+        fused = torch.zeros(6 * n + 1, 2 * width + len(obs_cols) + len(state_cols), dtype=torch.float32)
+        fused[: 2 * n + 1, :width], fused[: 2 * n + 1, width: 2 * width] = lin[:, 0], lin[:, 1]
+        data_rows = [*range(2 * n), *range(2 * n + 1, 6 * n + 1)]  # the rows of x, v and seen (row 2N holds the 1)
+        fused[data_rows, 2 * width:] = torch.cat((select(obs_cols), select(state_cols)), 1)
+        self._fused_map = fused.to(device)
+        self._widths = (width, width, len(obs_cols), len(state_cols))
         # A Python number in an op is wrapped into a new tensor on every call (~5 us at these sizes); a 0-dim
         # float32 tensor is the same operand (the kernels read either as one float32 scalar), made once.
         self._one, self._ten, self._zero = (torch.tensor(v, device=device) for v in (1.0, 10.0, 0.0))
         self._ones_column: dict[int, Tensor] = {}  # (B, 1) ones per batch size, the constant column of evaluate
 
-    def evaluate(self, pos: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Signals, cost and boundary failure of a state in one pass.
+    def measure(self, pos: Tensor, vel: Tensor, target_seen: Tensor) -> tuple[Tensor, ...]:
+        """Everything a state yields, in one matmul: signals, cost, boundary failure, observations and states.
 
         Args:
-            pos: agent centres ``(B, N, 2)``.
+            pos, vel, target_seen: agent centres, velocities and the target as each agent sees it, ``(B, N, 2)``.
 
         Returns:
             signals ``c_k(s)`` ``(B, N, K)``; cost, the number of violated signals (``c_k > 0``) per agent,
-            ``(B, N, 1)`` float; whether any centre left ``[0, 1]^2``, ``(B,)`` bool.
+            ``(B, N, 1)`` float; whether any centre left ``[0, 1]^2``, ``(B,)`` bool; observations
+            ``(x_i, v_i, (x_r, v_r) for each rival, noisy x_T)`` ``(B, N, obs_dim)`` (``(x_i, x_r for each rival,
+            noisy x_T)`` with ``observe_velocity=False``) and states ``(x_i, v_i)`` ``(B, N, 4)``. Observations and
+            states are views of one product (row stride wider than a row).
         """
         b, n, _ = pos.shape
         k = self.params.n_signals
         ones = self._ones_column.get(b)
         if ones is None or ones.dtype != pos.dtype or ones.device != pos.device:
             ones = self._ones_column[b] = pos.new_ones(b, 1)
-        flat = torch.cat((pos.reshape(b, 2 * n), ones), dim=1)
-        low, high = self._signal_maps
-        columns = torch.minimum(flat @ low, flat @ high)  # (B, N K + 4N)
+        flat = torch.cat((pos.reshape(b, 2 * n), ones, vel.reshape(b, 2 * n), target_seen.reshape(b, 2 * n)), dim=1)
+        low, high, obs, state = (flat @ self._fused_map).split_with_sizes(self._widths, dim=1)
+        columns = torch.minimum(low, high)  # (B, N K + 4N)
         counts = torch.sign(columns).clamp_min_(0.0) @ self._count_map  # (B, N + 1)
-        return columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > self._zero
+        return (columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > self._zero,
+                obs.view(b, n, -1), state.view(b, n, 4))
 
     def signals(self, pos: Tensor) -> Tensor:
         """Safety signals ``c_k(s) <= 0``: positions ``(B, N, 2)`` -> ``(B, N, K)``."""
-        return self.evaluate(pos)[0]
+        return self.measure(pos, torch.zeros_like(pos), torch.zeros_like(pos))[0]
 
     def reward(self, pos: Tensor, target: Tensor) -> Tensor:
         """Thesis reward ``max(1 - 10 ||x_i - x_T||^2, 0)``: ``(B, N, 2)``, target ``(B, N, 2)`` -> ``(B, N, 1)``."""
@@ -125,23 +137,6 @@ class ArenaGeometry:
             return torch.zeros(b, dtype=torch.bool, device=pos.device)
         gap = (pos.reshape(b, 2 * n) @ self._diff_map).abs_().view(b, -1, 2)
         return gap.amax(-1).amin(-1) < self.params.agent_size
-
-    def observe(self, pos: Tensor, vel: Tensor, target_seen: Tensor) -> tuple[Tensor, Tensor]:
-        """Observations ``(x_i, v_i, (x_r, v_r) for each rival, noisy x_T)`` and states ``(x_i, v_i)``.
-
-        With ``observe_velocity=False`` the observations are ``(x_i, x_r for each rival, noisy x_T)``.
-
-        Args:
-            pos, vel, target_seen: ``(B, N, 2)`` each (the target as each agent sees it).
-
-        Returns:
-            ``(B, N, obs_dim)`` (``4 + 4 (N - 1) + 2`` or ``2 + 2 (N - 1) + 2``) and ``(B, N, 4)``.
-        """
-        b, n, _ = pos.shape
-        flat = torch.cat((pos.reshape(b, -1), vel.reshape(b, -1), target_seen.reshape(b, -1)), dim=1)
-        obs = (flat @ self._obs_map).view(b, n, -1)
-        state = (flat @ self._state_map).view(b, n, 4)
-        return obs, state
 
 
 def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:

@@ -147,6 +147,7 @@ class ReachEnv(FastStepMixin, EnvBase):
             torch.tensor(int(v), device=device)
             for v in (1, params.max_steps, params.respawn_every, params.respawn_window))
         self._failures = tuple(f in params.terminate_on for f in ("boundary", "collision", "constraint"))
+        self._clip = params.clip_actions
         self._delta_reward, self._respawn_each = params.reward == "delta", params.respawn == "every"
         self._s = _ArenaState(B, N, device)
         self._arena: ArenaBackend
@@ -280,7 +281,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         target_new = target_new if given_target is None else given_target
         target_new = target_new.unsqueeze(1).expand(B, N, 2)
         m3 = mask.view(B, 1, 1)
-        s.pos = self._arena.place_agents(torch.where(m3, spawn, s.pos).to(dev), mask)
+        s.pos = self._arena.place_agents(torch.where(m3, spawn, s.pos), mask)
         s.vel = s.vel.masked_fill(m3, 0.0)
         s.target = torch.where(m3, target_new, s.target)
         self._arena.place_target(s.target[:, 0], mask)
@@ -292,7 +293,8 @@ class ReachEnv(FastStepMixin, EnvBase):
             s.seen = torch.where(m3, s.target + std * noise, s.seen)
         s.steps = s.steps.masked_fill(mask, 0)
         no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        return self._output(self._geometry.signals(s.pos), no, no, None, None)
+        constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
+        return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._pack(*self._step_tensors(tensordict.get(ACTION, None)))
@@ -303,35 +305,21 @@ class ReachEnv(FastStepMixin, EnvBase):
         The agent entries are the ``("agents", ...)`` keys of :meth:`_step`'s output, the flags its root
         ``(B, 1)`` ones; for callers that read tensors (the lean step path) and need no TensorDict.
         """
-        params, dev, geometry, s = self.params, self.device, self._geometry, self._s
+        s = self._s
         # Every check runs before the state changes, so a bad action leaves the env as it was.
         if action is None or action.shape != self._action_shape or action.dtype != torch.float32:
             self._raise_bad_action(action)
         if not all_finite(action):
             self._raise_non_finite(action)
         # The clone keeps the stored velocity apart from a buffer the caller may overwrite in place.
-        vel = action.clamp(-1.0, 1.0) if params.clip_actions else action.clone()
-        before = s.pos
-        pos = self._arena.move_agents(before + vel * self._dt).to(dev)
-        reward = geometry.reward(pos, s.target)
+        vel = action.clamp(-1.0, 1.0) if self._clip else action.clone()
+        before, target, geometry = s.pos, s.target, self._geometry
+        pos = self._arena.move_agents(before + vel * self._dt)  # on the CPU for PyBullet, the env's device
+        reward = geometry.reward(pos, target)
         if self._delta_reward:
-            reward = reward - geometry.reward(before, s.target)
-        constraint, cost, outside = geometry.evaluate(pos)
-        boundary, collision, violation = self._failures
-        failures = []
-        if boundary:
-            failures.append(outside)
-        if collision:
-            failures.append(self._arena.overlapping(pos).to(dev))
-        if violation:
-            failures.append(cost.view(self.num_envs, -1).amax(-1) > 0)
-        failed = failures[0] if failures else torch.zeros(self.num_envs, dtype=torch.bool, device=dev)
-        for failure in failures[1:]:
-            failed = failed | failure
+            reward = reward - geometry.reward(before, target)
         s.pos, s.vel = pos, vel
         s.steps = s.steps + self._one_step
-        terminated = failed.unsqueeze(-1)
-        truncated = (s.steps >= self._max_steps).unsqueeze(-1) & ~terminated
 
         # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
         # step whose pre-step count t has t mod respawn_every < respawn_window.
@@ -340,12 +328,26 @@ class ReachEnv(FastStepMixin, EnvBase):
         else:
             respawn = (s.steps - self._one_step) % self._respawn_every < self._respawn_window
         if respawn.any():
-            fresh = geo.sample_target(self.num_envs, params, self._rng, dev).unsqueeze(1)
+            fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device).unsqueeze(1)
             s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
             self._arena.place_target(s.target[:, 0], respawn)
-        noise = torch.randn(s.target.shape, generator=self._rng, device=dev)
+        noise = torch.randn(s.target.shape, generator=self._rng, device=self.device)
         s.seen = s.target + noise * self._noise_std
-        return self._outputs(constraint, terminated, truncated, reward, cost)
+
+        constraint, cost, outside, observation, state = geometry.measure(pos, vel, s.seen)
+        boundary, collision, violation = self._failures
+        failed = outside if boundary else None
+        if collision:
+            overlap = self._arena.overlapping(pos)
+            failed = overlap if failed is None else failed | overlap
+        if violation:
+            broken = cost.view(self.num_envs, -1).amax(-1) > 0
+            failed = broken if failed is None else failed | broken
+        if failed is None:
+            failed = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        terminated = failed.unsqueeze(-1)
+        truncated = (s.steps >= self._max_steps).unsqueeze(-1) > terminated  # and not terminated (bools)
+        return self._outputs(constraint, observation, state, terminated, truncated, reward, cost)
 
     def _raise_bad_action(self, action) -> None:
         expected = f"a float32 tensor of shape {list(self._action_shape)} (num_envs, n_agents, 2)"
@@ -365,17 +367,12 @@ class ReachEnv(FastStepMixin, EnvBase):
             f"actions must be finite ({rule})"
         )
 
-    def _output(
-        self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None
-    ) -> TensorDictBase:
-        return self._pack(*self._outputs(constraint, terminated, truncated, reward, cost))
-
     def _outputs(
-        self, constraint: Tensor, terminated: Tensor, truncated: Tensor, reward: Tensor | None, cost: Tensor | None
+        self, constraint: Tensor, observation: Tensor, state: Tensor, terminated: Tensor, truncated: Tensor,
+        reward: Tensor | None, cost: Tensor | None,
     ) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
         """The output entries as tensors: agent entries ``(B, N, ...)``, then done, terminated, truncated ``(B, 1)``."""
-        B, N, s = self.num_envs, self.n_agents, self._s
-        observation, state = self._geometry.observe(s.pos, s.vel, s.seen)
+        B, N = self.num_envs, self.n_agents
         done = terminated | truncated
         agents = {
             "observation": observation,

@@ -138,13 +138,15 @@ class JointSafetyLayer(TensorDictModuleBase):
         c = constraint.reshape(p, -1).T.index_select(0, self.keep)  # (m, P)
         return big, c
 
-    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True, multipliers: bool = True
                 ) -> tuple[Tensor, Tensor, Tensor]:
         """The batched correction behind :meth:`forward`.
 
         Args:
             mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
             check: raise on non-finite inputs (``False``: as :meth:`SafetyLayer.correct`).
+            multipliers: accepted for :meth:`SafetyLayer.correct`'s signature; the joint solver's multipliers
+                come with its solution, so they are returned either way.
 
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.

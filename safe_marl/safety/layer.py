@@ -70,38 +70,42 @@ class SafetyLayer(TensorDictModuleBase):
             (AGENTS, "safety", "multiplier"), (AGENTS, "safety", "correction"), (AGENTS, "safety", "infeasible"),
         ]
 
-    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True
-                ) -> tuple[Tensor, Tensor, Tensor]:
+    def correct(self, mu: Tensor, state: Tensor, constraint: Tensor, check: bool = True, multipliers: bool = True
+                ) -> tuple[Tensor, Tensor | None, Tensor]:
         """The batched correction behind :meth:`forward`.
 
         Args:
             mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
             check: raise on non-finite inputs; ``False`` skips the check for callers whose inputs are an env's
                 outputs and whose env checks the corrected action (the lean step path).
+            multipliers: ``False`` returns ``None`` for the multipliers of the closed form (for callers that
+                drop them; the exact solver's come with its solution anyway).
 
         Returns:
             actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
         """
         if check:
             check_inputs(mu, state, constraint)
+        model = self._modules["model"]  # Module.__getattr__ costs ~2 us a lookup here
         if torch.is_grad_enabled():
             with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
-                g, g_rival = self.model(state)
+                g, g_rival = model(state)
         else:  # already without gradients (the lean step path runs in inference mode)
-            g, g_rival = self.model(state)
+            g, g_rival = model(state)
         action = mu
         rounds = self.iterations if g_rival is not None else 1
         for _ in range(rounds):
             c = constraint
             if g_rival is not None:
-                rivals = self.model.rival_actions(action.clamp(self.low, self.high))
+                rivals = model.rival_actions(action.clamp(self.low, self.high))
                 c = c + (g_rival @ rivals.unsqueeze(-1)).squeeze(-1)
-            action, multiplier, infeasible = self._solve(mu, g, c)
+            action, multiplier, infeasible = self._solve(mu, g, c, multipliers)
         return action, multiplier, infeasible
 
-    def _solve(self, mu: Tensor, g: Tensor, c: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _solve(self, mu: Tensor, g: Tensor, c: Tensor, multipliers: bool = True
+               ) -> tuple[Tensor, Tensor | None, Tensor]:
         if self.solver == "closed_form":
-            action, multiplier = _closed_form(mu, g, c)  # the inputs are checked above
+            action, multiplier = _closed_form(mu, g, c, multipliers=multipliers)  # the inputs are checked above
             return action.clamp(self.low, self.high), multiplier, c.new_zeros(c.shape[:-1], dtype=torch.bool)
         result = _exact(mu, g, c, low=self.low, high=self.high)
         return result.action, result.multiplier, ~result.feasible

@@ -90,26 +90,32 @@ class HeadBank(nn.Module):
         Returns:
             ``(G, M, H, out_dim)``.
         """
+        return self.flat(z).view(z.shape[0], z.shape[1], self.n_heads, -1)
+
+    def flat(self, z: Tensor) -> Tensor:
+        """:meth:`forward` with the heads' outputs side by side: ``(G, M, in_dim) -> (G, M, H out_dim)``."""
         (weight, bias), *rest = self._matrices()
         x = torch.bmm(z, weight).add_(bias)
         for weight, bias in rest:
             x = torch.bmm(torch.relu_(x), weight).add_(bias)
-        return x.view(z.shape[0], z.shape[1], self.n_heads, -1)
+        return x
 
     def _matrices(self) -> list[tuple[Tensor, Tensor]]:
         """Each layer as one ``(G, in, out)`` matrix (all heads side by side, then block-diagonal) and its bias.
 
         Without gradients (the safety layer's inference) the matrices are cached until a parameter changes
         (an optimiser step or a load bumps its version): building the block-diagonal weights is most of the cost
-        of a small batch.
+        of a small batch. A parameter swapped for another object (``bank.weights[0] = nn.Parameter(...)``) is not
+        seen: clear the cache with ``bank._cached = None`` after one.
         """
-        # The ParameterLists' own dicts: walking ``self.parameters()`` costs more than the rest of a small call.
-        key = [(p.data_ptr(), p._version)
-               for p in (*self.weights._parameters.values(), *self.biases._parameters.values())]
         grad = torch.is_grad_enabled()
-        cached = self.__dict__.get("_cached")
-        if not grad and cached is not None and cached[0] == key:
-            return cached[1]
+        if not grad:
+            # The check is one (version, address) pair per parameter, read off the tuple kept with the cache:
+            # walking ``self.parameters()`` costs more than the rest of a small call. Parameters change in place
+            # (optimiser steps, ``load_state_dict``, ``.to()``), which bumps a version or moves an address.
+            cached = self.__dict__.get("_cached")
+            if cached is not None and cached[1] == [(p._version, p.data_ptr()) for p in cached[0]]:
+                return cached[2]
         first = self.weights[0]
         g, h, fan_in, fan_out = first.shape
         matrices = [(first.permute(0, 2, 1, 3).reshape(g, fan_in, h * fan_out), self._bias(0))]
@@ -118,7 +124,8 @@ class HeadBank(nn.Module):
             block = torch.einsum("hk,ghio->ghiko", eye, w).reshape(g, h * w.shape[2], h * w.shape[3])
             matrices.append((block, self._bias(layer)))
         if not grad:
-            self._cached = (key, matrices)
+            params = (*self.weights._parameters.values(), *self.biases._parameters.values())
+            self._cached = (params, [(p._version, p.data_ptr()) for p in params], matrices)
         return matrices
 
     def _bias(self, layer: int) -> Tensor:
@@ -213,14 +220,17 @@ class ConstraintModel(LinearSignalModel):
         if self.kind == "rasm":
             return state
         n = self.n_agents  # one index_select: the same copy as cat((state, state[..., rivals, :].flatten(-2)), -1)
-        return state.index_select(-2, self.input_rows).view(*state.shape[:-2], n, n * state.shape[-1])
+        # the buffer read off ``_buffers``: Module.__getattr__ costs ~2 us per lookup here, a tenth of this call
+        rows = self._buffers["input_rows"]
+        return state.index_select(-2, rows).view(*state.shape[:-2], n, n * state.shape[-1])
 
     def _heads(self, z: Tensor) -> Tensor:
         batch, n = z.shape[:-2], z.shape[-2]
+        heads = self._modules["heads"]
         if self.shared:  # every agent's rows in one group: (1, M N, in) -> (1, M N, K, d)
-            return self.heads(z.reshape(1, -1, z.shape[-1])).view(*batch, n, self.n_signals, -1)
+            return heads.flat(z.reshape(1, -1, z.shape[-1])).view(*batch, n, self.n_signals, -1)
         rows = z.reshape(-1, n, z.shape[-1])  # (M, N, in)
-        out = self.heads(rows.transpose(0, 1).contiguous()).transpose(0, 1)  # (N, M, K, d) -> (M, N, K, d)
+        out = heads(rows.transpose(0, 1).contiguous()).transpose(0, 1)  # (N, M, K, d) -> (M, N, K, d)
         return out.reshape(*batch, n, self.n_signals, -1)
 
     def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -238,7 +248,7 @@ class ConstraintModel(LinearSignalModel):
                 f"states must have shape (*batch, {self.n_agents}, {STATE_DIM}), got {tuple(state.shape)}"
             )
         out = self._heads(self.inputs(state))
-        if not self.uses_rival_actions:
+        if not self.rival_dim:
             return out, None
         return out[..., :ACTION_DIM], out[..., ACTION_DIM:]
 

@@ -64,10 +64,14 @@ def closed_form_correction(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) 
     return _closed_form(mu, g, c, eps)
 
 
-def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) -> tuple[Tensor, Tensor]:
-    """:func:`closed_form_correction` without the input checks (for callers that made them, e.g. the layer)."""
+def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8, multipliers: bool = True
+                 ) -> tuple[Tensor, Tensor | None]:
+    """:func:`closed_form_correction` without the input checks (for callers that made them, e.g. the layer).
+
+    ``multipliers=False`` returns ``None`` for them (two ops fewer, for callers that drop them).
+    """
     if c.shape[-1] == 0:
-        return mu.clone(), c.clone()
+        return mu.clone(), c.clone() if multipliers else None
     # Summing over d by explicit addcmul beats (g * mu).sum(-1) ~3x: tiny last-dim
     # reductions are slow. unbind gives the views g[..., j] in one call, and the temporaries are updated in
     # place: at small batches each op's Python overhead is most of its cost.
@@ -81,7 +85,7 @@ def _closed_form(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) -> tuple[T
     lam_max, k = lam.max(-1, keepdim=True)
     g_k = g.gather(-2, k.unsqueeze(-1).expand(*k.shape, g.shape[-1])).squeeze(-2)
     action = torch.addcmul(mu, lam_max, g_k, value=-1.0)
-    return action, torch.zeros_like(lam).scatter_(-1, k, lam_max)
+    return action, torch.zeros_like(lam).scatter_(-1, k, lam_max) if multipliers else None
 
 
 def scalar_like(value: float, like: Tensor) -> Tensor | float:

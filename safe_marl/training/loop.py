@@ -197,7 +197,8 @@ class StepPath:
                 infeasible = torch.zeros(self._shape[:2], dtype=torch.bool, device=obs.device)
             else:
                 # no input check: state and constraint are the env's outputs, and the env checks the action
-                action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False)
+                action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False,
+                                                            multipliers=False)
         agents, done, terminated, _ = self._env_step(action)
         next_obs, agent_done = agents["observation"], agents["done"]
         if self._staggering:
