@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
+
+# A 0-dim CPU tensor is a scalar operand on any device and never promotes a floating dtype; a Python 0 would be
+# wrapped into a new tensor on every call (~5 us of the ~12 us this check took at one env).
+_ZERO = torch.zeros(())
 
 
 def all_finite(x: Tensor) -> bool:
@@ -12,7 +17,7 @@ def all_finite(x: Tensor) -> bool:
     ``x.sum()`` it cannot overflow. Three ops, ~20x cheaper than ``isfinite(x).all()`` on the CPU (``isfinite``
     itself is several ops, so the test is a Python ``== 0`` on the sum).
     """
-    return (x.detach() * 0).sum().item() == 0
+    return (x.detach() if x.requires_grad else x).mul(_ZERO).sum().item() == 0
 
 
 def require_int(name: str, value, minimum: int = 1) -> None:

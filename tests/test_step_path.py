@@ -131,6 +131,31 @@ def test_replay_ring_wraps_and_restores_exactly():
     assert torch.equal(a["next_observation"], copy.sample(8)["next_observation"])
 
 
+@pytest.mark.parametrize("capacity", [7, 40, 1000])
+def test_deferred_replay_writes_store_what_immediate_ones_do(capacity):
+    """Deferred steps (one block, a wrap inside the pending steps, more than the ring holds) read back the same."""
+    gen = torch.Generator().manual_seed(capacity)
+    now, later = ReplayBuffer(capacity, 2, 3), ReplayBuffer(capacity, 2, 3)
+    for round_ in range(6):
+        for _ in range(round_ * 3 + 1):  # 1, 4, 7, ... steps between two reads
+            b = int(torch.randint(1, 5, (), generator=gen))
+            x = torch.randn(b, 2, 3, generator=gen)
+            flags = torch.rand(b, 2, 2, generator=gen) > 0.5
+            args = (x, x[..., :2] * 2, x[..., :1] - 1, x + 100, flags[..., :1], flags[..., 1:])
+            now.extend(*args)
+            later.extend(*args, defer=True)
+            assert (len(later), later.cursor) == (len(now), now.cursor)  # known at once, before the write
+        torch.manual_seed(round_)
+        a = now.sample(16)
+        torch.manual_seed(round_)
+        b_ = later.sample(16)
+        assert all(torch.equal(a[k], b_[k]) for k in a)
+        assert all(torch.equal(now.data[k][:len(now)], later.data[k][:len(now)]) for k in now.data)  # filled slots
+    later.extend(*args, defer=True)  # content() writes what is pending too
+    now.extend(*args)
+    assert all(torch.equal(now.content()[k], later.content()[k]) for k in now.data)
+
+
 @pytest.mark.parametrize("replay", ["shared", "per_agent"])
 def test_replay_sample_is_one_gather_per_field_of_the_same_draw(replay):
     """The side-by-side storage samples what a gather of each field at the same random indices gives."""

@@ -378,9 +378,9 @@ class ReachEnv(FastStepMixin, EnvBase):
             "observation": observation,
             "state": state,
             "constraint": constraint,
-            # Per-agent flags are copies, not expanded views: TorchRL writes into them in place on resets.
-            "done": done.unsqueeze(1).expand(B, N, 1).clone(),
-            "terminated": terminated.unsqueeze(1).expand(B, N, 1).clone(),
+            # Expanded views (read-only use: the lean step path); _pack copies them for TorchRL.
+            "done": done.unsqueeze(1).expand(B, N, 1),
+            "terminated": terminated.unsqueeze(1).expand(B, N, 1),
         }
         if reward is not None:
             agents["reward"] = reward
@@ -388,6 +388,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         return agents, done, terminated, truncated
 
     def _pack(self, agents: dict[str, Tensor], done: Tensor, terminated: Tensor, truncated: Tensor) -> TensorDictBase:
+        # Per-agent flags become copies, not expanded views: TorchRL writes into them in place on resets.
+        agents["done"], agents["terminated"] = agents["done"].clone(), agents["terminated"].clone()
         agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((self.num_envs, self.n_agents)),
                                            device=self.device)
         return TensorDict._new_unsafe(

@@ -20,19 +20,23 @@ class EpisodeTracker:
         self.lengths = torch.zeros(num_envs, dtype=torch.long, device=device)
         self.extra = torch.zeros(num_envs, n_agents, device=device) if track_extra else None
         self._none = (self.returns[:0].clone(), self.lengths[:0].clone(), self.returns[:0].clone())
+        self._one = torch.ones((), dtype=torch.long, device=device)  # a Python 1 is a new tensor on every call
 
-    def step(self, reward: Tensor, done: Tensor, extra: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def step(self, reward: Tensor, done: Tensor, extra: Tensor | None = None, any_done: bool | None = None
+             ) -> tuple[Tensor, Tensor, Tensor]:
         """Add one step: ``reward`` ``(B, N)``, ``done`` ``(B,)`` bool, ``extra`` ``(B, N)`` (with ``track_extra``).
+
+        ``any_done``: ``done.any()`` when the caller knows it already (the step path does), which saves its sync.
 
         Returns:
             the episodes that ended at this step: returns ``(E, N)``, lengths ``(E,)`` and the per-episode mean
             of ``extra`` ``(E, N)`` (empty without ``track_extra``).
         """
         self.returns += reward
-        self.lengths += 1
+        self.lengths += self._one
         if self.extra is not None:
             self.extra += extra
-        if not done.any():
+        if not (done.any() if any_done is None else any_done):
             return self._none
         returns, lengths = self.returns[done], self.lengths[done]
         means = self.extra[done] / lengths.unsqueeze(-1) if self.extra is not None else self._none[2]

@@ -35,7 +35,7 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
     for _ in range(T):
         step = path.step(random=False, explore=False)
         r, length, abs_mean = tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
-                                           step.action.abs().mean(-1))
+                                           step.action.abs().mean(-1), any_done=step.ended)
         if length.numel():
             returns.append(r), lengths.append(length), abs_means.append(abs_mean)
         norm += step.action.norm(dim=-1).sum(0)  # a float sum: added step by step, so its rounding stays as it was

@@ -46,7 +46,8 @@ class Step:
     and ``constraint`` ``(B, N, K)`` before the step, ``proposal`` (after the noise) and ``action`` (executed:
     after the safety layer) ``(B, N, 2)``, ``reward``/``cost`` ``(B, N, 1)``, ``terminated``/``done``
     ``(B, 1)`` bool (``done`` includes truncations) and their per-agent versions ``agent_terminated``/
-    ``agent_done`` ``(B, N, 1)``, ``infeasible`` ``(B, N)`` bool or ``None`` without a layer.
+    ``agent_done`` ``(B, N, 1)`` (expanded views of the root flags: read them, do not write into them),
+    ``infeasible`` ``(B, N)`` bool or ``None`` without a layer.
     """
 
     observation: Tensor
@@ -64,6 +65,7 @@ class Step:
     infeasible: Tensor | None
     next_constraint: Tensor | None = None  # (B, N, K) signals after the step (before any reset)
     next_state: Tensor | None = None  # (B, N, 4) states after the step (before any reset)
+    ended: bool | None = None  # whether any episode ended (done.any(), known to the path; None: not computed)
 
 
 def actor_of(agents) -> Callable[[Tensor], Tensor]:
@@ -132,6 +134,7 @@ class StepPath:
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
         self.observation = self.state = self.constraint = None
         self._t = torch.zeros(B, dtype=torch.long, device=env.device)
+        self._one_step = torch.ones((), dtype=torch.long, device=env.device)
         self._cut = torch.full((B,), _NEVER, dtype=torch.long, device=env.device)
         self._staggering = False
 
@@ -202,18 +205,19 @@ class StepPath:
         agents, done, terminated, _ = self._env_step(action)
         next_obs, agent_done = agents["observation"], agents["done"]
         if self._staggering:
-            self._t += 1
+            self._t += self._one_step
             cut = self._t >= self._cut
             if cut.any():  # a truncation: done, not terminated
                 done, agent_done = done | cut.unsqueeze(-1), agent_done | cut.view(-1, 1, 1)
             self._t.masked_fill_(done.squeeze(-1), 0)
             self._cut.masked_fill_(done.squeeze(-1), _NEVER)
             self._staggering = bool((self._cut < _NEVER).any())
+        ended = bool(done.any())
         step = Step(obs, self.state, self.constraint, mu, action, agents["reward"], agents["cost"], next_obs,
                     terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"],
-                    agents["state"])
+                    agents["state"], ended)
         self.observation, self.state, self.constraint = next_obs, agents["state"], agents["constraint"]
-        if done.any():
+        if ended:
             self._reset_done(done)
         return step
 

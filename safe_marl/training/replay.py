@@ -10,6 +10,7 @@ from safe_marl.validation import require_int
 
 REPLAY = ("shared", "per_agent")
 FIELDS = ("observation", "action", "reward", "next_observation", "terminated", "done")
+_MAX_PENDING = 1024  # steps held before they are written anyway (references only: a bound on what they keep alive)
 
 
 class ReplayBuffer:
@@ -20,6 +21,13 @@ class ReplayBuffer:
     each field as a view of them. A write is one concatenation into each storage and a sample one gather per
     storage: a sampled transition is one run of memory instead of six (a 256-row sample takes 46-60 us here, six
     gathers 85-165 us; a one-env write 20 us, six copies 34 us).
+
+    ``extend(..., defer=True)`` keeps references to its tensors (and moves the cursor and size at once), and the
+    next read (:meth:`sample`, :attr:`data`, :meth:`content`) writes every pending step with one concatenation
+    per field. Between two updates the thesis schedule stores a whole episode, so one env's 200 writes become one
+    (the copies are exact: the stored bits are the same). A deferring caller must not write into a tensor it
+    handed over before the next read: the lean step path's outputs are fresh tensors, a collector's batches may
+    be reused buffers.
 
     ``replay="shared"`` draws one index per batch row for all agents (``torch.randint(len, (batch,))`` on torch's
     global RNG, the draw of TorchRL's ``RandomSampler``); ``"per_agent"`` draws independent indices per agent
@@ -44,36 +52,65 @@ class ReplayBuffer:
         self._widths = [obs_dim, act_dim, 1, obs_dim]  # the float fields, in FIELDS order
         self._floats = torch.empty(capacity, n_agents, sum(self._widths), device=device)
         self._flags = torch.empty(capacity, n_agents, 2, dtype=torch.bool, device=device)
-        self.data = dict(zip(FIELDS, self._split(self._floats, self._flags)))
+        self._data = dict(zip(FIELDS, self._split(self._floats, self._flags)))
         self.cursor, self.size = 0, 0
         self._agent = torch.arange(n_agents, device=device)
+        self._pending: list[tuple[int, tuple[Tensor, ...]]] = []  # (first slot, the six fields) of unwritten steps
 
     def __len__(self) -> int:
         return self.size
 
+    @property
+    def data(self) -> dict[str, Tensor]:
+        """Every field over all ``capacity`` slots, ``(capacity, N, ...)`` views of the storages (pending writes done)."""
+        self._write_pending()
+        return self._data
+
     def extend(self, observation: Tensor, action: Tensor, reward: Tensor, next_observation: Tensor,
-               terminated: Tensor, done: Tensor) -> None:
-        """Append ``B`` transitions (each argument ``(B, N, ...)`` as in the class docstring)."""
+               terminated: Tensor, done: Tensor, defer: bool = False) -> None:
+        """Append ``B`` transitions (each argument ``(B, N, ...)`` as in the class docstring).
+
+        ``defer``: write them with the next read instead of now (see the class docstring).
+        """
         values = (observation, action, reward, next_observation, terminated, done)
         if observation.shape[0] > self.capacity:  # only the newest ``capacity`` would survive anyway
             skip = observation.shape[0] - self.capacity
             values = tuple(v[-self.capacity:] for v in values)
             self.cursor, self.size = (self.cursor + skip) % self.capacity, min(self.size + skip, self.capacity)
         b = values[0].shape[0]
-        end = self.cursor + b
-        if end <= self.capacity:  # the common case: each storage's rows are one block, concatenated into in place
-            torch.cat(values[:4], dim=-1, out=self._floats[self.cursor:end])
-            torch.cat(values[4:], dim=-1, out=self._flags[self.cursor:end])
-        else:
-            index = torch.arange(self.cursor, end, device=observation.device) % self.capacity
-            self._floats[index], self._flags[index] = torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1)
-        self.cursor = end % self.capacity
+        self._pending.append((self.cursor, values))
+        if not defer or len(self._pending) >= _MAX_PENDING:
+            self._write_pending()
+        self.cursor = (self.cursor + b) % self.capacity
         self.size = min(self.size + b, self.capacity)
+
+    def _write_pending(self) -> None:
+        """Write the pending steps: one block of slots by one concatenation per field, else step by step."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        start = pending[0][0]
+        rows = sum(values[0].shape[0] for _, values in pending)
+        if len(pending) > 1 and start + rows <= self.capacity:  # consecutive slots (no wrap): one block
+            fields = [torch.cat([values[i] for _, values in pending]) for i in range(len(FIELDS))]
+            torch.cat(fields[:4], dim=-1, out=self._floats[start:start + rows])
+            torch.cat(fields[4:], dim=-1, out=self._flags[start:start + rows])
+            return
+        for first, values in pending:  # in order, so a slot written twice keeps the newer step
+            end = first + values[0].shape[0]
+            if end <= self.capacity:  # each storage's rows are one block, concatenated into in place
+                torch.cat(values[:4], dim=-1, out=self._floats[first:end])
+                torch.cat(values[4:], dim=-1, out=self._flags[first:end])
+            else:
+                index = torch.arange(first, end, device=self._agent.device) % self.capacity
+                self._floats[index], self._flags[index] = torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1)
 
     def sample(self, batch_size: int) -> dict[str, Tensor]:
         """A uniform batch (with replacement) of every field, ``(batch_size, N, ...)``."""
         if self.size == 0:
             raise RuntimeError("cannot sample from an empty replay buffer")
+        self._write_pending()
         if self.replay == "shared":
             index = torch.randint(0, self.size, (batch_size,), device=self._agent.device)
             floats, flags = self._floats.index_select(0, index), self._flags.index_select(0, index)
@@ -96,12 +133,13 @@ class ReplayBuffer:
 
     def restore(self, content: TensorDict | None, cursor: int) -> None:
         """Refill from :meth:`content` and put the write position back at ``cursor`` (exact after a wrap too)."""
+        self._pending = []  # overwritten by the content anyway
         self.size = 0 if content is None else content.batch_size[0]
         if self.size > self.capacity:
             raise ValueError(f"replay content of {self.size} transitions exceeds algo.buffer_size={self.capacity}")
         for k in FIELDS:
             if content is not None:
-                self.data[k][: self.size] = content[k]
+                self._data[k][: self.size] = content[k]
         # Without content the buffer starts empty: writing from slot 0 keeps [0, size) the filled slots (a
         # recorded cursor would leave them unwritten, and samples would read uninitialised memory).
         self.cursor = int(cursor) if content is not None else 0

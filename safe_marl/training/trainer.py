@@ -104,6 +104,7 @@ class Trainer:
         if collector == "sync":
             self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger,
                                  direct_start=getattr(hp, "random_start", "through_policy") == "direct")
+            self._lean = True
             num_envs = env.num_envs
         else:
             make = env.factory()
@@ -113,6 +114,7 @@ class Trainer:
                                                 frames_per_batch=env.num_envs * workers, total_frames=-1,
                                                 auto_register_policy_transforms=False)
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
+            self._lean = False  # the collector's batches may be reused buffers: written to the replay at once
             num_envs = env.num_envs * workers
         self.eval_path = StepPath(eval_env, act, safety)
         self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device)
@@ -147,8 +149,9 @@ class Trainer:
         observation = step.observation
         if self._positions is not None:  # DESIGN §6 row 8: the original code's stored "observation"
             observation = observation.index_copy(-1, self._positions, step.next_observation[..., self._positions])
+        # the lean path's step tensors are fresh each step, so their copy can wait for the next sample
         self.buffer.extend(observation, step.action, step.reward, step.next_observation, step.agent_terminated,
-                           step.agent_done)
+                           step.agent_done, defer=self._lean)
 
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, step: Step, returns, lengths, losses) -> None:
@@ -235,7 +238,8 @@ class Trainer:
                 frames = step.observation.shape[0]
                 self.counters["frames"] += frames
                 self._store(step)
-                returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1))
+                returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
+                                                        any_done=step.ended)
                 t1 = clock()
                 n_updates, losses = self._n_updates(lengths, frames), []
                 if n_updates:
