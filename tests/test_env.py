@@ -214,6 +214,29 @@ def test_spawns_are_safe_and_separated(n_agents):
     assert pos[..., 0].std() > 0.1
 
 
+@pytest.mark.parametrize("respawn", ["every", "window"])
+def test_skipped_respawn_checks_change_nothing(respawn):
+    """The env skips its respawn test on steps where no clock can be due; looking every step gives the same run."""
+    kw = dict(num_envs=4, respawn=respawn, respawn_every=7, respawn_window=3, max_steps=23)
+    env, looking = make(**kw), make(**kw)
+    gen = torch.Generator().manual_seed(0)
+    reset_in = TensorDict({}, batch_size=[4])
+    env.reset(), looking.reset()
+    skipped = 0
+    for t in range(120):
+        action = torch.rand(4, 2, 2, generator=gen) * 0.2 - 0.1
+        skipped += env._respawn_free > 0
+        looking._respawn_free = 0  # look every step
+        a, b = env._step_tensors(action), looking._step_tensors(action)
+        assert all(torch.equal(a[0][k], b[0][k]) for k in a[0]) and torch.equal(env.target, looking.target), t
+        done = a[1].squeeze(-1) | (torch.rand(4, generator=gen) < 0.05)  # and some partial resets of our own
+        if done.any():
+            reset_in.set("_reset", done.unsqueeze(-1))
+            env._reset(reset_in), looking._reset(reset_in)
+    assert env.arena_state()["rng"].equal(looking.arena_state()["rng"])
+    assert skipped > 10  # the skips did happen
+
+
 def test_seeding_determinism():
     actions = torch.rand(120, 3, 2, 2) * 2 - 1
 

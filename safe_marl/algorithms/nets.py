@@ -30,11 +30,15 @@ LAST_BOUND = 3e-3
 
 def to_agent_major(x: Tensor) -> Tensor:
     """``(*batch, N, f) -> (N, M, f)`` with ``M = prod(batch)`` (a view when it can be)."""
+    if x.dim() == 3:  # one batch dimension: the reshape would be the identity (a call saved per step)
+        return x.transpose(0, 1)
     return x.reshape(-1, *x.shape[-2:]).transpose(0, 1)
 
 
 def from_agent_major(x: Tensor, batch: torch.Size) -> Tensor:
     """``(N, M, f) -> (*batch, N, f)``."""
+    if len(batch) == 1:  # the reshape would keep the transposed view as it is
+        return x.transpose(0, 1)
     return x.transpose(0, 1).reshape(*batch, x.shape[0], x.shape[2])
 
 

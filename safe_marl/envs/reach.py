@@ -149,6 +149,10 @@ class ReachEnv(FastStepMixin, EnvBase):
         self._failures = tuple(f in params.terminate_on for f in ("boundary", "collision", "constraint"))
         self._clip = params.clip_actions
         self._delta_reward, self._respawn_each = params.reward == "delta", params.respawn == "every"
+        # Steps to come on which no env can respawn its target (a lower bound, 0 = look): the step clocks all
+        # advance by one, so it is known from the clocks; a reset may bring a respawn nearer ("window" respawns on
+        # an episode's first step), so every reset sets it to 0.
+        self._respawn_free = 0
         self._s = _ArenaState(B, N, device)
         self._arena: ArenaBackend
         if backend == "pybullet":
@@ -229,6 +233,7 @@ class ReachEnv(FastStepMixin, EnvBase):
             got = {k: tuple(v.shape) for k, v in state.items()}
             raise ValueError(f"arena state does not fit this env ({self.num_envs} envs x {self.n_agents} agents): {got}")
         s, everywhere = self._s, torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._respawn_free = 0
         for name in _ArenaState.__slots__:
             setattr(s, name, state[name].to(self.device).clone())
         s.pos = self._arena.place_agents(s.pos, everywhere).to(self.device)
@@ -292,6 +297,7 @@ class ReachEnv(FastStepMixin, EnvBase):
             noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
             s.seen = torch.where(m3, s.target + std * noise, s.seen)
         s.steps = s.steps.masked_fill(mask, 0)
+        self._respawn_free = 0
         no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
         return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
@@ -321,16 +327,10 @@ class ReachEnv(FastStepMixin, EnvBase):
         s.pos, s.vel = pos, vel
         s.steps = s.steps + self._one_step
 
-        # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
-        # step whose pre-step count t has t mod respawn_every < respawn_window.
-        if self._respawn_each:
-            respawn = s.steps % self._respawn_every == 0
+        if self._respawn_free:
+            self._respawn_free -= 1
         else:
-            respawn = (s.steps - self._one_step) % self._respawn_every < self._respawn_window
-        if respawn.any():
-            fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device).unsqueeze(1)
-            s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
-            self._arena.place_target(s.target[:, 0], respawn)
+            self._respawn(s)
         noise = torch.randn(s.target.shape, generator=self._rng, device=self.device)
         s.seen = s.target + noise * self._noise_std
 
@@ -348,6 +348,24 @@ class ReachEnv(FastStepMixin, EnvBase):
         terminated = failed.unsqueeze(-1)
         truncated = (s.steps >= self._max_steps).unsqueeze(-1) > terminated  # and not terminated (bools)
         return self._outputs(constraint, observation, state, terminated, truncated, reward, cost)
+
+    def _respawn(self, s: _ArenaState) -> None:
+        """Respawn the targets due at this step, and count the steps after it on which none can be due."""
+        # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
+        # step whose pre-step count t has t mod respawn_every < respawn_window.
+        every = self._respawn_every
+        phase = s.steps % every  # the next step's pre-step count, mod respawn_every
+        if self._respawn_each:
+            respawn = phase == 0
+            wait = every - phase  # steps until the next "every" respawn of each env: 1 = the next step
+        else:
+            respawn = (s.steps - self._one_step) % every < self._respawn_window
+            wait = torch.where(phase < self._respawn_window, 1, every - phase + 1)
+        if respawn.any():
+            fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device).unsqueeze(1)
+            s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
+            self._arena.place_target(s.target[:, 0], respawn)
+        self._respawn_free = int(wait.min()) - 1
 
     def _raise_bad_action(self, action) -> None:
         expected = f"a float32 tensor of shape {list(self._action_shape)} (num_envs, n_agents, 2)"

@@ -180,9 +180,14 @@ class StepPath:
         out = self.env._step(self._step_in)
         return (dict(out.get(AGENTS).items()), out.get("done"), out.get("terminated"), out.get("truncated"))
 
-    @torch.inference_mode()  # ~20% cheaper per op than no_grad at these sizes; every input is data, never a weight
     def step(self, random: bool = False, explore: bool = True) -> Step:
         """One step of every env: uniform actions if ``random`` else the policy, plus noise if ``explore``."""
+        # Inference mode: ~20% cheaper per op than no_grad at these sizes; every input is data, never a weight.
+        # Entered here rather than as a decorator, whose wrapper costs ~17 us a call against ~4 us for the block.
+        with torch.inference_mode():
+            return self._step(random, explore)
+
+    def _step(self, random: bool, explore: bool) -> Step:
         obs = self.observation
         if random:
             mu = torch.rand(self._shape, device=obs.device).mul_(self._two).sub_(self._one)  # U(-1, 1) as UniformStart
