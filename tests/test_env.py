@@ -225,8 +225,8 @@ def test_skipped_respawn_checks_change_nothing(respawn):
     skipped = 0
     for t in range(120):
         action = torch.rand(4, 2, 2, generator=gen) * 0.2 - 0.1
-        skipped += env._respawn_free > 0
-        looking._respawn_free = 0  # look every step
+        skipped += env._s.respawn_free > 0
+        looking._s.respawn_free = 0  # look every step
         a, b = env._step_tensors(action), looking._step_tensors(action)
         assert all(torch.equal(a[0][k], b[0][k]) for k in a[0]) and torch.equal(env.target, looking.target), t
         done = a[1].squeeze(-1) | (torch.rand(4, generator=gen) < 0.05)  # and some partial resets of our own

@@ -43,16 +43,21 @@ class _ArenaState:
     """Mutable per-env state, kept off the ``nn.Module`` so that updating it each step costs no ``__setattr__``.
 
     ``pos``, ``vel`` (last clipped action), ``target`` (true, repeated per agent) and ``seen`` (noisy target as
-    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode.
+    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode (these are ``FIELDS``, what
+    a checkpoint keeps). ``respawn_free`` counts the steps to come on which no env can respawn its target (a lower
+    bound, 0 = look): the step clocks all advance by one, so it is known from the clocks; a reset may bring a
+    respawn nearer ("window" respawns on an episode's first step), so every reset and load sets it to 0.
     """
 
-    __slots__ = ("pos", "vel", "target", "seen", "steps")
+    FIELDS = ("pos", "vel", "target", "seen", "steps")
+    __slots__ = (*FIELDS, "respawn_free")
 
     def __init__(self, num_envs: int, n_agents: int, device: torch.device):
         self.pos, self.vel, self.target, self.seen = (
             torch.zeros(num_envs, n_agents, 2, device=device) for _ in range(4)
         )
         self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self.respawn_free = 0
 
 
 class ReachEnv(FastStepMixin, EnvBase):
@@ -149,10 +154,6 @@ class ReachEnv(FastStepMixin, EnvBase):
         self._failures = tuple(f in params.terminate_on for f in ("boundary", "collision", "constraint"))
         self._clip = params.clip_actions
         self._delta_reward, self._respawn_each = params.reward == "delta", params.respawn == "every"
-        # Steps to come on which no env can respawn its target (a lower bound, 0 = look): the step clocks all
-        # advance by one, so it is known from the clocks; a reset may bring a respawn nearer ("window" respawns on
-        # an episode's first step), so every reset sets it to 0.
-        self._respawn_free = 0
         self._s = _ArenaState(B, N, device)
         self._arena: ArenaBackend
         if backend == "pybullet":
@@ -222,7 +223,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)``, ``steps`` ``(B,)`` and the generator state ``rng``.
         """
         s = self._s
-        state = {name: getattr(s, name).clone() for name in _ArenaState.__slots__}
+        state = {name: getattr(s, name).clone() for name in _ArenaState.FIELDS}
         state["rng"] = self._rng.get_state()
         return state
 
@@ -233,8 +234,8 @@ class ReachEnv(FastStepMixin, EnvBase):
             got = {k: tuple(v.shape) for k, v in state.items()}
             raise ValueError(f"arena state does not fit this env ({self.num_envs} envs x {self.n_agents} agents): {got}")
         s, everywhere = self._s, torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        self._respawn_free = 0
-        for name in _ArenaState.__slots__:
+        s.respawn_free = 0
+        for name in _ArenaState.FIELDS:
             setattr(s, name, state[name].to(self.device).clone())
         s.pos = self._arena.place_agents(s.pos, everywhere).to(self.device)
         self._arena.place_target(s.target[:, 0], everywhere)
@@ -297,7 +298,7 @@ class ReachEnv(FastStepMixin, EnvBase):
             noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
             s.seen = torch.where(m3, s.target + std * noise, s.seen)
         s.steps = s.steps.masked_fill(mask, 0)
-        self._respawn_free = 0
+        s.respawn_free = 0
         no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
         constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
         return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
@@ -327,8 +328,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         s.pos, s.vel = pos, vel
         s.steps = s.steps + self._one_step
 
-        if self._respawn_free:
-            self._respawn_free -= 1
+        if s.respawn_free:  # on the state object: a Module attribute write costs ~15 us through __setattr__
+            s.respawn_free -= 1
         else:
             self._respawn(s)
         noise = torch.randn(s.target.shape, generator=self._rng, device=self.device)
@@ -365,7 +366,7 @@ class ReachEnv(FastStepMixin, EnvBase):
             fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device).unsqueeze(1)
             s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
             self._arena.place_target(s.target[:, 0], respawn)
-        self._respawn_free = int(wait.min()) - 1
+        s.respawn_free = int(wait.min()) - 1
 
     def _raise_bad_action(self, action) -> None:
         expected = f"a float32 tensor of shape {list(self._action_shape)} (num_envs, n_agents, 2)"
