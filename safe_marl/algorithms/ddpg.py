@@ -55,6 +55,9 @@ class DDPGAgents:
         self._online = [actor.share_buffer_(), critic.share_buffer_()]
         self._targets = [self.actor_target.share_buffer_(), self.critic_target.share_buffer_()]
         self._actor_params, self._critic_params = actor.flat_params(), critic.flat_params()
+        # the targets' tensors and the critic's constants, read once: walking the modules costs ~30 us an update
+        self._target_params = (self.actor_target.flat_params(), self.critic_target.flat_params())
+        self._block_mask, self._obs_in = critic.block_mask, critic.obs_in
         self._grads = [torch.zeros_like(flat) for flat in self._online]
         self._actor_grads = _views(self._grads[0], self._actor_params)
         self._critic_grads = _views(self._grads[1], self._critic_params)
@@ -120,8 +123,7 @@ class DDPGAgents:
         s, critic, actor = self.settings, self._critic_params, self._actor_params
         n, m, act_dim = action.shape[1], action.shape[0], action.shape[2]
         self._online[0].grad, self._online[1].grad = self._grads
-        target = td_target(self.actor_target.flat_params(), self.critic_target.flat_params(), reward, next_obs,
-                           terminated, s.gamma, s.centralised)
+        target = td_target(*self._target_params, reward, next_obs, terminated, s.gamma, s.centralised)
         # critic: L_i = mean_batch loss(Q_i(x, a), y_i)
         acts = backprop.forward(critic, critic_inputs(obs, action.transpose(0, 1), s.centralised), tanh_out=False)
         q = acts[-1]
@@ -129,7 +131,7 @@ class DDPGAgents:
         dq = q - target
         dq = dq.clamp_(-1.0, 1.0).div_(m) if s.loss_function == "smooth_l1" else dq.mul_(2.0 / m)
         backprop.backward(critic, acts, dq, out=self._critic_grads)
-        self._critic_grads[0].mul_(self.critic.module.block_mask)  # the two branches stay separate
+        self._critic_grads[0].mul_(self._block_mask)  # the two branches stay separate
         if s.update_order == "critic_first":
             adam_step(self.critic_optimiser)
         # actor: J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i)); no critic weight gradients
@@ -138,7 +140,7 @@ class DDPGAgents:
         critic_acts = backprop.forward(critic, own_action_inputs(obs, action, mu, s.centralised), tanh_out=False)
         actor_value = critic_acts[-1].mean((1, 2)).neg_()
         dq = torch.full_like(critic_acts[-1], -1.0 / m)
-        da = backprop.backward(critic, critic_acts, dq, input_rows=slice(self.critic.module.obs_in, None))
+        da = backprop.backward(critic, critic_acts, dq, input_rows=slice(self._obs_in, None))
         if s.centralised:  # critic i's gradient on its own action slot i
             da = torch.diagonal(da.view(n, m, n, act_dim), dim1=0, dim2=2).permute(2, 0, 1)
         backprop.backward(actor, actor_acts, torch.ops.aten.tanh_backward(da, mu), out=self._actor_grads)
