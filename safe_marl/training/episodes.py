@@ -20,7 +20,9 @@ class EpisodeTracker:
         self.lengths = torch.zeros(num_envs, dtype=torch.long, device=device)
         self.extra = torch.zeros(num_envs, n_agents, device=device) if track_extra else None
         self._none = (self.returns[:0].clone(), self.lengths[:0].clone(), self.returns[:0].clone())
-        self._one = torch.ones((), dtype=torch.long, device=device)  # a Python 1 is a new tensor on every call
+        # a Python 1 is a new tensor on every call; a 0-dim CPU one is a scalar operand on any device (also
+        # after load_state_dict brings the running sums from another device)
+        self._one = torch.ones((), dtype=torch.long)
 
     def step(self, reward: Tensor, done: Tensor, extra: Tensor | None = None, any_done: bool | None = None
              ) -> tuple[Tensor, Tensor, Tensor]:
