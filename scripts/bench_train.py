@@ -87,7 +87,7 @@ def step_path(num_envs: int, safety: str, agents: int, blocks: int = 7, iteratio
     from safe_marl.algorithms import DDPGAgents, DDPGSettings
     from safe_marl.envs import ReachEnv
     from safe_marl.safety.build import build_safety_layer
-    from safe_marl.safety.pretrain import PretrainSettings
+    from safe_marl.safety.pretrain import PretrainSettings, collect_transitions, collector_transitions
     from safe_marl.training.episodes import EpisodeTracker
     from safe_marl.training.loop import StepPath, actor_of
     from safe_marl.training.replay import ReplayBuffer
@@ -120,8 +120,8 @@ def step_path(num_envs: int, safety: str, agents: int, blocks: int = 7, iteratio
         for _ in range(n):
             st = path.step(random=False, explore=True)
             buffer.extend(st.observation, st.action, st.reward, st.next_observation, st.agent_terminated,
-                          st.agent_done)
-            tracker.step(st.reward.squeeze(-1), st.done.squeeze(-1))
+                          st.agent_done, defer=True)  # as the trainer's lean path stores
+            tracker.step(st.reward.squeeze(-1), st.done.squeeze(-1), any_done=st.ended)
 
     def timed(fn, n):
         t0 = time.perf_counter()
@@ -142,9 +142,18 @@ def step_path(num_envs: int, safety: str, agents: int, blocks: int = 7, iteratio
         part_ms = {k: statistics.median(timed(lambda n, f=f: [f() for _ in range(n)], iterations) for _ in range(3))
                    for k, f in parts.items()}
     collector.shutdown()
+    # the safety pre-training's random data: the lean collection against TorchRL's collector, per step of the batch
+    data_env, data_steps = ReachEnv(agents, num_envs, seed=3), iterations * num_envs
+    data = {"lean": [], "torchrl": []}
+    for _ in range(3):
+        for name, collect in (("lean", collect_transitions), ("torchrl", collector_transitions)):
+            t0 = time.perf_counter()
+            collect(data_env, data_steps)
+            data[name].append(1e3 * (time.perf_counter() - t0) / iterations)
     return {"num_envs": num_envs, "torchrl_ms": statistics.median(p[0] for p in pairs),
             "lean_ms": statistics.median(p[1] for p in pairs),
-            "ratio": statistics.median(p[0] / p[1] for p in pairs), "parts_ms": part_ms}
+            "ratio": statistics.median(p[0] / p[1] for p in pairs), "parts_ms": part_ms,
+            "pretrain_data_ms": {k: statistics.median(v) for k, v in data.items()}}
 
 
 def main() -> None:
@@ -156,7 +165,8 @@ def main() -> None:
     parser.add_argument("--schedule", action="store_true",
                         help="only the update schedule: 2 epochs with and without train.stagger, histograms")
     parser.add_argument("--step-path", action="store_true",
-                        help="only the per-iteration cost: lean path vs TorchRL's collector path, and the parts")
+                        help="only the per-iteration cost: lean path vs TorchRL's collector path, the parts, and "
+                             "the pre-training data (collect_transitions vs TorchRL's Collector)")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides (after --)")
     args = parser.parse_args()
     if args.step_path:
@@ -165,6 +175,9 @@ def main() -> None:
             parts = ", ".join(f"{k} {v:.3f}" for k, v in r["parts_ms"].items())
             print(f"num_envs={r['num_envs']}: lean {r['lean_ms']:.3f} ms per iteration, TorchRL collector path "
                   f"{r['torchrl_ms']:.3f} ms ({r['ratio']:.2f}x); parts (ms): {parts}")
+            data = r["pretrain_data_ms"]
+            print(f"    pre-training data: collect_transitions {data['lean']:.3f} ms per step of the batch, "
+                  f"TorchRL's Collector {data['torchrl']:.3f} ms")
         out = args.out.with_name("bench_step_path.json")
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({"load_average": os.getloadavg(), "results": rows}, indent=2))

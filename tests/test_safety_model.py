@@ -4,10 +4,6 @@ import re
 
 import pytest
 import torch
-from tensordict import TensorDict
-from torchrl.collectors import Collector
-from torchrl.data import Bounded, Composite
-from torchrl.envs.utils import RandomPolicy
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import (
@@ -20,24 +16,9 @@ from safe_marl.safety import (
     pretrain_constraint_model,
     save_constraint_model,
 )
-from safe_marl.safety.pretrain import _batches, with_post_step_positions
+from safe_marl.safety.pretrain import _batches, collector_transitions, with_post_step_positions
 
 ACTION = ("agents", "action")
-
-
-def collector_transitions(env: ReachEnv, steps: int) -> TensorDict:
-    """The oracle of ``collect_transitions``: TorchRL's collector under a ``RandomPolicy`` uniform in [-1, 1]."""
-    frames = -(-steps // env.num_envs) * env.num_envs
-    shape = env.full_action_spec[ACTION].shape
-    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape), shape=shape[:-1]), shape=env.batch_size)
-    collector = Collector(env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
-                          auto_register_policy_transforms=False)
-    batch = next(iter(collector)).reshape(-1)
-    collector.shutdown(close_env=False)
-    return TensorDict({"state": batch["agents", "state"], "constraint": batch["agents", "constraint"],
-                       "action": batch["agents", "action"].clamp(-1.0, 1.0),
-                       "next_constraint": batch["next", "agents", "constraint"],
-                       "next_state": batch["next", "agents", "state"]}, batch_size=batch.shape)
 
 
 @pytest.mark.parametrize("num_envs, steps, arena", [(1, 700, {}), (20, 6000, {}), (7, 500, {"clip_actions": False}),

@@ -110,8 +110,9 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     The actions are uniform in ``[-1, 1]`` whatever the env accepts (with ``clip_actions=false`` the action spec
     is unbounded, and sampling it would draw normals instead of the thesis's uniform random actions), drawn from
     torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs reset as a collector resets them.
-    The data equal those of TorchRL's collector with that policy (``tests/test_safety_model.py`` holds the two
-    equal) at about a quarter of its per-step cost (0.39 against 1.44 ms at 20 envs, which the code protocol's
+    The data equal those of :func:`collector_transitions`, TorchRL's collector with that policy
+    (``tests/test_safety_model.py`` holds the two equal), at about a quarter of its per-step cost
+    (``python scripts/bench_train.py --step-path``: 0.30 against 1.31 ms at 20 envs, which the code protocol's
     pre-training steps 300 times per epoch: DESIGN §6 row 11).
 
     Returns:
@@ -135,6 +136,29 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     data = {name: torch.stack(values, dim=1).flatten(0, 1) for name, values in columns.items()}
     data["action"] = data["action"].clamp(-1.0, 1.0)
     return TensorDict(data, batch_size=data["state"].shape[:1])
+
+
+def collector_transitions(env: ReachEnv, steps: int) -> TensorDict:
+    """:func:`collect_transitions` through TorchRL's ``Collector`` under a ``RandomPolicy`` uniform in ``[-1, 1]``.
+
+    The reference the lean collection is held to (the same data and random streams, tested) and the baseline of
+    its benchmark; the same return value.
+    """
+    from torchrl.collectors import Collector
+    from torchrl.data import Bounded, Composite
+    from torchrl.envs.utils import RandomPolicy
+
+    frames = -(-steps // env.num_envs) * env.num_envs
+    shape = env.full_action_spec[ACTION].shape
+    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape), shape=shape[:-1]), shape=env.batch_size)
+    collector = Collector(env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
+                          auto_register_policy_transforms=False)
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown(close_env=False)
+    return TensorDict({"state": batch["agents", "state"], "constraint": batch["agents", "constraint"],
+                       "action": batch["agents", "action"].clamp(-1.0, 1.0),
+                       "next_constraint": batch["next", "agents", "constraint"],
+                       "next_state": batch["next", "agents", "state"]}, batch_size=batch.shape)
 
 
 def _no_policy(observation: torch.Tensor) -> torch.Tensor:
