@@ -94,7 +94,7 @@ class ArenaGeometry:
         # A Python number in an op is wrapped into a new tensor on every call (~5 us at these sizes); a 0-dim
         # float32 tensor is the same operand (the kernels read either as one float32 scalar), made once.
         self._one, self._ten, self._zero = (torch.tensor(v, device=device) for v in (1.0, 10.0, 0.0))
-        self._ones_column: dict[int, Tensor] = {}  # (B, 1) ones per batch size, the constant column of evaluate
+        self._ones_column: dict[int, Tensor] = {}  # (B, 1) ones per batch size, the constant column of measure
 
     def measure(self, pos: Tensor, vel: Tensor, target_seen: Tensor) -> tuple[Tensor, ...]:
         """Everything a state yields, in one matmul: signals, cost, boundary failure, observations and states.

@@ -11,6 +11,9 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, Composite
+from torchrl.envs.utils import RandomPolicy
 from tqdm.auto import tqdm
 
 from safe_marl.envs import ReachEnv
@@ -144,13 +147,10 @@ def collector_transitions(env: ReachEnv, steps: int) -> TensorDict:
     The reference the lean collection is held to (the same data and random streams, tested) and the baseline of
     its benchmark; the same return value.
     """
-    from torchrl.collectors import Collector
-    from torchrl.data import Bounded, Composite
-    from torchrl.envs.utils import RandomPolicy
-
-    frames = -(-steps // env.num_envs) * env.num_envs
+    frames = -(-steps // env.num_envs) * env.num_envs  # the collector needs a multiple of the env batch
     shape = env.full_action_spec[ACTION].shape
-    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape), shape=shape[:-1]), shape=env.batch_size)
+    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape, device=env.device), shape=shape[:-1]),
+                        shape=env.batch_size)
     collector = Collector(env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
                           auto_register_policy_transforms=False)
     batch = next(iter(collector)).reshape(-1)

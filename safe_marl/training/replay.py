@@ -93,10 +93,7 @@ class ReplayBuffer:
         start = pending[0][0]
         rows = sum(values[0].shape[0] for _, values in pending)
         if len(pending) > 1 and start + rows <= self.capacity:  # consecutive slots (no wrap): one block
-            fields = [torch.cat([values[i] for _, values in pending]) for i in range(len(FIELDS))]
-            torch.cat(fields[:4], dim=-1, out=self._floats[start:start + rows])
-            torch.cat(fields[4:], dim=-1, out=self._flags[start:start + rows])
-            return
+            pending = [(start, tuple(torch.cat([values[i] for _, values in pending]) for i in range(len(FIELDS))))]
         for first, values in pending:  # in order, so a slot written twice keeps the newer step
             end = first + values[0].shape[0]
             if end <= self.capacity:  # each storage's rows are one block, concatenated into in place

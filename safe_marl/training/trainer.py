@@ -104,7 +104,6 @@ class Trainer:
         if collector == "sync":
             self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger,
                                  direct_start=getattr(hp, "random_start", "through_policy") == "direct")
-            self._lean = True
             num_envs = env.num_envs
         else:
             make = env.factory()
@@ -114,7 +113,6 @@ class Trainer:
                                                 frames_per_batch=env.num_envs * workers, total_frames=-1,
                                                 auto_register_policy_transforms=False)
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
-            self._lean = False  # the collector's batches may be reused buffers: written to the replay at once
             num_envs = env.num_envs * workers
         self.eval_path = StepPath(eval_env, act, safety)
         self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device)
@@ -149,9 +147,10 @@ class Trainer:
         observation = step.observation
         if self._positions is not None:  # DESIGN §6 row 8: the original code's stored "observation"
             observation = observation.index_copy(-1, self._positions, step.next_observation[..., self._positions])
-        # the lean path's step tensors are fresh each step, so their copy can wait for the next sample
+        # the lean path's step tensors are fresh each step, so their copy can wait for the next sample; a
+        # collector's batches may be reused buffers, written at once
         self.buffer.extend(observation, step.action, step.reward, step.next_observation, step.agent_terminated,
-                           step.agent_done, defer=self._lean)
+                           step.agent_done, defer=isinstance(self.path, StepPath))
 
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, step: Step, returns, lengths, losses) -> None:
