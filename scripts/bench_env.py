@@ -76,14 +76,17 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
         """What the random draws alone cost, as generator calls: the step's target noise, plus a full reset's draws
         on the steps that reset (the arena draws for every env of the batch whatever the mask, so the stream
         depends only on the call sequence). Their sum bounds step&reset from above (``rate_cap``). ``spawn_us``
-        is a reset's whole draw (``sample_spawn``, with its sort and shuffle, and ``sample_target``) beside it."""
+        is a typical reset's whole draw beside it: ``sample_spawn`` and ``sample_target`` for as many envs as reset
+        on an average resetting step (``rows_per_reset``; the sort and shuffle run on those rows only)."""
         rng, params, shape = env._rng, env.params, (num_envs, n_agents, 2)
-        carried, resetting = env.reset(), 0
+        carried, resetting, rows = env.reset(), 0, 0
         for i in range(200):
             carried.set(("agents", "action"), pool[i % 64])
             _, carried = env.step_and_maybe_reset(carried)
-            resetting += bool(env._s.steps.eq(0).any())
-        fraction = resetting / 200
+            fresh = int(env._s.steps.eq(0).sum())
+            resetting, rows = resetting + bool(fresh), rows + fresh
+        fraction, per_reset = resetting / 200, rows / max(resetting, 1)
+        reset_rows = torch.arange(max(round(per_reset), 1), device=env.device)
 
         def reset_draws():  # sample_spawn's two uniforms, sample_target's, the observed target's noise
             torch.rand(shape, generator=rng), torch.rand(shape, generator=rng)
@@ -92,11 +95,12 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
                 torch.randn(shape, generator=rng)
 
         def spawn():
-            geo.sample_spawn(num_envs, params, rng, env.device), geo.sample_target(num_envs, params, rng, env.device)
+            geo.sample_spawn(num_envs, params, rng, env.device, rows=reset_rows)
+            geo.sample_target(num_envs, params, rng, env.device, rows=reset_rows)
 
         per_call = lambda fn: min(_timed(lambda n: [fn() for _ in range(n)], 200, 5)) / 200  # noqa: E731
         step_s, reset_s = per_call(lambda: torch.randn(shape, generator=rng)), per_call(reset_draws)
-        return {"resetting_fraction": fraction, "step_draws_us": step_s * 1e6, "reset_draws_us": reset_s * 1e6,
+        return {"resetting_fraction": fraction, "rows_per_reset": per_reset, "step_draws_us": step_s * 1e6, "reset_draws_us": reset_s * 1e6,
                 "spawn_us": per_call(spawn) * 1e6, "rate_cap": num_envs * n_agents / (step_s + fraction * reset_s)}
 
     def torchrl(fn):  # the same with the mixin off: TorchRL's checked path
@@ -134,7 +138,8 @@ def draws_table(rows: list[dict]) -> str:
         if d:
             lines.append(f"{r['num_envs']:>5} envs: {d['step_draws_us']:7.1f} us per step + {d['reset_draws_us']:7.1f} "
                          f"us per reset x {d['resetting_fraction']:.2f} of steps -> at most {d['rate_cap']:,.0f} "
-                         f"agent-steps/s through step&reset (a reset's spawn and target draw: {d['spawn_us']:.1f} us)")
+                         f"agent-steps/s through step&reset (a reset of {d['rows_per_reset']:.0f} envs: spawn and target "
+                         f"{d['spawn_us']:.1f} us)")
     return "\n".join(lines)
 
 

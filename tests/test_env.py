@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.envs import ArenaParams, ReachEnv
+from safe_marl.envs import ArenaParams, ReachEnv, geometry
 from safe_marl.envs.geometry import ArenaGeometry
 
 from arena_helpers import make, scripted_rollout
@@ -269,6 +269,49 @@ def test_partial_reset_leaves_other_envs_untouched(reset_key):
     assert torch.equal(out["agents", "observation"][keep], before_obs[keep])
     assert not torch.equal(env.positions[1], before_pos[1])
     assert env.step_count.tolist() == [5, 0, 5, 5]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("n_agents,arena", [(1, {}), (2, {}), (3, {"spawn": "uniform"}), (5, {"reset_zero_step": True})])
+def test_resets_of_some_envs_are_full_size_resets_kept_where_masked(backend, n_agents, arena):
+    """A reset computes only the reset envs' rows, from draws made for every env: the same state, outputs and
+    generator state as the definition, a reset of every env (the unmasked draws) kept where the mask is set."""
+    B = 7
+    env = make(backend, n_agents=n_agents, num_envs=B, **arena)
+    env.reset()
+    gen = torch.Generator().manual_seed(3)
+    for trial in range(6):
+        for _ in range(3):
+            env._step_tensors(torch.rand(B, n_agents, 2, generator=gen) * 0.2 - 0.1)
+        mask = torch.rand(B, generator=gen) < (0.5 if trial else 0.0)  # the first trial resets nothing
+        before, rng = env.arena_state(), torch.Generator().manual_seed(0)
+        rng.set_state(before["rng"])
+        spawn = geometry.sample_spawn(B, env.params, rng, env.device)
+        target = geometry.sample_target(B, env.params, rng, env.device).unsqueeze(1).expand(B, n_agents, 2)
+        noise = torch.randn(B, n_agents, 2, generator=rng)
+        if env.params.reset_zero_step:
+            noise = torch.randn(B, n_agents, 2, generator=rng)
+        m3 = mask.view(B, 1, 1)
+        want = {"pos": torch.where(m3, spawn, before["pos"]), "vel": before["vel"].masked_fill(m3, 0.0),
+                "target": torch.where(m3, target, before["target"]), "steps": before["steps"].masked_fill(mask, 0),
+                "seen": torch.where(m3, target + env.params.target_noise_std * noise, before["seen"])}
+        if trial % 2:  # the fast paths' rows
+            rows, fresh = env._reset_rows(mask.unsqueeze(-1))
+            assert rows.tolist() == mask.nonzero().squeeze(-1).tolist()
+        else:
+            out = env._reset(TensorDict({"_reset": mask.unsqueeze(-1)}, batch_size=[B]))
+        after = env.arena_state()
+        for name, value in want.items():
+            assert torch.equal(after[name], value), (trial, name)
+        assert torch.equal(after["rng"], rng.get_state())
+        measured = ArenaGeometry(env.params, env.device).measure(want["pos"], want["vel"], want["seen"])
+        constraint, observation, state = measured[0], measured[3], measured[4]
+        if trial % 2:
+            assert torch.equal(fresh["agents", "observation"], observation[mask])
+            assert torch.equal(fresh["agents", "state"], state[mask])
+            assert torch.equal(fresh["agents", "constraint"], constraint[mask])
+        else:
+            assert torch.equal(out["agents", "observation"], observation) and not out["done"].any()
 
 
 def test_auto_reset_in_rollout_restarts_only_finished_envs():

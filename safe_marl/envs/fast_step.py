@@ -8,8 +8,11 @@ these checks once. :class:`FastStepMixin` runs TorchRL's own path on the first c
 wrong output still fails loudly), then:
 
 - ``step``: ``tensordict["next"] = self._step(tensordict)``;
-- ``step_and_maybe_reset``: that step, TorchRL's ``step_mdp``, and where an env is done one ``_reset`` with the
-  root ``"_reset"`` mask, merged into the carried TensorDict key by key with ``torch.where``.
+- ``step_and_maybe_reset``: that step, TorchRL's ``step_mdp``, and where an env is done the env's
+  ``_reset_rows(done)``: it resets the envs where the root ``done`` ``(B, 1)`` is set, as ``_reset`` with that
+  ``"_reset"`` mask would, and returns their indices ``(R,)`` and a dict of the reset's entries other than the
+  done flags, under their nested keys, ``(R, ...)``. Those rows are written into the carried TensorDict and its
+  done flags cleared there.
 
 Inputs TorchRL treats specially (a partial ``"_step"`` mask, a preset ``"next"``, another batch size or device)
 go through TorchRL's path. ``fast_step = False`` on an instance turns the mixin off (for benchmarks and tests).
@@ -55,13 +58,10 @@ class FastStepMixin:
         return tensordict, carried
 
     def _fast_merge_reset(self, carried: TensorDictBase, done: torch.Tensor) -> None:
-        reset_in = carried.empty()
-        reset_in.set("_reset", done)
-        fresh = self._reset(reset_in)
-        for key, value in fresh.items(include_nested=True, leaves_only=True):
-            old = carried.get(key, None)
-            if old is None:
-                carried.set(key, value)
-                continue
-            mask = done.view(*done.shape[:1], *([1] * (old.dim() - 1)))
-            carried.set(key, torch.where(mask, value, old))
+        # Only the reset envs' rows are computed and written: every flag goes false there, and the reset's
+        # other entries replace theirs. Out of place, since ``carried`` shares its tensors with the step's "next".
+        rows, fresh = self._reset_rows(done)
+        for key, value in fresh.items():
+            carried.set(key, carried.get(key).index_put((rows,), value))
+        for key in self.done_keys:  # TorchRL caches the list
+            carried.set(key, carried.get(key).index_fill(0, rows, False))

@@ -139,31 +139,41 @@ class ArenaGeometry:
         return gap.amax(-1).amin(-1) < self.params.agent_size
 
 
-def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:
+def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device,
+                 rows: Tensor | None = None) -> Tensor:
     """Agent spawns in the safe box: separated (``spawn="separated"``) or independent uniform (``"uniform"``).
 
     ``"uniform"`` draws every centre uniformly in the safe box, independently (agents may overlap and start on
-    the wrong side of a constraint). ``"separated"`` has a bounded cost (no rejection sampling): per axis, sorted uniforms ``u_(1) <= ... <= u_(N)`` on ``[0, span]`` become slots
-    ``low + m + u_(k) + (k - 1)(sep + m)`` (pairwise more than ``sep`` apart, uniform over ordered
-    configurations), then a random permutation per env and axis assigns slots to agents. The x and y orders are
-    drawn independently, so every pair is separated on both axes, as the separation signals require.
+    the wrong side of a constraint). ``"separated"`` has a bounded cost (no rejection sampling): per axis, sorted
+    uniforms ``u_(1) <= ... <= u_(N)`` on ``[0, span]`` become slots ``low + m + u_(k) + (k - 1)(sep + m)``
+    (pairwise more than ``sep`` apart, uniform over ordered configurations), then a random permutation per env
+    and axis assigns slots to agents. The x and y orders are drawn independently, so every pair is separated on
+    both axes, as the separation signals require.
+
+    ``rows`` ``(R,)`` long: only these envs' spawns are returned. The uniforms are still drawn for all
+    ``num_envs`` envs (the generator advances as without ``rows``, and each env's spawn is the same), but the sorts
+    and the arithmetic run on the ``R`` rows only: at 4096 envs they cost ~20x the draws.
 
     Returns:
-        ``(num_envs, N, 2)``.
+        ``(num_envs, N, 2)``, or ``(R, N, 2)`` with ``rows``.
     """
     n = params.n_agents
     low, high = params.safe_box
+    pick = (lambda x: x) if rows is None else (lambda x: x.index_select(0, rows))  # noqa: E731
     if params.spawn == "uniform":
-        return low + (high - low) * torch.rand(num_envs, n, 2, generator=generator, device=device)
+        return low + (high - low) * pick(torch.rand(num_envs, n, 2, generator=generator, device=device))
     step = params.separation + SPAWN_MARGIN
     span = (high - low - 2 * SPAWN_MARGIN) - (n - 1) * step
-    u = torch.rand(num_envs, n, 2, generator=generator, device=device).sort(dim=1).values
+    u = pick(torch.rand(num_envs, n, 2, generator=generator, device=device)).sort(dim=1).values
     slots = (low + SPAWN_MARGIN) + span * u + step * torch.arange(n, device=device, dtype=u.dtype).view(1, n, 1)
-    order = torch.rand(num_envs, n, 2, generator=generator, device=device).argsort(dim=1)
+    order = pick(torch.rand(num_envs, n, 2, generator=generator, device=device)).argsort(dim=1)
     return slots.gather(1, order)
 
 
-def sample_target(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device) -> Tensor:
-    """Uniform target positions in the target box: ``(num_envs, 2)``."""
+def sample_target(num_envs: int, params: ArenaParams, generator: torch.Generator, device: torch.device,
+                  rows: Tensor | None = None) -> Tensor:
+    """Uniform target positions in the target box: ``(num_envs, 2)``, or ``(R, 2)`` for ``rows`` ``(R,)`` (drawn
+    for all envs, as :func:`sample_spawn`)."""
     low, high = params.target_box
-    return low + (high - low) * torch.rand(num_envs, 2, generator=generator, device=device)
+    u = torch.rand(num_envs, 2, generator=generator, device=device)
+    return low + (high - low) * (u if rows is None else u.index_select(0, rows))

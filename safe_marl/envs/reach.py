@@ -273,35 +273,59 @@ class ReachEnv(FastStepMixin, EnvBase):
         return value
 
     def _reset(self, tensordict: TensorDictBase | None = None, positions=None, target=None, **kwargs) -> TensorDictBase:
-        B, N, dev, std = self.num_envs, self.params.n_agents, self.device, self.params.target_noise_std
-        s = self._s
+        B, N = self.num_envs, self.params.n_agents
         mask = self._reset_mask(tensordict)
         # Given values are checked before the draws, so a bad one leaves the random stream untouched too.
         given_pos = None if positions is None else self._given("positions", positions, (B, N, 2))
         given_target = None if target is None else self._given("target", target, (B, 2))
-        # Draws are full-size whatever the mask, so the random stream depends only on the call sequence.
-        spawn = geo.sample_spawn(B, self.params, self._rng, dev)
-        target_new = geo.sample_target(B, self.params, self._rng, dev)
-        noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
-        spawn = spawn if given_pos is None else given_pos
-        target_new = target_new if given_target is None else given_target
-        target_new = target_new.unsqueeze(1).expand(B, N, 2)
-        m3 = mask.view(B, 1, 1)
-        s.pos = self._arena.place_agents(torch.where(m3, spawn, s.pos), mask)
-        s.vel = s.vel.masked_fill(m3, 0.0)
-        s.target = torch.where(m3, target_new, s.target)
+        self._reset_state(mask, given_pos, given_target)
+        s, no = self._s, torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
+        return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
+
+    def _reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
+
+        For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
+        into what they carry: at 4096 envs, measuring and merging every row costs ~3x the step.
+
+        Returns:
+            the reset envs' indices ``(R,)`` and their ``("agents", ...)`` ``observation``, ``state`` and
+            ``constraint`` ``(R, N, ...)``: the rows of :meth:`_reset`'s output (its flags are all false).
+        """
+        rows, s = self._reset_state(done.view(-1)), self._s
+        constraint, _, _, observation, state = self._geometry.measure(
+            s.pos.index_select(0, rows), s.vel.index_select(0, rows), s.seen.index_select(0, rows))
+        return rows, {("agents", "observation"): observation, ("agents", "state"): state,
+                      ("agents", "constraint"): constraint}
+
+    def _reset_state(self, mask: Tensor, given_pos: Tensor | None = None, given_target: Tensor | None = None
+                     ) -> Tensor:
+        """Reset the state of the envs in ``mask`` ``(B,)`` (to ``given_*`` ``(B, ...)`` where set); return their
+        indices ``(R,)``."""
+        B, N, dev, std = self.num_envs, self.params.n_agents, self.device, self.params.target_noise_std
+        s, rng = self._s, self._rng
+        rows = mask.nonzero().squeeze(-1)
+        # Draws are full-size whatever the mask, so the random stream depends only on the call sequence; what is
+        # computed from them is computed for the reset rows only.
+        spawn = geo.sample_spawn(B, self.params, rng, dev, rows=rows)
+        target_new = geo.sample_target(B, self.params, rng, dev, rows=rows)
+        noise = torch.randn(B, N, 2, generator=rng, device=dev).index_select(0, rows)
+        spawn = spawn if given_pos is None else given_pos.index_select(0, rows)
+        target_new = (target_new if given_target is None else given_target.index_select(0, rows)
+                      ).unsqueeze(1).expand(-1, N, 2)
+        s.pos = self._arena.place_agents(s.pos.index_put((rows,), spawn), mask)
+        s.vel = s.vel.index_fill(0, rows, 0.0)
+        s.target = s.target.index_put((rows,), target_new)
         self._arena.place_target(s.target[:, 0], mask)
-        s.seen = torch.where(m3, target_new + std * noise, s.seen)
         if self.params.reset_zero_step:
             # The zero-action step moves nothing in a kinematic arena and runs before the step clock starts;
             # what remains of it is the step's fresh draw of the observed target noise.
-            noise = torch.randn(B, N, 2, generator=self._rng, device=dev)
-            s.seen = torch.where(m3, s.target + std * noise, s.seen)
-        s.steps = s.steps.masked_fill(mask, 0)
+            noise = torch.randn(B, N, 2, generator=rng, device=dev).index_select(0, rows)
+        s.seen = s.seen.index_put((rows,), target_new + std * noise)
+        s.steps = s.steps.index_fill(0, rows, 0)
         s.respawn_free = 0
-        no = torch.zeros(B, 1, dtype=torch.bool, device=dev)
-        constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
-        return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
+        return rows
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._pack(*self._step_tensors(tensordict.get(ACTION, None)))
@@ -363,8 +387,9 @@ class ReachEnv(FastStepMixin, EnvBase):
             respawn = (s.steps - self._one_step) % every < self._respawn_window
             wait = torch.where(phase < self._respawn_window, 1, every - phase + 1)
         if respawn.any():
-            fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device).unsqueeze(1)
-            s.target = torch.where(respawn.view(-1, 1, 1), fresh, s.target)
+            rows = respawn.nonzero().squeeze(-1)
+            fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device, rows=rows)
+            s.target = s.target.index_put((rows,), fresh.unsqueeze(1).expand(-1, self.n_agents, 2))
             self._arena.place_target(s.target[:, 0], respawn)
         s.respawn_free = int(wait.min()) - 1
 

@@ -36,6 +36,7 @@ from safe_marl.safety import SafetyLayer
 
 AGENTS = "agents"
 _NEVER = 2**62
+_CARRIED = ("observation", "state", "constraint")  # what a step starts from
 
 
 @dataclass
@@ -129,6 +130,7 @@ class StepPath:
         self._reset_in = TensorDict._new_unsafe({}, batch_size=env.batch_size, device=env.device)
         # the env's step on plain tensors where it has one (ReachEnv), else its TensorDict ``_step``
         self._env_step = getattr(env, "_step_tensors", None) or self._step_through_tensordict
+        self._env_reset_rows = getattr(env, "_reset_rows", None) or self._reset_through_tensordict
         # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
         self._two, self._one = (torch.tensor(v, device=env.device) for v in (2.0, 1.0))
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
@@ -226,13 +228,19 @@ class StepPath:
             self._reset_done(done)
         return step
 
-    def _reset_done(self, done: Tensor) -> None:
+    def _reset_through_tensordict(self, done: Tensor) -> tuple[Tensor, dict]:
+        """An env's ``_reset_rows`` from its ``_reset``, for envs without one."""
         self._reset_in.set("_reset", done)
         agents = self.env._reset(self._reset_in).get(AGENTS)
-        keep = done.unsqueeze(-1)  # (B, 1, 1): only the reset envs take the reset's values
-        self.observation = torch.where(keep, agents.get("observation"), self.observation)
-        self.state = torch.where(keep, agents.get("state"), self.state)
-        self.constraint = torch.where(keep, agents.get("constraint"), self.constraint)
+        rows = done.view(-1).nonzero().squeeze(-1)
+        return rows, {(AGENTS, key): agents.get(key).index_select(0, rows) for key in _CARRIED}
+
+    def _reset_done(self, done: Tensor) -> None:
+        rows, fresh = self._env_reset_rows(done)
+        # out of place: the carried tensors are the last step's next_* entries
+        self.observation, self.state, self.constraint = (
+            carried.index_put((rows,), fresh[AGENTS, key])
+            for carried, key in zip((self.observation, self.state, self.constraint), _CARRIED))
 
 
 class CollectorSteps:
