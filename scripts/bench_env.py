@@ -55,7 +55,7 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
 
     def step(n):
         for _ in range(n):
-            env.step(td)
+            env.step(td).pop("next")  # a preset "next" would send the step down TorchRL's merging path
 
     # Uniform random actions from a precomputed pool: the rollout includes auto-resets of finished envs.
     pool = torch.rand(64, num_envs, n_agents, 2, generator=gen) * 2 - 1

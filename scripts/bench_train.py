@@ -4,11 +4,12 @@
     python scripts/bench_train.py --envs 20 -- train.epochs=2   # extra Hydra overrides after --
 
 Each run is the real CLI (``python scripts/train.py safety=rsgsm agents=2 logger=csv progress=false
-env.num_envs=E``) in a subprocess, timed from launch to exit. The breakdown comes from the run's
-``timing.json`` (the trainer's perf_counter accumulators) and one ``scripts/train.py --help`` launch:
+env.num_envs=E``) in a subprocess, timed from launch to exit. The breakdown comes from the run's files: its
+``run.json``, written once every setting is validated, and its ``timing.json`` (the trainer's perf_counter
+accumulators, and the loop's start ``run_started_at``):
 
-- startup: interpreter, imports and Hydra (the ``--help`` launch);
-- pre-training: everything between startup and the training loop (envs, safety pre-training, learner);
+- startup: launch to ``run.json`` (interpreter, imports, Hydra's composition, the settings' validation);
+- pre-training: ``run.json`` to the loop's start (safety pre-training, the learner, the first reset);
 - collection, updates, evaluation, checkpoints, logging: inside the loop;
 - the rest: exit and what the timers do not cover.
 
@@ -44,16 +45,17 @@ def _launch(args: list[str], env: dict) -> float:
     return wall
 
 
-def bench(num_envs: int, safety: str, agents: int, overrides: list[str], env: dict, startup: float) -> dict:
+def bench(num_envs: int, safety: str, agents: int, overrides: list[str], env: dict) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         args = [f"safety={safety}", f"agents={agents}", "logger=csv", "progress=false", f"env.num_envs={num_envs}",
                 f"hydra.run.dir={tmp}/run", *overrides]
         launched = time.time()
         wall = _launch(args, env)
         timing = json.loads((Path(tmp) / "run" / "timing.json").read_text())
+        validated = (Path(tmp) / "run" / "run.json").stat().st_mtime
     before_loop = timing["run_started_at"] - launched
     row = {"num_envs": num_envs, "safety": safety, "agents": agents, "overrides": overrides, "wall_s": wall,
-           "startup_s": startup, "pretraining_s": max(before_loop - startup, 0.0)}
+           "startup_s": validated - launched, "pretraining_s": timing["run_started_at"] - validated}
     row.update({f"{k}_s": timing[k] for k in PHASES})
     row["other_s"] = wall - before_loop - sum(timing[k] for k in PHASES)
     row["thesis_code_s"] = THESIS_CODE_S
@@ -184,18 +186,14 @@ def main() -> None:
         print(f"written {out}")
         return
     env = {**os.environ, "PYTHONPATH": str(ROOT), "WANDB_MODE": "disabled"}
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), "--help"], capture_output=True, env=env,
-                   cwd=ROOT, check=True)
-    startup = time.perf_counter() - t0
     if args.schedule:
         for n in args.envs:
             for stagger in ([True, False] if n > 1 else [True]):
                 row = bench(n, args.safety, args.agents, ["train.epochs=2", f"train.stagger={str(stagger).lower()}",
-                                                         *args.overrides], env, startup)
+                                                         *args.overrides], env)
                 print(f"num_envs={n} stagger={stagger}: {histogram(row)}")
         return
-    rows = [bench(n, args.safety, args.agents, args.overrides, env, startup) for n in args.envs]
+    rows = [bench(n, args.safety, args.agents, args.overrides, env) for n in args.envs]
     names = ["startup", "pretraining", *PHASES, "other"]
     print(f"{'envs':>4} | " + " | ".join(f"{n:>11}" for n in names) + f" | {'wall':>7} | vs 240 s | goal")
     for r in rows:

@@ -102,15 +102,15 @@ def test_constraint_values_match_geometry():
     torch.testing.assert_close(obs[1, 8:12], torch.tensor([0.56, 0.20, 0.0, 0.0]))  # then agent 2
 
 
-@pytest.mark.parametrize("n_agents", [1, 2, 3])
+@pytest.mark.parametrize("n_agents,batch", [(1, 7), (2, 7), (3, 7), (2, 300)])  # 300: the counts' large-batch product
 @pytest.mark.parametrize("observe_velocity", [True, False])
-def test_measure_gives_signals_observations_and_states_by_their_definitions(n_agents, observe_velocity):
+def test_measure_gives_signals_observations_and_states_by_their_definitions(n_agents, batch, observe_velocity):
     """The one fused product against each quantity written out: signals, cost, boundary, observation, state."""
     params = ArenaParams(n_agents=n_agents, observe_velocity=observe_velocity)
     geometry = ArenaGeometry(params)
     gen = torch.Generator().manual_seed(n_agents)
-    pos = torch.rand(7, n_agents, 2, generator=gen) * 1.2 - 0.1  # some centres outside [0, 1]^2
-    vel, seen = torch.rand(7, n_agents, 2, generator=gen) * 2 - 1, torch.rand(7, n_agents, 2, generator=gen)
+    pos = torch.rand(batch, n_agents, 2, generator=gen) * 1.2 - 0.1  # some centres outside [0, 1]^2
+    vel, seen = torch.rand(batch, n_agents, 2, generator=gen) * 2 - 1, torch.rand(batch, n_agents, 2, generator=gen)
     signals, cost, outside, obs, state = geometry.measure(pos, vel, seen)
     low, high = params.safe_box
     for i in range(n_agents):
@@ -125,7 +125,7 @@ def test_measure_gives_signals_observations_and_states_by_their_definitions(n_ag
         assert torch.equal(state[:, i], torch.cat((pos[:, i], vel[:, i]), -1))
     assert torch.equal(cost.squeeze(-1), (signals > 0).sum(-1).float())
     assert torch.equal(outside, ((pos < 0) | (pos > 1)).flatten(1).any(-1))
-    assert obs.shape == (7, n_agents, params.obs_dim)
+    assert obs.shape == (batch, n_agents, params.obs_dim) and cost.shape == (batch, n_agents, 1)
     assert torch.equal(geometry.signals(pos), signals)
 
 

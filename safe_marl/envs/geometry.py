@@ -63,6 +63,7 @@ class ArenaGeometry:
                     lin[one, :, c] = params.separation
         # Counts of positive columns: each agent's K signals, then all boundary columns: (N K + 4N, N + 1).
         self._count_map = torch.block_diag(*[torch.ones(k, 1)] * n, torch.ones(4 * n, 1)).to(device)
+        self._count_map_t = self._count_map.t().contiguous()
         # Pairwise per-axis differences x_i - x_r for every (agent, rival) slot: (2N, 2 N (N-1)).
         diff = torch.zeros(2 * n, n, max(n - 1, 0), 2)
         for i in range(n):
@@ -117,7 +118,10 @@ class ArenaGeometry:
         flat = torch.cat((pos.reshape(b, 2 * n), ones, vel.reshape(b, 2 * n), target_seen.reshape(b, 2 * n)), dim=1)
         low, high, obs, state = (flat @ self._fused_map).split_with_sizes(self._widths, dim=1)
         columns = torch.minimum(low, high)  # (B, N K + 4N)
-        counts = torch.sign(columns).clamp_min_(0.0) @ self._count_map  # (B, N + 1)
+        positive = torch.sign(columns).clamp_min_(0.0)
+        # (B, N + 1) counts of 0/1 terms, exact in any order; from 256 rows the transposed product is faster (at
+        # 4096 rows 50 against 151 us: the skinny (B, N K + 4N) @ (N K + 4N, N + 1) product is slow in MKL)
+        counts = positive @ self._count_map if b < 256 else (self._count_map_t @ positive.t()).t()
         return (columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > self._zero,
                 obs.view(b, n, -1), state.view(b, n, 4))
 
