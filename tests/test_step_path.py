@@ -66,6 +66,24 @@ def test_lean_path_equals_torchrl_rollout(safety):
             torch.testing.assert_close(torch.stack([getattr(s, field) for s in steps], 1), data[key], rtol=0, atol=0)
 
 
+def test_tensordict_fallbacks_step_and_reset_as_the_env_s_tensor_methods():
+    """For envs without ``_step_tensors``/``_reset_rows`` the path goes through ``_step``/``_reset``: same steps."""
+    env, agents, layer = _setup(num_envs=4, max_steps=12)
+    runs = []
+    for fallback in (False, True):
+        env.set_seed(3)
+        torch.manual_seed(1)
+        path = StepPath(env, actor_of(agents), layer, noise_std=0.5, stagger=True)  # staggered: partial resets
+        if fallback:
+            path._env_step, path._env_reset_rows = path._step_through_tensordict, path._reset_through_tensordict
+        path.reset()
+        runs.append([path.step(random=t < 10, explore=True) for t in range(40)])
+    assert any(0 < int(s.done.sum()) < 4 for s in runs[0])  # partial resets happened
+    for a, b in zip(*runs):
+        for field in ("observation", "state", "constraint", "action", "reward", "next_observation", "done"):
+            assert torch.equal(getattr(a, field), getattr(b, field)), field
+
+
 def test_deterministic_steps_draw_no_global_random_numbers():
     env, agents, layer = _setup()
     path = StepPath(env, actor_of(agents), layer, noise_std=0.1)

@@ -156,7 +156,8 @@ def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator,
 
     ``rows`` ``(R,)`` long: only these envs' spawns are returned. The uniforms are still drawn for all
     ``num_envs`` envs (the generator advances as without ``rows``, and each env's spawn is the same), but the sorts
-    and the arithmetic run on the ``R`` rows only: at 4096 envs they cost ~20x the draws.
+    and the arithmetic run on the ``R`` rows only: for all of 4096 envs they cost ~6x the draws (1.1 against
+    0.17 ms).
 
     Returns:
         ``(num_envs, N, 2)``, or ``(R, N, 2)`` with ``rows``.

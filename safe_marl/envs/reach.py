@@ -287,7 +287,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
 
         For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
-        into what they carry: at 4096 envs, measuring and merging every row costs ~3x the step.
+        into what they carry. At 4096 envs a reset of every row, merged by ``torch.where``, took 2.3x the step
+        (3.5 against 1.5 ms), mostly sorting spawns that were thrown away.
 
         Returns:
             the reset envs' indices ``(R,)`` and their ``("agents", ...)`` ``observation``, ``state`` and
