@@ -85,7 +85,7 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
             _, carried = env.step_and_maybe_reset(carried)
             fresh = int(env._s.steps.eq(0).sum())
             resetting, rows = resetting + bool(fresh), rows + fresh
-        fraction, per_reset = resetting / 200, rows / max(resetting, 1)
+        fraction, per_reset = resetting / 200, rows / resetting if resetting else 1.0  # none seen: time one
         reset_rows = torch.arange(max(round(per_reset), 1), device=env.device)
 
         def reset_draws():  # sample_spawn's two uniforms, sample_target's, the observed target's noise

@@ -315,6 +315,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         spawn = spawn if given_pos is None else given_pos.index_select(0, rows)
         target_new = (target_new if given_target is None else given_target.index_select(0, rows)
                       ).unsqueeze(1).expand(-1, N, 2)
+        # out of place: the state may be inference tensors (the lean path steps in inference mode), which an
+        # in-place write outside it may not touch
         s.pos = self._arena.place_agents(s.pos.index_put((rows,), spawn), mask)
         s.vel = s.vel.index_fill(0, rows, 0.0)
         s.target = s.target.index_put((rows,), target_new)
