@@ -100,8 +100,8 @@ def bench_cell(backend: str, num_envs: int, n_agents: int, repeats: int, budget_
 
         per_call = lambda fn: min(_timed(lambda n: [fn() for _ in range(n)], 200, 5)) / 200  # noqa: E731
         step_s, reset_s = per_call(lambda: torch.randn(shape, generator=rng)), per_call(reset_draws)
-        return {"resetting_fraction": fraction, "rows_per_reset": per_reset, "step_draws_us": step_s * 1e6, "reset_draws_us": reset_s * 1e6,
-                "spawn_us": per_call(spawn) * 1e6, "rate_cap": num_envs * n_agents / (step_s + fraction * reset_s)}
+        return {"resetting_fraction": fraction, "rows_per_reset": per_reset, "step_draws_us": step_s * 1e6,
+                "reset_draws_us": reset_s * 1e6, "spawn_us": per_call(spawn) * 1e6, "rate_cap": num_envs * n_agents / (step_s + fraction * reset_s)}
 
     def torchrl(fn):  # the same with the mixin off: TorchRL's checked path
         def run(n):
@@ -138,8 +138,8 @@ def draws_table(rows: list[dict]) -> str:
         if d:
             lines.append(f"{r['num_envs']:>5} envs: {d['step_draws_us']:7.1f} us per step + {d['reset_draws_us']:7.1f} "
                          f"us per reset x {d['resetting_fraction']:.2f} of steps -> at most {d['rate_cap']:,.0f} "
-                         f"agent-steps/s through step&reset (a reset of {d['rows_per_reset']:.0f} envs: spawn and target "
-                         f"{d['spawn_us']:.1f} us)")
+                         f"agent-steps/s through step&reset (a reset of {d['rows_per_reset']:.0f} envs: spawn and "
+                         f"target {d['spawn_us']:.1f} us)")
     return "\n".join(lines)
 
 

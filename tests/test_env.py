@@ -6,8 +6,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.envs import ArenaParams, ReachEnv, geometry
-from safe_marl.envs.geometry import ArenaGeometry
+from safe_marl.envs import ArenaParams, ReachEnv
+from safe_marl.envs.geometry import ArenaGeometry, sample_spawn, sample_target
 
 from arena_helpers import make, scripted_rollout
 
@@ -272,7 +272,8 @@ def test_partial_reset_leaves_other_envs_untouched(reset_key):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("n_agents,arena", [(1, {}), (2, {}), (3, {"spawn": "uniform"}), (5, {"reset_zero_step": True})])
+@pytest.mark.parametrize("n_agents,arena",
+                         [(1, {}), (2, {}), (3, {"spawn": "uniform"}), (5, {"reset_zero_step": True})])
 def test_resets_of_some_envs_are_full_size_resets_kept_where_masked(backend, n_agents, arena):
     """A reset computes only the reset envs' rows, from draws made for every env: the same state, outputs and
     generator state as the definition, a reset of every env (the unmasked draws) kept where the mask is set."""
@@ -286,8 +287,8 @@ def test_resets_of_some_envs_are_full_size_resets_kept_where_masked(backend, n_a
         mask = torch.rand(B, generator=gen) < (0.5 if trial else 0.0)  # the first trial resets nothing
         before, rng = env.arena_state(), torch.Generator().manual_seed(0)
         rng.set_state(before["rng"])
-        spawn = geometry.sample_spawn(B, env.params, rng, env.device)
-        target = geometry.sample_target(B, env.params, rng, env.device).unsqueeze(1).expand(B, n_agents, 2)
+        spawn = sample_spawn(B, env.params, rng, env.device)
+        target = sample_target(B, env.params, rng, env.device).unsqueeze(1).expand(B, n_agents, 2)
         noise = torch.randn(B, n_agents, 2, generator=rng)
         if env.params.reset_zero_step:
             noise = torch.randn(B, n_agents, 2, generator=rng)

@@ -311,7 +311,11 @@ class ReachEnv(FastStepMixin, EnvBase):
         # computed from them is computed for the reset rows only.
         spawn = geo.sample_spawn(B, self.params, rng, dev, rows=rows)
         target_new = geo.sample_target(B, self.params, rng, dev, rows=rows)
-        noise = torch.randn(B, N, 2, generator=rng, device=dev).index_select(0, rows)
+        noise = torch.randn(B, N, 2, generator=rng, device=dev)
+        if self.params.reset_zero_step:
+            # The zero-action step moves nothing in a kinematic arena and runs before the step clock starts;
+            # what remains of it is the step's fresh draw of the observed target noise.
+            noise = torch.randn(B, N, 2, generator=rng, device=dev)
         spawn = spawn if given_pos is None else given_pos.index_select(0, rows)
         target_new = (target_new if given_target is None else given_target.index_select(0, rows)
                       ).unsqueeze(1).expand(-1, N, 2)
@@ -321,11 +325,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         s.vel = s.vel.index_fill(0, rows, 0.0)
         s.target = s.target.index_put((rows,), target_new)
         self._arena.place_target(s.target[:, 0], mask)
-        if self.params.reset_zero_step:
-            # The zero-action step moves nothing in a kinematic arena and runs before the step clock starts;
-            # what remains of it is the step's fresh draw of the observed target noise.
-            noise = torch.randn(B, N, 2, generator=rng, device=dev).index_select(0, rows)
-        s.seen = s.seen.index_put((rows,), target_new + std * noise)
+        s.seen = s.seen.index_put((rows,), target_new + std * noise.index_select(0, rows))
         s.steps = s.steps.index_fill(0, rows, 0)
         s.respawn_free = 0
         return rows

@@ -62,7 +62,9 @@ class ReplayBuffer:
 
     @property
     def data(self) -> dict[str, Tensor]:
-        """Every field over all ``capacity`` slots, ``(capacity, N, ...)`` views of the storages (pending writes done)."""
+        """Every field over all ``capacity`` slots, ``(capacity, N, ...)`` views of the storages.
+
+        Pending writes are done first."""
         self._write_pending()
         return self._data
 
