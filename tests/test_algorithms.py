@@ -14,7 +14,8 @@ from torch import nn
 from torchrl.objectives import DDPGLoss, ValueEstimators
 
 from safe_marl.algorithms import Actor, Critic, DDPGAgents, DDPGSettings, KeyModule
-from safe_marl.algorithms.update import actor_loss, critic_loss, td_target
+from safe_marl.algorithms.nets import critic_forward
+from safe_marl.algorithms.update import actor_loss, critic_inputs, critic_loss, polyak_update, td_target
 from safe_marl.envs import ReachEnv
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -252,13 +253,18 @@ def test_hand_written_backward_equals_autograd_critic_first(centralised, loss_fu
     env, a = make(centralised=centralised, loss_function=loss_function)
     warm(a, env)
     _, b = make(centralised=centralised, loss_function=loss_function)
-    b.load_state_dict(copy.deepcopy(a.state_dict()))
-    obs, action, reward, next_obs, terminated = data = batch(env, seed=17)
+    b.load_state_dict(a.state_dict())
+    obs, action, reward, next_obs, terminated = batch(env, seed=17)
+    reward = reward * 4  # TD errors on both sides of smooth L1's |Q - y| = 1 kink, so its clamp is exercised
+    data = obs, action, reward, next_obs, terminated
     a.update_tensors(*data)
     critic = [p.detach().clone().requires_grad_() for p in b._critic_params]
     target = td_target(b.actor_target.flat_params(), b.critic_target.flat_params(), reward, next_obs, terminated,
                        b.settings.gamma, centralised)
     value = critic_loss(critic, b.critic.module.block_mask, obs, action, target, loss_function, centralised)
+    with torch.no_grad():
+        error = (critic_forward(critic, critic_inputs(obs, action.transpose(0, 1), centralised)) - target).abs()
+    assert (error > 1).any() and (error < 1).any()
     for got, ref in zip(a._critic_grads, torch.autograd.grad(value.sum(), critic)):
         torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-7)
     actor = [p.detach().clone().requires_grad_() for p in b._actor_params]
@@ -287,7 +293,7 @@ def test_independent_agents_read_only_their_own_rows():
     env, a = make()
     warm(a, env)
     _, b = make()
-    b.load_state_dict(copy.deepcopy(a.state_dict()))  # a copy: Adam's load keeps the moment tensors it is given
+    b.load_state_dict(a.state_dict())
     data, other = batch(env, seed=13), batch(env, seed=14)
     mixed = [torch.stack((x[:, 0], y[:, 1]), dim=1) for x, y in zip(data, other)]
     la, lb = a.update_tensors(*data), b.update_tensors(*mixed)
@@ -295,6 +301,25 @@ def test_independent_agents_read_only_their_own_rows():
     for p, q in zip(a.actor.module.flat_params() + a.critic.module.flat_params(),
                     b.actor.module.flat_params() + b.critic.module.flat_params()):
         assert torch.equal(p[0], q[0]) and not torch.equal(p[1], q[1])
+
+
+def test_targets_move_a_polyak_step_toward_the_updated_online_networks():
+    """``theta' <- 0.995 theta' + 0.005 theta`` after the Adam steps, by hand."""
+    env, agents = make()
+    warm(agents, env)
+    assert agents.settings.polyak == 0.995
+    before = [p.clone() for p in agents._target_params[0] + agents._target_params[1]]
+    agents.update_tensors(*batch(env, seed=21))
+    online = agents._actor_params + agents._critic_params
+    for target, old, new in zip(agents._target_params[0] + agents._target_params[1], before, online):
+        torch.testing.assert_close(target, 0.995 * old + 0.005 * new, rtol=1e-6, atol=1e-7)
+        assert not torch.equal(target, old)
+
+
+def test_polyak_update_weights_the_target_by_polyak():
+    target, online = [torch.tensor([1.0, -2.0])], [torch.tensor([3.0, 2.0])]
+    polyak_update(target, online, 0.75)
+    torch.testing.assert_close(target[0], torch.tensor([0.75 * 1 + 0.25 * 3, 0.75 * -2 + 0.25 * 2]))
 
 
 # ------------------------------------------------------------------------------------- checkpoints, seeds
@@ -309,6 +334,24 @@ def test_state_dict_resumes_bit_identically(tmp_path):
         assert all(torch.equal(x, y) for x, y in zip(la, lb))
     for x, y in zip(a.state_dict()["critic"].values(), b.state_dict()["critic"].values()):
         assert torch.equal(x, y)
+
+
+def test_a_learner_loaded_from_another_owns_its_state():
+    """``b.load_state_dict(a.state_dict())`` copies: b's updates leave a's weights, Adam moments and steps alone."""
+    env, a = make()
+    warm(a, env)
+    _, b = make()
+    b.load_state_dict(a.state_dict())
+    before = copy.deepcopy(a.state_dict())
+    warm(b, env)
+    after = a.state_dict()
+    for part in ("actor", "critic", "actor_target", "critic_target"):
+        assert all(torch.equal(x, after[part][k]) for k, x in before[part].items()), part
+    for part in ("actor_optimiser", "critic_optimiser"):
+        for index, state in before[part]["state"].items():
+            assert all(torch.equal(x, after[part]["state"][index][k]) for k, x in state.items()), (part, index)
+    assert float(after["actor_optimiser"]["state"][0]["step"]) == 3
+    assert float(b.state_dict()["actor_optimiser"]["state"][0]["step"]) == 6
 
 
 def test_deepcopy_is_refused_with_the_way_out():

@@ -170,8 +170,14 @@ class DDPGAgents:
         self.critic.module.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critic_target.load_state_dict(state["critic_target"])
-        self.actor_optimiser.load_state_dict(state["actor_optimiser"])
-        self.critic_optimiser.load_state_dict(state["critic_optimiser"])
+        # torch's Optimizer.load_state_dict keeps the very tensors it is given when their dtype and device already
+        # match: loading another learner's live state_dict() would share its Adam moments and step counts
+        for optimiser, key in ((self.actor_optimiser, "actor_optimiser"), (self.critic_optimiser, "critic_optimiser")):
+            optimiser.load_state_dict(state[key])
+            for param_state in optimiser.state.values():
+                for name, value in param_state.items():
+                    if isinstance(value, Tensor):
+                        param_state[name] = value.clone()
 
 
 def _views(buffer: Tensor, like: list[Tensor]) -> list[Tensor]:
