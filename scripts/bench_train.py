@@ -15,6 +15,14 @@ accumulators, and the loop's start ``run_started_at``):
 
 The thesis's original code takes 240 s for the same protocol on this 2-core machine at its best (one torch
 thread); the goal is 10x (<= 24 s) with 20 envs and <= 60 s with one. Writes bench_results/bench_train.json.
+
+    python scripts/bench_train.py --envs 20 --threads auto 1 2        # update_threads values side by side
+    python scripts/bench_train.py --envs 20 --under-load              # the same under a busy machine
+
+``--under-load`` starts two other torch jobs per core (each a loop of 256x256 matmuls on two threads, the load of
+a shared machine where the scheduler takes cores away from a multi-threaded update) and times the default
+(``update_threads=auto``) and ``update_threads=1`` under that same load, in alternating order; the goal is the
+default within 1.2x of the one-thread run.
 """
 
 from __future__ import annotations
@@ -43,6 +51,31 @@ def _launch(args: list[str], env: dict) -> float:
     if out.returncode != 0:
         raise SystemExit(f"error: train.py {' '.join(args)} failed:\n{out.stderr[-2000:]}")
     return wall
+
+
+LOAD_JOB = """
+import torch
+torch.set_num_threads(2)
+a, b = torch.randn(256, 256), torch.randn(256, 256)
+while True:
+    a = torch.mm(a, b).tanh_()
+"""
+
+
+def start_load(per_core: int = 2) -> list[subprocess.Popen]:
+    """``per_core`` torch matmul loops (two threads each) per CPU core, until :func:`stop_load`."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    jobs = [subprocess.Popen([sys.executable, "-c", LOAD_JOB], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for _ in range(per_core * cores)]
+    time.sleep(2.0)  # imports done, every job in its loop
+    return jobs
+
+
+def stop_load(jobs: list[subprocess.Popen]) -> None:
+    for job in jobs:
+        job.kill()
+    for job in jobs:
+        job.wait()
 
 
 def bench(num_envs: int, safety: str, agents: int, overrides: list[str], env: dict) -> dict:
@@ -169,6 +202,12 @@ def main() -> None:
     parser.add_argument("--step-path", action="store_true",
                         help="only the per-iteration cost: lean path vs TorchRL's collector path, the parts, and "
                              "the pre-training data (collect_transitions vs TorchRL's Collector)")
+    parser.add_argument("--threads", nargs="+", default=None,
+                        help="update_threads values to time side by side (default: the config's; with "
+                             "--under-load: auto and 1)")
+    parser.add_argument("--under-load", action="store_true",
+                        help="time the runs while two other torch jobs per core run matmul loops")
+    parser.add_argument("--repeats", type=int, default=1, help="runs per (envs, threads) cell, alternating")
     parser.add_argument("overrides", nargs="*", help="extra Hydra overrides (after --)")
     args = parser.parse_args()
     if args.step_path:
@@ -193,20 +232,44 @@ def main() -> None:
                                                          *args.overrides], env)
                 print(f"num_envs={n} stagger={stagger}: {histogram(row)}")
         return
-    rows = [bench(n, args.safety, args.agents, args.overrides, env) for n in args.envs]
+    threads = args.threads or (["auto", "1"] if args.under_load else [None])
+    load = start_load() if args.under_load else []
+    try:
+        rows = []
+        for n in args.envs:
+            for _ in range(args.repeats):  # alternating, so that a change of load slows every value alike
+                for t in threads:
+                    extra = [f"update_threads={t}"] if t is not None else []
+                    row = bench(n, args.safety, args.agents, [*extra, *args.overrides], env)
+                    rows.append({**row, "update_threads_setting": t or "config", "under_load": args.under_load})
+    finally:
+        stop_load(load)
     names = ["startup", "pretraining", *PHASES, "other"]
-    print(f"{'envs':>4} | " + " | ".join(f"{n:>11}" for n in names) + f" | {'wall':>7} | vs 240 s | goal")
+    print(f"{'envs':>4} | {'threads':>7} | " + " | ".join(f"{n:>11}" for n in names)
+          + f" | {'wall':>7} | vs 240 s | goal")
     for r in rows:
-        goal = GOALS.get(r["num_envs"])
+        goal = GOALS.get(r["num_envs"]) if not args.under_load else None
         verdict = f"<= {goal:.0f} s: {'met' if r['wall_s'] <= goal else 'MISSED'}" if goal else ""
-        print(f"{r['num_envs']:>4} | " + " | ".join(f"{r[n + '_s']:>10.2f}s" for n in names)
+        print(f"{r['num_envs']:>4} | {r['update_threads_setting']:>7} | "
+              + " | ".join(f"{r[n + '_s']:>10.2f}s" for n in names)
               + f" | {r['wall_s']:>6.1f}s | {r['speedup_vs_thesis_code']:>6.1f}x | {verdict}")
+        used = r["update_threads"] or {}
         print(f"     collection {r['ms_per_iteration_collection']:.3f} ms per iteration of {r['num_envs']} env(s), "
-              f"{r['updates']} updates at {r['ms_per_update']:.2f} ms on {r['update_threads']} thread(s)")
+              f"{r['updates']} updates at {r['ms_per_update']:.2f} ms (update threads: {used.get('mode')}, "
+              f"updates by count {used.get('updates_by_threads')}, {used.get('probes')} probes)")
         print(f"     {histogram(r)}")
+    if len(threads) > 1:
+        for n in args.envs:
+            base = [r["wall_s"] for r in rows if r["num_envs"] == n and r["update_threads_setting"] == threads[-1]]
+            for t in threads[:-1]:
+                walls = [r["wall_s"] for r in rows if r["num_envs"] == n and r["update_threads_setting"] == t]
+                ratio = sum(walls) / sum(base)
+                goal = f" (goal <= 1.2: {'met' if ratio <= 1.2 else 'MISSED'})" if args.under_load and t == "auto" else ""
+                print(f"num_envs={n}: update_threads={t} takes {ratio:.2f}x the wall time of "
+                      f"update_threads={threads[-1]}{' under load' if args.under_load else ''}{goal}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "load_average": os.getloadavg()}
+            "load_average": os.getloadavg(), "under_load": args.under_load}
     args.out.write_text(json.dumps({"meta": meta, "results": rows}, indent=2))
     print(f"written {args.out} (load average at the end: {meta['load_average'][0]:.1f} on {meta['cpus']} CPUs)")
 

@@ -12,6 +12,7 @@ command leaves an existing run folder exactly as it was.
 import json
 import logging
 import os
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +28,12 @@ from safe_marl.algorithms import DDPGAgents, DDPGSettings
 from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import PretrainSettings
-from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings, make_logger
-from safe_marl.training.checkpoint import SETTINGS_FILE, Checkpoint, read_checkpoint
-from safe_marl.training.logging import METRICS_FILE, check_logger
-from safe_marl.training.records import (FAMILIES, code_version, plain_settings, resume_mismatches, setting_name,
-                                       write_json_atomic)
+from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
+from safe_marl.training.checkpoint import SETTINGS_FILE, STATE_FILE, Checkpoint, checkpoint_dirs, read_checkpoint
+from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logger, run_id
+from safe_marl.training.records import (FAMILIES, code_version, plain_settings, protocol_variant, resume_mismatches,
+                                       setting_name, write_json_atomic)
+from safe_marl.training.threads import UpdateThreads
 from safe_marl.validation import require_int
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines break into the progress bar
@@ -59,20 +61,29 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def resolve_update_threads(value) -> int:
-    """``update_threads``: an integer >= 1, or ``auto``: the CPU cores this process may use, divided by the jobs a
-    joblib multirun runs at once (``hydra.launcher.n_jobs``; negative counts as joblib reads it, -1 = all cores)."""
+def resolve_update_threads(value) -> UpdateThreads:
+    """``update_threads``: an integer >= 1 (every update on that many threads), or ``auto``: each update on 1 thread
+    or on this run's share of the cores, whichever the run measures faster (:class:`UpdateThreads`), so that a busy
+    machine never gets the collapsing count. The share is the CPU cores this process may use, divided by the jobs
+    that run at once: a joblib multirun's ``hydra.launcher.n_jobs`` (negative counts as joblib reads it, -1 = all
+    cores); a submitit job's ``hydra.launcher.cpus_per_task``, and without it 1 for ``submitit_local`` (it starts
+    every job of the sweep at once) and the process's CPUs for Slurm (which pins a job to its allocation)."""
     if value != "auto":
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"update_threads must be 'auto' or an integer >= 1, got {value!r}")
-        return value
+        return UpdateThreads(value, adaptive=False)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    jobs = 1
+    share = cores
     if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
-        n_jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=None)
-        if isinstance(n_jobs, int) and n_jobs != 0:
-            jobs = n_jobs if n_jobs > 0 else max(cores + 1 + n_jobs, 1)
-    return max(cores // jobs, 1)
+        launcher = HydraConfig.get().launcher
+        target = str(OmegaConf.select(launcher, "_target_", default="") or "")
+        n_jobs = OmegaConf.select(launcher, "n_jobs", default=None)
+        cpus = OmegaConf.select(launcher, "cpus_per_task", default=None)
+        if "submitit" in target:
+            share = cpus if isinstance(cpus, int) and cpus > 0 else (1 if "LocalLauncher" in target else cores)
+        elif isinstance(n_jobs, int) and n_jobs != 0:
+            share = cores // (n_jobs if n_jobs > 0 else max(cores + 1 + n_jobs, 1))
+    return UpdateThreads(max(min(share, cores), 1), adaptive=True)
 
 
 def writable_run_dir() -> Path:
@@ -90,19 +101,26 @@ def choices(cfg: DictConfig) -> dict[str, str]:
     return {"env": "reach", "safety": cfg.safety.model, "algo": "maddpg" if cfg.algo.centralised else "iddpg"}
 
 
-def run_info(cfg: DictConfig, settings: dict) -> dict:
-    """``run.json``: what the report groups runs by (setting, seed, agents) and every recorded setting."""
+def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = None) -> dict:
+    """``run.json``: what the report groups runs by (setting, seed, agents, protocol) and every recorded setting.
+
+    The name is ``env__setting__algo[__protocol]__seed`` (the protocol variant left out for plain ``text``);
+    ``wandb_id`` is the resumed run's, so a resumed run continues its wandb run, or a new one.
+    """
     chosen = choices(cfg)
     solver, iterations = cfg.safety.get("solver"), cfg.safety.get("iterations")
     signal_model = cfg.safety.get("signal_model")
     setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
                else chosen["safety"])
     protocol = {family: chosen.get(f"protocol/{family}", "text") for family in FAMILIES}
-    return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}__{cfg.seed}", "study": cfg.study,
+    variant = protocol_variant(protocol)
+    suffix = "" if variant == "text" else f"__{variant}"
+    recorded_id = (checkpoint.settings or {}).get("wandb_id") if checkpoint is not None else None
+    return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}{suffix}__{cfg.seed}", "study": cfg.study,
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
             "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
             "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
-            "code": code_version(),
+            "code": code_version(), "wandb_id": run_id(recorded_id),
             # what `resume=` puts back in front of the resuming command line
             "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []}
 
@@ -120,7 +138,8 @@ class Plan:
     checkpoint: Checkpoint | None
     info: dict
     wandb_mode: str | None
-    update_threads: int
+    update_threads: UpdateThreads
+    replaces: bool = False  # run_dir holds a run that stopped before its first checkpoint: remove its files first
 
 
 def check_resume(checkpoint: Checkpoint, settings: dict, epochs: int) -> None:
@@ -131,15 +150,33 @@ def check_resume(checkpoint: Checkpoint, settings: dict, epochs: int) -> None:
                          "written by scripts/train.py")
     recorded = checkpoint.settings["config"]
     mismatched = resume_mismatches(recorded, settings)
-    if mismatched:
-        was, now = recorded.get("safety", {}).get("model"), settings["safety"]["model"]
-        raise ValueError(f"resume checkpoint {where!r} was made for {recorded.get('agents')} agent(s) with safety "
-                         f"model {was!r}; this run has {settings['agents']} agent(s) with {now!r}; settings that "
-                         f"differ: {', '.join(mismatched)}")
+    if mismatched:  # "key=recorded (now requested)" for each setting that differs, and only those
+        raise ValueError(f"resume checkpoint {where!r} was made with other settings: {', '.join(mismatched)}")
     done = checkpoint.state["counters"]["epoch"]
     if done >= epochs:
         raise RunFinished(f"{where} has already trained {done} of train.epochs={epochs} epoch(s): nothing to do "
                           "(raise train.epochs to train on)")
+
+
+# What a run writes into its directory (the logger's folders included): what a replacing run removes first.
+RUN_FILES = (SETTINGS_FILE, METRICS_FILE, METRICS_FILE + ".tmp", "timing.json", "safety_model.pt", "checkpoints",
+             "csv", "tensorboard", "wandb")
+
+
+def unstarted(path: Path) -> bool:
+    """``path`` is a run directory that holds a ``run.json`` but no checkpoint yet (a run killed in pre-training or
+    its first epoch): nothing in it can be continued."""
+    return (path / SETTINGS_FILE).is_file() and not (path / STATE_FILE).is_file() and not checkpoint_dirs(path)
+
+
+def remove_run_files(run_dir: Path) -> None:
+    """Remove the files a run wrote into ``run_dir`` (:data:`RUN_FILES`), leaving anything else there."""
+    for name in RUN_FILES:
+        path = run_dir / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
 
 
 def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
@@ -156,12 +193,22 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
         raise ValueError(f"unknown collector {cfg.collector.kind!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
     require_int("collector.workers", cfg.collector.workers)
     wandb_mode = check_logger(cfg.logger.kind, cfg.logger.mode)
-    checkpoint = read_checkpoint(cfg.resume) if cfg.resume is not None else None
+    resume = Path(cfg.resume) if cfg.resume is not None else None
+    if resume is not None and unstarted(resume):
+        print(f"warning: resume={cfg.resume} stopped before its first checkpoint: starting it from scratch",
+              file=sys.stderr)
+        checkpoint = None
+    else:
+        checkpoint = read_checkpoint(resume) if resume is not None else None
     holds_run = any((run_dir / name).exists() for name in (SETTINGS_FILE, METRICS_FILE, "checkpoints"))
     own = checkpoint is not None and run_dir.resolve() in checkpoint.directory.resolve().parents
-    if holds_run and not own:
+    stale = holds_run and unstarted(run_dir)  # a run killed before its first checkpoint: this one replaces it
+    if holds_run and not own and not stale:
         raise ValueError(f"run directory {str(run_dir)!r} already holds a run; resume={str(run_dir)} continues it, "
                          "or choose another hydra.run.dir")
+    if stale and (resume is None or resume.resolve() != run_dir.resolve()):
+        print(f"warning: run directory {str(run_dir)!r} holds a run that stopped before its first checkpoint: this "
+              "run replaces it", file=sys.stderr)
     if checkpoint is not None:
         check_resume(checkpoint, settings, train.epochs)
     env = instantiate(cfg.env, device=device)
@@ -177,7 +224,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
               f"(env.max_steps={env.params.max_steps}): evaluations whose episodes do not end report no eval reward",
               file=sys.stderr)
     return Plan(train, env, eval_env, algo, build_safety, safety if checkpoint else None, checkpoint,
-                run_info(cfg, settings), wandb_mode, update_threads)
+                run_info(cfg, settings, checkpoint), wandb_mode, update_threads, replaces=stale)
 
 
 def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict, Trainer]:
@@ -186,6 +233,8 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(int(cfg.threads))
     name = name or plan.info["name"]
+    if plan.replaces:
+        remove_run_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / SETTINGS_FILE, plan.info)
     if plan.checkpoint is None:
@@ -194,7 +243,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
     else:  # the checkpoint carries the safety model and the metrics so far
         safety, pretrain_log, history = plan.safety, None, plan.checkpoint.metrics_file
     agents = DDPGAgents(plan.env, plan.algo)
-    logger = make_logger(cfg.logger.kind, run_dir, name, cfg.logger.project, cfg.study, plan.wandb_mode)
+    logger = make_run_logger(cfg.logger.kind, run_dir, plan.info, cfg.logger.project, plan.wandb_mode, name=name)
     sink = MetricsSink(run_dir, logger, history=history)
     trainer = Trainer(plan.env, plan.eval_env, agents, safety, plan.settings, run_dir, sink, seed=cfg.seed,
                       collector=cfg.collector.kind, workers=cfg.collector.workers, progress=cfg.progress,
@@ -234,5 +283,6 @@ def main(cfg: DictConfig) -> dict:
 
 if __name__ == "__main__":
     check_output_dirs(sys.argv[1:])
-    sys.argv[1:] = with_recorded_overrides(sys.argv[1:])
+    # a crafted run.json is refused in one line here, before Hydra sees any of it
+    sys.argv[1:] = user_errors_exit(with_recorded_overrides)(sys.argv[1:], Path(__file__).parents[1] / "conf")
     main()

@@ -118,15 +118,35 @@ def test_update_threads_change_only_the_speed(tmp_path):
     big = ("algo.batch_size=256", "safety=rsgsm")
     _, _, one = tiny_run(tmp_path / "one", *big, "update_threads=1")
     _, trainer, two = tiny_run(tmp_path / "two", *big, "update_threads=2")
-    assert trainer.update_threads == 2 and trainer.counters["updates"] > 0
+    assert trainer.update_threads.summary()["updates_by_threads"] == {"2": trainer.counters["updates"]}
+    assert trainer.counters["updates"] > 0
     assert torch.get_num_threads() == 1  # the rest of the run stays on `threads`
     assert _comparable(one) == _comparable(two)
 
 
-def test_update_threads_auto_is_the_cores_of_this_process():
+def test_update_threads_auto_switching_every_few_updates_gives_the_one_thread_floats(tmp_path, monkeypatch):
+    """``auto`` may switch counts between any two updates: forced to probe all the time, the run's records are
+    the one-thread run's, and both counts ran updates."""
+    from safe_marl.training import threads
+
+    big = ("algo.batch_size=256", "safety=rsgsm")
+    _, _, one = tiny_run(tmp_path / "one", *big, "update_threads=1")
+    real = threads.UpdateThreads.__init__
+    monkeypatch.setattr(threads.UpdateThreads, "__init__", lambda self, most, adaptive=True, **kw: real(
+        self, 2, adaptive, probe_every=1, max_interval=1, switch_below=1e9, retry_above=1e9, abort_above=1e9))
+    _, trainer, auto = tiny_run(tmp_path / "auto", *big, "update_threads=auto")
+    summary = trainer.update_threads.summary()
+    assert summary["mode"] == "auto" and summary["switches"] >= 2, summary
+    assert set(summary["updates_by_threads"]) == {"1", "2"}
+    assert _comparable(one) == _comparable(auto)
+
+
+def test_update_threads_auto_shares_the_cores_of_this_process():
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert train_script.resolve_update_threads("auto") == cores  # no multirun: one job has every core
-    assert train_script.resolve_update_threads(3) == 3
+    auto = train_script.resolve_update_threads("auto")  # no multirun: one job has every core
+    assert (auto.most, auto.adaptive) == (cores, cores > 1)
+    fixed = train_script.resolve_update_threads(3)
+    assert (fixed.most, fixed.adaptive, fixed.threads) == (3, False, 3)
 
 
 def test_resume_continues_to_the_same_result(tmp_path):
@@ -252,7 +272,7 @@ def test_multirun_with_joblib_launcher(tmp_path):
     # update_threads=auto shares the cores between the two parallel jobs
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     for run in runs:
-        assert json.loads((sweep / run / "timing.json").read_text())["update_threads"] == max(cores // 2, 1)
+        assert json.loads((sweep / run / "timing.json").read_text())["update_threads"]["most"] == max(cores // 2, 1)
 
 
 def test_render_gif_of_a_trained_policy(tmp_path):

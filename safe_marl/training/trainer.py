@@ -24,15 +24,15 @@ from safe_marl.training.logging import MetricsSink
 from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, updater_of
 from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
+from safe_marl.training.threads import UpdateThreads
 from safe_marl.training.timing import PhaseTimes
-from safe_marl.validation import require_int
 
 COLLECTORS = ("sync", "multisync")
 
 
 @contextmanager
 def torch_threads(n: int) -> Iterator[None]:
-    """Run the block on ``n`` torch CPU threads, then restore the previous count (a switch costs under 1 us)."""
+    """Run the block on ``n`` torch CPU threads, then restore the previous count."""
     before = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
@@ -70,7 +70,8 @@ class Trainer:
         workers: processes of the multisync collector.
         progress: show a tqdm bar.
         update_threads: torch CPU threads for the learner's updates (their batched matmuls are the one part
-            that more threads speed up; the rest runs on the caller's thread count).
+            that more threads speed up; the rest runs on the caller's thread count): a fixed count, or an
+            :class:`UpdateThreads` that chooses between 1 and its ``most`` by measurement.
     """
 
     def __init__(
@@ -86,11 +87,12 @@ class Trainer:
         collector: str = "sync",
         workers: int = 2,
         progress: bool = True,
-        update_threads: int = 1,
+        update_threads: int | UpdateThreads = 1,
     ):
         if collector not in COLLECTORS:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
-        require_int("update_threads", update_threads)
+        if not isinstance(update_threads, UpdateThreads):
+            update_threads = UpdateThreads(update_threads, adaptive=False)
         hp = agents.settings
         replay = getattr(hp, "replay", "shared")
         if replay == "per_agent" and hp.centralised:
@@ -142,6 +144,9 @@ class Trainer:
             self.utd_credit -= n
             return n
         return int(lengths.clamp(max=hp.updates_per_episode).sum())
+
+    def _sampled_update(self):
+        return self._update(self.buffer.sample(self.agents.settings.batch_size))
 
     def _store(self, step: Step) -> None:
         observation = step.observation
@@ -242,8 +247,7 @@ class Trainer:
                 t1 = clock()
                 n_updates, losses = self._n_updates(lengths, frames), []
                 if n_updates:
-                    with torch_threads(self.update_threads):
-                        losses = [self._update(self.buffer.sample(hp.batch_size)) for _ in range(n_updates)]
+                    losses = [self.update_threads.run(self._sampled_update) for _ in range(n_updates)]
                 self.counters["updates"] += len(losses)
                 self.schedule[len(losses)] += 1
                 if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
@@ -279,7 +283,7 @@ class Trainer:
         times.total += time.perf_counter() - run_start
         self.run_dir.mkdir(parents=True, exist_ok=True)
         record = {**times.as_dict(), "run_started_at": started_at, "iterations": iterations,
-                  "update_threads": self.update_threads,
+                  "update_threads": self.update_threads.summary(),
                   "updates_run": self.counters["updates"] - updates_before,
                   "updates_per_iteration": {str(k): v for k, v in sorted(self.schedule.items())}}
         (self.run_dir / "timing.json").write_text(json.dumps(record, indent=2))
