@@ -18,7 +18,7 @@ from tensordict import NonTensorData, TensorDict
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import build_safety_layer
-from safe_marl.training.checkpoint import list_checkpoints, read_checkpoint
+from safe_marl.training.checkpoint import list_checkpoints, read_checkpoint, write_checksums
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -109,6 +109,7 @@ def _plant_pickle(memmap_dir: Path, marker: Path) -> None:
     assert pickles
     for p in pickles:
         p.write_bytes(pickle.dumps(Payload(marker)))
+    write_checksums(memmap_dir.parent)  # a crafted folder comes with matching checksums
 
 
 @pytest.mark.parametrize("part", ["buffer", "carrier", "state.pt"])
@@ -117,6 +118,7 @@ def test_crafted_pickle_in_a_checkpoint_is_refused(part, run_copy, tmp_path):
     checkpoint = run_copy / "checkpoints" / "epoch_002"
     if part == "state.pt":
         torch.save({"counters": Payload(marker)}, checkpoint / "state.pt")
+        write_checksums(checkpoint)
     else:
         _plant_pickle(checkpoint / part, marker)
     with pytest.raises(ValueError, match=f"checkpoint .*epoch_002.*: {part}/? cannot be read safely"):
@@ -157,6 +159,7 @@ def test_render_never_builds_what_the_run_folder_names(where, run_copy, tmp_path
         info = json.loads((checkpoint / "run.json").read_text())
         info["config"]["env"].update(evil)
         (checkpoint / "run.json").write_text(json.dumps(info))
+        write_checksums(checkpoint)
         with pytest.raises(SystemExit) as exit_:
             render_script.main([str(checkpoint), "--steps", "2", "--out", str(tmp_path / "x.gif")])
         assert exit_.value.code == 2
@@ -237,3 +240,80 @@ def test_eval_steps_too_short_for_an_episode_is_a_warning(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "warning: train.eval_steps=10 over train.eval_envs=2 is 5 steps per env, fewer than an episode" in err
     assert not (tmp_path / "run").exists()  # checking writes nothing
+
+
+# ------------------------------------------------------------------- reads never write or invent data
+
+
+def test_a_short_memmap_is_never_read_as_zeros_nor_grown(run_copy, tmp_path):
+    """The newest checkpoint's cut-short buffer file: a fallback with a warning, and not one byte changed."""
+    action = run_copy / "checkpoints" / "epoch_002" / "buffer" / "action.memmap"
+    action.write_bytes(action.read_bytes()[:64])
+    before = tree_digest(run_copy)
+    with pytest.warns(UserWarning, match="epoch_002.* is corrupt: buffer/action.memmap holds 64 bytes.*falling "
+                                         "back to .*epoch_001"):
+        checkpoint = read_checkpoint(run_copy)
+    assert checkpoint.directory.name == "epoch_001" and tree_digest(run_copy) == before
+    out = _cli(tmp_path, f"resume={run_copy}", f"hydra.run.dir={run_copy}", "train.epochs=3", "agents=3")
+    assert out.returncode == 2 and "agents=2 (now 3)" in out.stderr, out.stderr[-2000:]
+    assert tree_digest(run_copy) == before and action.stat().st_size == 64
+
+
+def test_a_memmap_that_does_not_fit_its_shape_is_refused_even_with_matching_checksums(run_copy):
+    checkpoint = run_copy / "checkpoints" / "epoch_002"
+    action = checkpoint / "buffer" / "action.memmap"
+    action.write_bytes(action.read_bytes()[:64])
+    write_checksums(checkpoint)  # as a crafted folder would
+    before = tree_digest(run_copy)
+    with pytest.raises(ValueError, match=r"buffer/ cannot be read safely .*action.memmap holds 64 bytes; its "
+                                         r"recorded shape \[\d+, 2, 2\] of torch.float32 needs \d+"):
+        read_checkpoint(checkpoint)
+    assert tree_digest(run_copy) == before
+
+
+def test_read_memmap_reads_what_tensordict_wrote(tmp_path):
+    from safe_marl.training.checkpoint import read_memmap
+
+    td = TensorDict({"a": torch.randn(3, 2), "flag": torch.rand(3) > 0.5, "n": torch.arange(3),
+                     "empty": torch.zeros(3, 0), "inner": TensorDict({"x": torch.randn(3, 4, 2)}, [3, 4])}, [3])
+    td.memmap(tmp_path / "td", num_threads=0)
+    before = tree_digest(tmp_path / "td")
+    back = read_memmap(tmp_path / "td")
+    assert back.batch_size == td.batch_size and set(back.keys(True, True)) == set(td.keys(True, True))
+    assert all((back[k] == td[k]).all() and back[k].dtype == td[k].dtype for k in td.keys(True, True))
+    assert tree_digest(tmp_path / "td") == before
+
+
+# -------------------------------------------------------------- a run killed before its first checkpoint
+
+
+def _kill_before_first_checkpoint(run: Path) -> None:
+    """What a run killed in its first epoch leaves: run.json, metrics so far, the safety model, no checkpoint."""
+    shutil.rmtree(run / "checkpoints")
+    (run / "checkpoints" / "epoch_001.tmp").mkdir(parents=True)  # one being written when it was killed
+    (run / "timing.json").unlink()
+
+
+def test_resume_of_a_run_without_a_checkpoint_starts_it_from_scratch(tmp_path):
+    run = tmp_path / "run"
+    assert _cli(tmp_path, f"hydra.run.dir={run}", "train.epochs=1").returncode == 0
+    _kill_before_first_checkpoint(run)
+    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), f"resume={run}",
+                          f"hydra.run.dir={run}"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "stopped before its first checkpoint: starting it from scratch" in out.stderr
+    assert [c.name for c in (run / "checkpoints").iterdir()] == ["epoch_001"]
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records if "eval/violations" in r] == [0]  # one epoch, not two
+
+
+def test_a_fresh_run_replaces_a_run_without_a_checkpoint_and_says_so(run_copy, capsys):
+    _kill_before_first_checkpoint(run_copy)
+    (run_copy / "notes.txt").write_text("mine")
+    (run_copy / "metrics.jsonl").write_text('{"step": 1, "epoch": 0, "stale": 1.0}\n')
+    tiny_train(run_copy, "train.epochs=1", "seed=4")
+    assert "holds a run that stopped before its first checkpoint: this run replaces it" in capsys.readouterr().err
+    assert json.loads((run_copy / "run.json").read_text())["seed"] == 4
+    assert "stale" not in (run_copy / "metrics.jsonl").read_text()
+    assert [c.name for c in list_checkpoints(run_copy)] == ["epoch_001"] and (run_copy / "notes.txt").exists()
+    assert not (run_copy / "checkpoints" / "epoch_001.tmp").exists()
