@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 # A 0-dim CPU tensor is a scalar operand on any device and never promotes a floating dtype; a Python 0 would be
-# wrapped into a new tensor on every call (~5 us of the ~12 us this check took at one env).
+# wrapped into a new tensor on every call (about half of this check's cost at one env).
 _ZERO = torch.zeros(())
 
 
@@ -26,11 +28,63 @@ def require_int(name: str, value, minimum: int = 1) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
 
 
-def require_positive(name: str, value) -> None:
-    """``value`` must be a number ``> 0``."""
-    try:
-        ok = float(value) > 0
-    except (TypeError, ValueError):
-        ok = False
+def require_real(name: str, value, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False,
+                 high_open: bool = False) -> float:
+    """``value`` must be a finite real number (not a bool or a string) in the interval from ``low`` to ``high``,
+    each end closed unless ``*_open``; returns it as a float. The message names the key, the allowed range
+    and the value."""
+    number = math.nan
+    if not isinstance(value, (bool, str)):
+        try:
+            number = float(value)
+        except (TypeError, ValueError, OverflowError):
+            pass
+    ok = math.isfinite(number) and (number > low if low_open else number >= low) and (
+        number < high if high_open else number <= high)
     if not ok:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
+        raise ValueError(f"{name} must be a finite number {_range(low, high, low_open, high_open)}, got {value!r}")
+    return number
+
+
+def _range(low: float, high: float, low_open: bool, high_open: bool) -> str:
+    if math.isinf(high):
+        return f"{'>' if low_open else '>='} {low:g}"
+    if math.isinf(low):
+        return f"{'<' if high_open else '<='} {high:g}"
+    return f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+
+
+def require_positive(name: str, value) -> float:
+    """``value`` must be a finite number ``> 0`` (a ratio); inf and NaN are refused."""
+    return require_real(name, value, 0.0, low_open=True)
+
+
+def require_lr(name: str, value) -> float:
+    """``value`` must be an Adam learning rate in ``(0, 1]``. Adam moves every weight by about ``lr`` per step,
+    so a larger one (1e30 passes ``> 0``) turns the weights to inf/NaN within a few updates, and the run
+    then fails far from its cause, on a non-finite action."""
+    lr = require_positive(name, value)
+    if lr > 1:
+        raise ValueError(f"{name} must be at most 1 (an Adam learning rate, in (0, 1]), got {value!r}")
+    return lr
+
+
+def require_sizes(name: str, value) -> tuple[int, ...]:
+    """``value`` must be a non-empty list of layer widths, each an integer ``>= 1``; returns it as a tuple."""
+    sizes = None
+    if not isinstance(value, (str, bytes)):
+        try:
+            sizes = tuple(value)
+        except TypeError:
+            pass
+    if not sizes or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in sizes):
+        shown = list(sizes) if sizes is not None else value
+        raise ValueError(f"{name} must be a non-empty list of integers >= 1 (layer widths), got {shown!r}")
+    return sizes
+
+
+def require_flag(name: str, value) -> bool:
+    """``value`` must be a bool (``true``/``false`` on the command line)."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")  # noqa: TRY004 - a user error, one line
+    return value

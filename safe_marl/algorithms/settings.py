@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from safe_marl.algorithms.nets import INITS
-from safe_marl.validation import require_int, require_positive
+from safe_marl.validation import require_flag, require_int, require_lr, require_positive, require_real, require_sizes
 
 LOSSES = ("l2", "smooth_l1")
 UPDATE_ORDERS = ("critic_first", "simultaneous")
@@ -27,7 +27,7 @@ class DDPGSettings:
         centralised: MADDPG (each critic sees every agent's observation and action) instead of independent DDPG.
         actor_hidden: actor MLP sizes (ReLU, tanh output).
         critic_obs_hidden, critic_act_hidden, critic_hidden: critic branch widths and the sizes after them.
-        actor_lr, critic_lr: Adam learning rates.
+        actor_lr, critic_lr: Adam learning rates, in ``(0, 1]``.
         gamma: discount; polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
         loss_function: critic loss, ``smooth_l1`` (the original code) or ``l2`` (the DDPG paper).
         noise_std: std of the additive Gaussian exploration noise.
@@ -72,21 +72,27 @@ class DDPGSettings:
     replay: str = "shared"
 
     def __post_init__(self) -> None:
-        for name, minimum in (("batch_size", 1), ("buffer_size", 1), ("updates_per_episode", 1),
-                              ("start_steps", 0), ("update_after", 0)):
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # frozen dataclass
+        require_flag("algo.centralised", self.centralised)
+        for name in ("actor_hidden", "critic_hidden"):
+            set_(name, require_sizes(f"algo.{name}", getattr(self, name)))
+        for name, minimum in (("critic_obs_hidden", 1), ("critic_act_hidden", 1), ("batch_size", 1),
+                              ("buffer_size", 1), ("updates_per_episode", 1), ("start_steps", 0),
+                              ("update_after", 0)):
             require_int(f"algo.{name}", getattr(self, name), minimum)
+        if self.buffer_size < self.update_after:
+            raise ValueError(f"algo.buffer_size={self.buffer_size} must be >= algo.update_after={self.update_after}: "
+                             "updates start once the buffer holds update_after transitions, which it never would")
         if self.utd_ratio is not None:
             require_positive("algo.utd_ratio", self.utd_ratio)
         for name, allowed in (("loss_function", LOSSES), ("update_order", UPDATE_ORDERS), ("init", INITS),
                               ("random_start", RANDOM_STARTS), ("replay", REPLAYS)):
             _choice(name, getattr(self, name), allowed)
         for name in ("actor_lr", "critic_lr"):
-            require_positive(f"algo.{name}", getattr(self, name))
+            require_lr(f"algo.{name}", getattr(self, name))
         for name in ("gamma", "polyak"):
-            if not 0.0 <= float(getattr(self, name)) < 1.0:
-                raise ValueError(f"algo.{name} must be in [0, 1), got {getattr(self, name)!r}")
-        if not float(self.noise_std) >= 0:
-            raise ValueError(f"algo.noise_std must be >= 0, got {self.noise_std!r}")
+            require_real(f"algo.{name}", getattr(self, name), 0.0, 1.0, high_open=True)
+        require_real("algo.noise_std", self.noise_std, 0.0)
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")

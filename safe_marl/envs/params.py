@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from safe_marl.validation import require_int
+from safe_marl.validation import require_flag, require_int, require_real
 
 REWARDS = ("absolute", "delta")
 FAILURES = ("boundary", "collision", "constraint")
@@ -34,24 +33,6 @@ def _choices(name: str, values: Sequence[str], allowed: Sequence[str]) -> tuple[
         if v not in allowed:
             raise ValueError(f"unknown {name} {v!r}; allowed: {', '.join(map(repr, allowed))}")
     return tuple(values)
-
-
-def _finite(name: str, value, strict: bool) -> float:
-    """A finite real ``> 0`` (``strict``) or ``>= 0``; bools, strings, inf and NaN are refused."""
-    bound = "> 0" if strict else ">= 0"
-    try:
-        number = float(value) if not isinstance(value, (bool, str)) else math.nan
-    except (TypeError, ValueError):
-        number = math.nan
-    if not (math.isfinite(number) and (number > 0 if strict else number >= 0)):
-        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
-    return number
-
-
-def _flag(name: str, value) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} must be true or false, got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -114,10 +95,10 @@ class ArenaParams:
     observe_velocity: bool = True
 
     def __post_init__(self) -> None:
-        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731 (frozen dataclass)
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # frozen dataclass
         require_int("n_agents", self.n_agents)
         for name, strict in (("dt", True), ("agent_size", True), ("separation", False), ("target_noise_std", False)):
-            set_(name, _finite(name, getattr(self, name), strict))
+            set_(name, require_real(name, getattr(self, name), 0.0, low_open=strict))
         for name in ("respawn_every", "max_steps", "respawn_window"):
             require_int(name, getattr(self, name))
         set_("safe_box", _interval("safe_box", self.safe_box, *ARENA))
@@ -133,7 +114,7 @@ class ArenaParams:
         terminate_on = [self.terminate_on] if isinstance(self.terminate_on, str) else list(self.terminate_on)
         set_("terminate_on", _choices("terminate_on", terminate_on, FAILURES))
         for name in ("clip_actions", "reset_zero_step", "observe_velocity"):
-            _flag(name, getattr(self, name))
+            require_flag(name, getattr(self, name))
         if self.spawn == "separated" and self.n_agents > self.max_agents:
             raise ValueError(
                 f"n_agents={self.n_agents} does not fit: spawns lie in the safe box {list(self.safe_box)} with "

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -19,7 +18,7 @@ from tqdm.auto import tqdm
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
-from safe_marl.validation import require_int
+from safe_marl.validation import require_flag, require_int, require_lr
 
 BATCH_UNITS = ("env_step", "agent_step")
 OPTIMISERS = ("joint", "per_signal")
@@ -38,7 +37,7 @@ class PretrainSettings:
         steps_per_epoch: env steps collected for each epoch's training pass (each holds all N agents' transitions).
         eval_steps: fresh env steps collected after each epoch to measure the eval loss.
         batch_size: transitions per Adam step, counted in units of ``batch_unit``.
-        lr: Adam learning rate (finite, > 0).
+        lr: Adam learning rate, in ``(0, 1]``.
         num_envs: envs stepped side by side while collecting. The number of transitions stays the same, but
             every collection starts from a reset, so each env gives the first ``steps_per_epoch / num_envs``
             steps after a spawn (200 envs: 30 steps each, the agents still well apart; 20 envs: 300 steps
@@ -75,15 +74,9 @@ class PretrainSettings:
             require_int(f"safety.pretrain.{name}", getattr(self, name))
         for name in ("epochs", "quality_steps"):
             require_int(f"safety.pretrain.{name}", getattr(self, name), minimum=0)
-        try:
-            lr_ok = math.isfinite(float(self.lr)) and float(self.lr) > 0
-        except (TypeError, ValueError):
-            lr_ok = False
-        if not lr_ok:
-            raise ValueError(f"safety.pretrain.lr must be a finite number > 0, got {self.lr!r}")
+        require_lr("safety.pretrain.lr", self.lr)
         for name in ("shuffle", "post_step_positions"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"safety.pretrain.{name} must be true or false, got {getattr(self, name)!r}")
+            require_flag(f"safety.pretrain.{name}", getattr(self, name))
         for name, allowed in (("batch_unit", BATCH_UNITS), ("optimiser", OPTIMISERS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(

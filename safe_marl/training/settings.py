@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from safe_marl.validation import require_int
+from safe_marl.validation import require_flag, require_int
 
 # A signal above this counts as a violation "by depth" (train/deep_violations_cumulative); smaller ones are a state
 # grazing a constraint plane, within float32 rounding of the step.
@@ -49,5 +49,4 @@ class TrainSettings:
                      "keep_checkpoints"):
             require_int(f"train.{name}", getattr(self, name))
         for name in ("stagger", "store_post_step_positions", "eval_after_last"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"train.{name} must be true or false, got {getattr(self, name)!r}")
+            require_flag(f"train.{name}", getattr(self, name))
