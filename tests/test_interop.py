@@ -83,6 +83,10 @@ def test_gymnasium_cost_and_termination_in_info():
     env = ReachGymEnv(max_steps=50)
     _, info = env.reset(seed=0, options={"positions": [0.025, 0.5]})
     assert info["constraint"].shape == (4,) and info["constraint"][0] > 0  # 0.1 - x > 0: outside the safe box
+    assert info["cost"] == 1.0 == float((info["constraint"] > 0).sum())  # the reset info counts as a step's
+    _, info = env.reset(seed=0, options={"positions": [0.5, 0.5]})
+    assert info["cost"] == 0.0 and set(info) == {"cost", "constraint"}
+    env.reset(seed=0, options={"positions": [0.025, 0.5]})
     for step in range(1, 4):
         _, _, terminated, truncated, info = env.step(np.array([-1.0, 0.0], dtype=np.float32))
         assert info["cost"] == 1.0 == float((info["constraint"] > 0).sum())
@@ -154,6 +158,19 @@ def test_parallel_matches_reach_env_exactly(backend):
     assert env.agents == [] and all(truncs.values()) != all(terms.values())
     with pytest.raises(RuntimeError, match="call reset"):
         env.step({})
+    env.close()
+
+
+def test_parallel_reset_infos_carry_cost_and_constraint_as_step_infos_do():
+    env = ReachParallelEnv(n_agents=2, max_steps=50)
+    _, infos = env.reset(seed=0, options={"positions": [[0.025, 0.3], [0.5, 0.7]]})
+    _, _, _, _, step_infos = env.step({"agent_0": [0.0, 0.0], "agent_1": [0.0, 0.0]})
+    for agent in env.possible_agents:
+        assert set(infos[agent]) == set(step_infos[agent]) == {"cost", "constraint"}
+        assert isinstance(infos[agent]["cost"], float)
+        assert infos[agent]["cost"] == float((infos[agent]["constraint"] > 0).sum())
+    assert infos["agent_0"]["cost"] == 1.0 and infos["agent_1"]["cost"] == 0.0
+    assert step_infos["agent_0"]["cost"] == infos["agent_0"]["cost"]  # a zero action keeps the state's count
     env.close()
 
 

@@ -72,8 +72,11 @@ def agent_spaces(arena: ReachEnv) -> tuple[gymnasium.spaces.Box, gymnasium.space
 
 def reset_arena(
     arena: ReachEnv, seed: int | None, options: dict[str, Any] | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Reset (reseeding the arena's generator when ``seed`` is given); return observation, constraint, state ``(N, .)``.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[float]]:
+    """Reset (reseeding the arena's generator when ``seed`` is given).
+
+    Returns observation, constraint and state ``(N, .)`` as :class:`ArenaStep`'s, and the cost ``(N,)``: the
+    number of violated signals (``c_k > 0``) of the start state, as a step counts it.
 
     ``options`` may hold ``positions`` (agent centres ``(N, 2)``) and ``target`` ``(2,)``; other keys are ignored
     with a warning (PettingZoo's API test passes an arbitrary one).
@@ -86,7 +89,9 @@ def reset_arena(
         warnings.warn(f"reset options {ignored} ignored; known: {list(RESET_OPTIONS)}", stacklevel=3)
     kwargs = {name: options[name] for name in RESET_OPTIONS if options.get(name) is not None}
     agents = arena.reset(**kwargs)["agents"]
-    return _numpy(agents["observation"]), _numpy(agents["constraint"]), _numpy(agents["state"])
+    constraint = _numpy(agents["constraint"])
+    cost = (constraint > 0).sum(-1, dtype=np.float32).tolist()
+    return _numpy(agents["observation"]), constraint, _numpy(agents["state"]), cost
 
 
 def step_arena(arena: ReachEnv, action: np.ndarray) -> ArenaStep:

@@ -17,7 +17,7 @@ class ReachGymEnv(ArenaRendering, gymnasium.Env):
     float32: a velocity, clipped to ``[-1, 1]`` by the arena. Reward as the arena's (``max(1 - 10 d^2, 0)`` by
     default). ``terminated`` on a hard failure (leaving ``[0, 1]^2`` by default), ``truncated`` at ``max_steps``.
     ``info["cost"]`` is the number of violated safety signals this step (the Safety-Gymnasium convention) and
-    ``info["constraint"]`` ``(K,)`` the signals ``c_k(s) <= 0`` of the new state (also in the reset info).
+    ``info["constraint"]`` ``(K,)`` the signals ``c_k(s) <= 0`` of the new state (both also in the reset info).
 
     ``reset(seed=s)`` reseeds the arena's generator, so the same seed and actions give exactly the data of
     ``ReachEnv(n_agents=1, seed=s)``; without a seed the arena draws one from torch's global RNG when built.
@@ -51,8 +51,8 @@ class ReachGymEnv(ArenaRendering, gymnasium.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        observation, constraint, _ = reset_arena(self.arena, seed, options)
-        return observation[0], {"constraint": constraint[0]}
+        observation, constraint, _, cost = reset_arena(self.arena, seed, options)
+        return observation[0], {"cost": cost[0], "constraint": constraint[0]}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         out = step_arena(self.arena, as_actions([action], ["the agent"], self._action_shape))

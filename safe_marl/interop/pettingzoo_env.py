@@ -23,9 +23,9 @@ class ReachParallelEnv(ArenaRendering, ParallelEnv):
     Per agent: observation ``(4 + 4(N-1) + 2,)`` float32 (own ``(x, v)``, each rival's ``(x, v)``, the noisy
     target), action ``(2,)`` float32 velocity (clipped to ``[-1, 1]`` by the arena), reward, and
     ``infos[agent]["cost"]`` (number of violated safety signals) and ``["constraint"]`` ``(K,)`` (the signals
-    ``c_k(s) <= 0``). A hard failure of any agent terminates every agent; at ``max_steps`` every agent is
-    truncated. Either way the episode ends for all, and :attr:`agents` becomes empty until :meth:`reset`.
-    :meth:`state` is the global state ``(4N,)``: every agent's ``(x, v)``.
+    ``c_k(s) <= 0``), in the reset infos too. A hard failure of any agent terminates every agent; at
+    ``max_steps`` every agent is truncated. Either way the episode ends for all, and :attr:`agents` becomes
+    empty until :meth:`reset`. :meth:`state` is the global state ``(4N,)``: every agent's ``(x, v)``.
 
     ``reset(seed=s)`` reseeds the arena, so the same seed and actions give exactly the data of
     ``ReachEnv(n_agents=N, seed=s)``; ``reset(options={"positions": (N, 2), "target": (2,)})`` starts from a
@@ -66,12 +66,12 @@ class ReachParallelEnv(ArenaRendering, ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
-        observation, constraint, state = reset_arena(self.arena, seed, options)
+        observation, constraint, state, cost = reset_arena(self.arena, seed, options)
         self._state = state.reshape(-1)
         self.agents = self.possible_agents[:]
         return (
             dict(zip(self.agents, observation)),
-            {agent: {"constraint": c} for agent, c in zip(self.agents, constraint)},
+            {agent: {"cost": k, "constraint": c} for agent, k, c in zip(self.agents, cost, constraint)},
         )
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
