@@ -31,14 +31,15 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
   store_post_step_positions: false  # true: the thesis code's stored observation, positions after the step (DESIGN §6 row 8)
   eval_after_last: true   # false: the thesis code's protocol, no evaluation after the last epoch (row 15)
 
-# Run folders are <time>__<setting>__<algo>__<seed>; the setting is the safety preset plus the solver/iterations
-# where they differ from the preset (rgsm-exact-it3); sweep folders start with the zero-padded job number.
+# Run folders are <time>__<setting>__<algo>[__<protocol>]__<seed>; the setting is the safety preset plus the
+# solver/iterations where they differ from the preset (rgsm-exact-it3), the protocol variant is left out for plain
+# text (code, code-reward_text); sweep folders start with the zero-padded job number.
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
+    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   sweep:
     dir: multirun/${study}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   job:
     chdir: false

@@ -162,3 +162,31 @@ def test_run_json_records_the_code_it_ran(tmp_path, monkeypatch):
         assert version["commit"] == head.stdout.strip() and isinstance(version["dirty"], bool)
     monkeypatch.setenv("PATH", str(tmp_path))  # no git on PATH: the package version alone, no error
     assert code_version() == {"package": version["package"], "commit": None, "dirty": None}
+
+
+@pytest.mark.parametrize("overrides, suffix", [
+    ([], ""),
+    (["protocol=text", "+ablation/to_text=none"], ""),
+    (["protocol=code"], "__code"),
+    (["protocol=code", "+ablation/to_text=reward"], "__code-reward_text"),
+    (["+ablation/to_code=geometry"], "__text-geometry_code"),
+])
+def test_run_folders_name_a_protocol_other_than_text(overrides, suffix):
+    run_dir, sweep_dir = _hydra_dirs("safety=rsgsm", *overrides)
+    assert run_dir.endswith(f"__rsgsm__iddpg{suffix}__0")
+    assert sweep_dir == f"007__rsgsm__iddpg{suffix}__0"
+
+
+def test_resume_mismatch_names_only_the_settings_that_differ(tmp_path):
+    from types import SimpleNamespace
+
+    train = _load_script("train")
+    recorded = {"agents": 2, "seed": 0, "safety": {"model": "rsgsm"}, "algo": {"actor_lr": 0.001}, "device": "cpu"}
+    checkpoint = SimpleNamespace(directory=tmp_path, settings={"config": recorded}, state={"counters": {"epoch": 1}})
+    now = {**recorded, "algo": {"actor_lr": 0.01}, "device": "cuda"}  # device may change on resume
+    with pytest.raises(ValueError) as err:
+        train.check_resume(checkpoint, now, epochs=3)
+    message = str(err.value)
+    assert message.endswith("was made with other settings: algo.actor_lr=0.001 (now 0.01)"), message
+    assert "agent(s)" not in message and "rsgsm" not in message and "device" not in message
+    train.check_resume(checkpoint, {**recorded, "device": "cuda"}, epochs=3)  # nothing differs: no error

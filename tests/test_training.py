@@ -194,9 +194,9 @@ def test_checkpoint_of_another_setup_is_refused(tmp_path):
     tiny_run(tmp_path / "src", "safety=rsgsm", "train.epochs=1")
     ckpt = tmp_path / "src" / "checkpoints" / "epoch_001"
     out = run_cli(tmp_path, "safety=rsgsm", "agents=3", f"resume={ckpt}")
-    assert out.returncode != 0 and "was made for 2 agent(s) with safety model 'rsgsm'" in out.stderr
+    assert out.returncode != 0 and "was made with other settings: agents=2 (now 3)" in out.stderr
     out = run_cli(tmp_path, "safety=rasm", f"resume={ckpt}")
-    assert out.returncode != 0 and "this run has 2 agent(s) with 'rasm'" in out.stderr
+    assert out.returncode != 0 and "safety.model=rsgsm (now rasm)" in out.stderr and "agents=" not in out.stderr
     safety_file = tmp_path / "src" / "safety_model.pt"
     out = run_cli(tmp_path, "safety=rgsm", f"safety.checkpoint={safety_file}")
     assert out.returncode != 0 and "made for another model" in out.stderr

@@ -5,14 +5,20 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
+import secrets
 import shutil
+import string
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, Logger
 
+from safe_marl.training.records import flatten, protocol_variant
+
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
 WANDB_MODES = ("online", "offline", "disabled")
 METRICS_FILE = "metrics.jsonl"
+WANDB_FLUSH_SECONDS = 1.0  # the longest a logged record waits before it reaches the offline run's .wandb file
 
 
 def make_logger(
@@ -22,41 +28,99 @@ def make_logger(
     project: str = "safe_marl",
     group: str | None = None,
     mode: str | None = None,
+    hparams: dict | None = None,
+    tags: tuple[str, ...] = (),
+    run_id: str | None = None,
 ) -> Logger | None:
-    """A TorchRL logger writing under ``run_dir``.
+    """A TorchRL logger writing under ``run_dir``, with the run's settings logged as its hyperparameters.
 
     Args:
         kind: ``"wandb"``, ``"csv"``, ``"tensorboard"`` or ``"none"``.
         run_dir: the run's directory.
-        run_name: the run's name (``env__safety__algo__seed``).
+        run_name: the run's name (``env__setting__algo[__protocol]__seed``).
         project, group: wandb project and group (the experiment).
         mode: wandb mode; ``None`` is ``online`` when ``WANDB_API_KEY`` is set, else ``offline`` (no network).
+        hparams: the run's settings (:func:`run_hparams`): wandb's config (nested), csv's ``hparams`` text and
+            tensorboard's hparams (flattened to ``a.b.c`` keys).
+        tags: wandb tags.
+        run_id: the wandb run id; the same id continues the same wandb run (``resume="allow"``).
     """
     mode = check_logger(kind, mode)
     run_dir = Path(run_dir)
     if kind == "none":
         return None
     if kind == "csv":
-        return CSVLogger(exp_name=run_name, log_dir=str(run_dir / "csv"))
+        logger = CSVLogger(exp_name=run_name, log_dir=str(run_dir / "csv"))
+        if hparams:
+            logger.log_hparams(flatten(hparams))
+        return logger
     if kind == "tensorboard":
         from torchrl.record.loggers import TensorboardLogger
 
-        return TensorboardLogger(exp_name=run_name, log_dir=str(run_dir / "tensorboard"))
+        logger = TensorboardLogger(exp_name=run_name, log_dir=str(run_dir / "tensorboard"))
+        if hparams:  # add_hparams takes scalars and strings only
+            logger.log_hparams({k: v if isinstance(v, (bool, int, float, str)) else json.dumps(v)
+                                for k, v in flatten(hparams).items()})
+        return logger
     import wandb
     from torchrl.record.loggers import WandbLogger
 
     # TorchRL's WandbLogger(offline=True) sets WANDB_MODE=dryrun for the whole process; a later job of a sweep in
     # the same process (sequential or joblib launcher) would read it back. Put the variable back as it was.
     before = os.environ.get("WANDB_MODE")
+    # silent: no wandb lines on the console (no run summary, no "offline" banner); console="off": no capture of
+    # the progress bar's output. wandb-core writes the run's .wandb file only every x_transaction_log_flush_interval
+    # seconds (15 by default) and dies with a killed process, so a kill -9 lost every record of the last 15 s:
+    # flush every second.
+    settings = wandb.Settings(silent=True, console="off", x_transaction_log_flush_interval=WANDB_FLUSH_SECONDS)
+    run_dir.mkdir(parents=True, exist_ok=True)  # wandb warns about a missing git root otherwise
     try:
-        # quiet: no ~30-line run summary after every run; console="off": no capture of the progress bar's output
-        return WandbLogger(exp_name=run_name, offline=mode == "offline", save_dir=str(run_dir), project=project,
-                           group=group, mode=mode, settings=wandb.Settings(quiet=True, console="off"))
+        return WandbLogger(exp_name=run_name, offline=mode == "offline", save_dir=str(run_dir), id=run_id,
+                           project=project, group=group, mode=mode, config=hparams, tags=list(tags) or None,
+                           settings=settings, log_env_packages=False)  # its "env" key would replace ours
     finally:
         if before is None:
             os.environ.pop("WANDB_MODE", None)
         else:
             os.environ["WANDB_MODE"] = before
+
+
+def make_run_logger(kind: str, run_dir: str | os.PathLike, info: dict, project: str = "safe_marl",
+                    mode: str | None = None, name: str | None = None) -> Logger | None:
+    """:func:`make_logger` for a run from its ``run.json`` (``info``): its settings as hyperparameters
+    (:func:`run_hparams`), its recorded ``wandb_id`` (a resumed run continues its wandb run), grouped by study and
+    protocol variant (``study``, or ``study__code`` for another variant than ``text``), tagged with the protocol,
+    setting, algorithm and agent count.
+
+    Args:
+        name: the run's name; default ``info["name"]``.
+    """
+    hparams = run_hparams(info)
+    variant, study = hparams["protocol"], info.get("study", "default")
+    tags = (f"protocol={variant}", f"setting={info.get('safety')}", f"algo={info.get('algo')}",
+            f"agents={info.get('agents')}")
+    return make_logger(kind, run_dir, name or info["name"], project, study if variant == "text" else
+                       f"{study}__{variant}", mode, hparams=hparams, tags=tags, run_id=run_id(info.get("wandb_id")))
+
+
+def run_id(recorded: object = None) -> str:
+    """``recorded`` (a resumed run's ``wandb_id``) if it is a valid wandb run id, else a fresh one (8 lowercase
+    letters and digits, as wandb makes them): the id names the offline run's folder, so nothing else is taken."""
+    if isinstance(recorded, str) and re.fullmatch(r"[A-Za-z0-9_-]{1,64}", recorded):
+        return recorded
+    alphabet = string.ascii_lowercase + string.digits
+    return "".join(secrets.choice(alphabet) for _ in range(8))
+
+
+def run_hparams(info: dict) -> dict:
+    """A run's hyperparameters for its logger: every recorded setting (``run.json``'s ``"config"``: ``seed``,
+    ``agents``, ``study``, ``env``, ``safety``, ``algo``, ``train``, ...) plus what the report groups runs by:
+    ``setting`` (``rsgsm``, ``rgsm-exact-it3``), ``safety_preset``, ``algorithm`` (``iddpg``), ``protocol`` (the
+    variant: ``text``, ``code``, ``code-reward_text``), ``protocol_families`` and the ``code`` version."""
+    families = info.get("protocol") or {}
+    return {**info.get("config", {}), "setting": info.get("safety"), "safety_preset": info.get("safety_preset"),
+            "algorithm": info.get("algo"), "protocol": protocol_variant(families),
+            "protocol_families": dict(families), "code": info.get("code")}
 
 
 def check_logger(kind: str, mode: str | None = None) -> str | None:
@@ -110,9 +174,9 @@ class MetricsSink:
         clean = {k: float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
         self._file.write(json.dumps({"step": int(step), "epoch": int(epoch), **clean}) + "\n")
         self._file.flush()
-        if self.logger is not None:
-            for name, value in clean.items():
-                self.logger.log_scalar(name, value, step=int(step))
+        if self.logger is not None and clean:
+            # one call: one wandb history row per record (each scalar alone made a row of its own)
+            self.logger.log_metrics(clean, step=int(step))
 
     def flush(self) -> None:
         self._file.flush()

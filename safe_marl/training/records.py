@@ -72,6 +72,28 @@ def setting_name(preset: str, solver: str | None = None, iterations: int | None 
     return name
 
 
+def protocol_variant(protocol: dict[str, str]) -> str:
+    """A protocol variant's name for folders, run names and wandb: ``text``, ``code``, or the majority protocol
+    and the families that differ from it, ``code-reward_text`` (the report writes it ``code, reward=text``).
+
+    Args:
+        protocol: ``{family: "text" | "code"}`` (``run.json``'s ``"protocol"``); a missing family is ``text``.
+    """
+    choice = {family: str(protocol.get(family, "text")) for family in FAMILIES}
+    base = "code" if sum(v == "code" for v in choice.values()) * 2 > len(FAMILIES) else "text"
+    return "-".join([base, *(f"{family}_{v}" for family, v in choice.items() if v != base)])
+
+
+def protocol_suffix(choices) -> str:
+    """``"__<variant>"`` for a run folder or run name (:func:`protocol_variant`), ``""`` for plain ``text``.
+
+    Args:
+        choices: Hydra's config group choices (``hydra:runtime.choices``), with ``protocol/<family>`` entries.
+    """
+    variant = protocol_variant({family: choices.get(f"protocol/{family}") or "text" for family in FAMILIES})
+    return "" if variant == "text" else f"__{variant}"
+
+
 def write_json_atomic(path: str | os.PathLike, obj) -> Path:
     """Write ``obj`` as JSON to a new file next to ``path``, then rename it over ``path`` (never a half file)."""
     path = Path(path)
