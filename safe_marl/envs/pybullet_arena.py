@@ -2,14 +2,44 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
-import pybullet as p
 import pybullet_data
 import torch
 from torch import Tensor
 
 from safe_marl.envs.backend import AGENT_COLOURS, TARGET_COLOUR
 from safe_marl.envs.params import ArenaParams
+
+
+def _import_pybullet():
+    """``import pybullet`` without the ``pybullet build time: ...`` line its C module prints on import.
+
+    The line goes straight to file descriptor 2 (C stdio, unbuffered), so redirecting ``sys.stderr`` misses it:
+    fd 2 points at the null device for the import only, and every other message keeps its stream.
+    """
+    if "pybullet" in sys.modules:
+        return sys.modules["pybullet"]
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (AttributeError, OSError, ValueError):  # no file descriptor 2 to redirect: import as it comes
+        import pybullet
+
+        return pybullet
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+    return pybullet
+
+
+p = _import_pybullet()
 
 # The B arenas of one client sit side by side along x, this far apart, so their bodies never touch.
 ENV_SPACING = 2.0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
+import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,9 +13,9 @@ from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite
 from torchrl.envs.utils import RandomPolicy
-from tqdm.auto import tqdm
 
 from safe_marl.envs import ReachEnv
+from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
 from safe_marl.validation import require_flag, require_int, require_lr
@@ -200,7 +200,8 @@ def pretrain_constraint_model(
     """
     log = PretrainLog()
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    bar = tqdm(range(settings.epochs), desc=f"pre-training {label or model.kind}", disable=not progress, leave=False)
+    bar = progress_bar(range(settings.epochs), desc=f"pre-training {label or model.kind}", enabled=progress,
+                       leave=False)
     for _ in bar:
         data = collect_transitions(env, settings.steps_per_epoch)
         if settings.post_step_positions:
@@ -266,8 +267,8 @@ def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: 
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"config": model.config(), "state_dict": model.state_dict(),
                "log": dataclasses.asdict(log) if log is not None else None}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
+    # a name of its own, created by torch.save with the umask's mode like every other run file (mkstemp makes 0600)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
     try:
         torch.save(payload, tmp)
         os.replace(tmp, path)

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import torch
 from torchrl.collectors import MultiSyncCollector
-from tqdm.auto import tqdm
 
 from safe_marl.algorithms.ddpg import DDPGAgents
 from safe_marl.envs import ReachEnv
+from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
 from safe_marl.training.checkpoint import SETTINGS_FILE, prune_checkpoints, read_checkpoint, save_checkpoint
 from safe_marl.training.episodes import EpisodeTracker
@@ -230,8 +230,8 @@ class Trainer:
             self.path.reset()
         last_eval: dict[str, float] = {}
         total = s.epochs * s.steps_per_epoch
-        bar = tqdm(total=total, initial=self.counters["frames"], desc="training", unit="step", mininterval=1.0,
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = progress_bar(total=total, initial=self.counters["frames"], desc="training", unit="step", mininterval=1.0,
+                           dynamic_ncols=True, enabled=self.progress)
         window_start, window_frames = time.perf_counter(), 0
         clock = time.perf_counter
         for epoch in range(self.counters["epoch"], s.epochs):
