@@ -4,6 +4,7 @@ import re
 
 import pytest
 import torch
+from torch import nn
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import (
@@ -74,6 +75,45 @@ def test_headbank_inference_cache_follows_every_parameter_change():
         assert not torch.equal(loaded, stepped) and torch.equal(loaded, fresh())
         bank.double()
         assert bank(z.double()).dtype == torch.float64 and torch.equal(bank(z.double()), fresh())
+
+
+def test_headbank_inference_cache_sees_writes_that_bump_no_version():
+    """``p.data`` writes (a hand-made polyak step), a ``p.data`` swap and a swapped Parameter all show at once."""
+    bank = HeadBank(n_heads=4, in_dim=3, out_dim=2, hidden=(6,))
+    z = torch.randn(1, 9, 3)
+    fresh = lambda: bank(z)  # noqa: E731  (with gradients: no cache)
+    with torch.no_grad():
+        cached = bank(z).clone()
+        assert torch.equal(bank(z), cached)
+        for layer in (0, 1):
+            version = bank.weights[layer]._version
+            bank.weights[layer].data.mul_(3)
+            assert bank.weights[layer]._version == version  # what the cache cannot rely on
+            out = bank(z)
+            assert not torch.equal(out, cached) and torch.equal(out, fresh())
+            cached = out.clone()
+        bank.biases[1].data = bank.biases[1].data + 1.0
+        out = bank(z)
+        assert not torch.equal(out, cached) and torch.equal(out, fresh())
+        bank.weights[0] = nn.Parameter(bank.weights[0].detach() * 2)
+        swapped = bank(z)
+        assert not torch.equal(swapped, out) and torch.equal(swapped, fresh())
+        bank.invalidate()
+        assert torch.equal(bank(z), swapped)
+
+
+def test_constraint_model_output_follows_a_data_write():
+    model = ConstraintModel("rgsm", n_agents=2, n_signals=3).eval()
+    state = torch.randn(5, 2, 4)
+    with torch.inference_mode():
+        g, g_rival = model(state)
+        model(state)  # cached
+        for p in model.parameters():
+            p.data.mul_(3)
+        g3, g3_rival = model(state)
+    expected, expected_rival = model(state)  # with gradients: no cache
+    assert not torch.equal(g3, g) and not torch.equal(g3_rival, g_rival)
+    assert torch.equal(g3, expected) and torch.equal(g3_rival, expected_rival)
 
 
 def test_last_layer_initialised_small():
@@ -347,8 +387,9 @@ def test_post_step_positions(one_env_data):
 def test_progress_label(monkeypatch):
     import safe_marl.safety.pretrain as pretrain
 
-    seen, real = [], pretrain.tqdm
-    monkeypatch.setattr(pretrain, "tqdm", lambda it, desc, **kw: seen.append(desc) or real(it, disable=True))
+    seen, real = [], pretrain.progress_bar
+    monkeypatch.setattr(pretrain, "progress_bar",
+                        lambda it, desc, **kw: seen.append(desc) or real(it, desc=desc, enabled=False))
     env = ReachEnv(n_agents=1, num_envs=10, seed=0)
     settings = PretrainSettings(epochs=1, steps_per_epoch=100, eval_steps=100, num_envs=10)
     pretrain_constraint_model(ConstraintModel("rasm", 1, 4), env, settings, label="dalal")

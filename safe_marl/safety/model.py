@@ -100,22 +100,25 @@ class HeadBank(nn.Module):
             x = torch.bmm(torch.relu_(x), weight).add_(bias)
         return x
 
+    def invalidate(self) -> None:
+        """Drop the cached layer matrices of :meth:`_matrices` (they are rebuilt on the next call)."""
+        self.__dict__.pop("_cached", None)
+
     def _matrices(self) -> list[tuple[Tensor, Tensor]]:
         """Each layer as one ``(G, in, out)`` matrix (all heads side by side, then block-diagonal) and its bias.
 
-        Without gradients (the safety layer's inference) the matrices are cached until a parameter changes
-        (an optimiser step or a load bumps its version): building the block-diagonal weights is most of the cost
-        of a small batch. A parameter swapped for another object (``bank.weights[0] = nn.Parameter(...)``) is not
-        seen: clear the cache with ``bank._cached = None`` after one.
+        Without gradients (the safety layer's inference) the matrices are cached: building the block-diagonal
+        weights is most of the cost of a small batch. The cache is used only while every parameter is the same
+        object at the same address and holds the values the matrices were built from (compared with a copy
+        where the matrix is a copy). Version counters do not do: a write through ``p.data`` (``p.data.mul_(3)``,
+        the common hand-made polyak step) bumps none.
         """
         grad = torch.is_grad_enabled()
+        params = (*self.weights._parameters.values(), *self.biases._parameters.values())
         if not grad:
-            # The check is one (version, address) pair per parameter, read off the tuple kept with the cache:
-            # walking ``self.parameters()`` costs more than the rest of a small call. Parameters change in place
-            # (optimiser steps, ``load_state_dict``, ``.to()``), which bumps a version or moves an address.
             cached = self.__dict__.get("_cached")
-            if cached is not None and cached[1] == [(p._version, p.data_ptr()) for p in cached[0]]:
-                return cached[2]
+            if cached is not None and _unchanged(params, *cached[:3]):
+                return cached[3]
         first = self.weights[0]
         g, h, fan_in, fan_out = first.shape
         matrices = [(first.permute(0, 2, 1, 3).reshape(g, fan_in, h * fan_out), self._bias(0))]
@@ -124,13 +127,31 @@ class HeadBank(nn.Module):
             block = torch.einsum("hk,ghio->ghiko", eye, w).reshape(g, h * w.shape[2], h * w.shape[3])
             matrices.append((block, self._bias(layer)))
         if not grad:
-            params = (*self.weights._parameters.values(), *self.biases._parameters.values())
-            self._cached = (params, [(p._version, p.data_ptr()) for p in params], matrices)
+            # a copy of every parameter whose matrix is a copy (the weights; the biases' are views, unless the
+            # parameter is not contiguous) to compare: a view follows any write into its parameter by itself
+            views = {p.data_ptr() for layer in matrices for p in layer}
+            copied = [(p, p.detach().clone()) for p in params if p.data_ptr() not in views]
+            self._cached = (params, [p.data_ptr() for p in params], copied, matrices)
         return matrices
 
     def _bias(self, layer: int) -> Tensor:
         b = self.biases[layer]  # (G, H, 1, out)
         return b.transpose(1, 2).reshape(b.shape[0], 1, -1)
+
+
+def _unchanged(params: tuple[Tensor, ...], cached: tuple[Tensor, ...], addresses: list[int],
+               copied: list[tuple[Tensor, Tensor]]) -> bool:
+    """Whether ``params`` are the cached objects at the cached addresses, and each ``(parameter, copy)`` of
+    ``copied`` still holds the copy's values."""
+    if len(params) != len(cached):
+        return False
+    for p, q, address in zip(params, cached, addresses):
+        if p is not q or p.data_ptr() != address:
+            return False
+    for p, copy in copied:
+        if not torch.equal(p, copy):
+            return False
+    return True
 
 
 class LinearSignalModel(nn.Module):
