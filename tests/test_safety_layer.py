@@ -12,7 +12,9 @@ from torchrl.collectors import Collector
 from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.envs import ReachEnv
+from safe_marl.envs.geometry import rival_index
 from safe_marl.safety import AnalyticSignalModel, ConstraintModel, PretrainSettings, SafetyLayer, build_safety_layer
+from safe_marl.safety.projection import exact_correction
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = PretrainSettings(epochs=1, steps_per_epoch=300, eval_steps=100, num_envs=10)
@@ -71,6 +73,61 @@ def test_closed_form_projects_onto_the_violated_plane():
     torch.testing.assert_close(a[..., 1], torch.full((64, 1), -0.2))  # moved along g only
     # lambda = (g.mu + c) / g.g = (0.002 + 0.004) / 1e-4
     torch.testing.assert_close(out["agents", "safety", "multiplier"][..., 0], torch.full((64, 1), 60.0))
+
+
+class PerRowModel(FixedModel):
+    """:class:`FixedModel` with one g (and g^R) per batch row: ``(B, N, K, .)``, returned as they are."""
+
+    def forward(self, state):
+        return self.g, self.g_rival
+
+
+def _closed_form_one(mu, g, c):
+    """Thesis eq. 2.8-2.9 for one agent: ``mu (2,)``, ``g (K, 2)``, ``c (K,)``; clipped to the bounds."""
+    gg = (g * g).sum(-1)
+    lam = torch.where(gg > 1e-8, ((g @ mu + c).clamp_min(0) / gg.clamp_min(1e-8)), 0.0)
+    k = int(lam.argmax())
+    return (mu - lam[k] * g[k]).clamp(-1.0, 1.0)
+
+
+def _exact_one(mu, g, c):
+    return exact_correction(mu[None], g[None], c[None]).action[0]
+
+
+def loop_rgsm(mu, g, g_rival, constraint, rounds, solve):
+    """RGSM^n by plain loops: round r corrects every agent given its rivals' round r-1 corrections (round 0: the
+    clipped proposals), each rival's action in :func:`rival_index` order."""
+    n = mu.shape[-2]
+    rivals = rival_index(n).tolist()
+    out = torch.empty_like(mu)
+    for b in range(mu.shape[0]):
+        previous = [mu[b, j].clamp(-1.0, 1.0) for j in range(n)]
+        for _ in range(rounds):
+            previous = [solve(mu[b, i], g[b, i], constraint[b, i]
+                              + g_rival[b, i] @ torch.cat([previous[j] for j in rivals[i]])) for i in range(n)]
+        out[b] = torch.stack(previous)
+    return out
+
+
+@pytest.mark.parametrize("solver", ["closed_form", "exact"])
+def test_rgsm_rounds_read_the_previous_rounds_corrections(solver):
+    """The batched RGSM^n against :func:`loop_rgsm`, on cases where every round moves the answer."""
+    gen = torch.Generator().manual_seed(3)
+    batch, n, k = 32, 3, 6
+    g = torch.randn(batch, n, k, 2, generator=gen) * 0.02
+    g_rival = torch.randn(batch, n, k, 2 * (n - 1), generator=gen) * 0.02
+    constraint = torch.rand(batch, n, k, generator=gen) * 0.02 - 0.012
+    mu = torch.rand(batch, n, 2, generator=gen) * 2 - 1
+    state = torch.zeros(batch, n, 4)
+    solve = _closed_form_one if solver == "closed_form" else _exact_one
+    outs = []
+    for rounds in (1, 2, 3):
+        layer = SafetyLayer(PerRowModel("rgsm", g, g_rival), solver, iterations=rounds)
+        outs.append(layer.correct(mu, state, constraint)[0])
+        torch.testing.assert_close(outs[-1], loop_rgsm(mu, g, g_rival, constraint, rounds, solve),
+                                   rtol=1e-5, atol=1e-6)
+    # every extra round changes some agents' actions: a round that read the proposals again would not
+    assert (outs[1] - outs[0]).abs().amax() > 1e-3 and (outs[2] - outs[1]).abs().amax() > 1e-4
 
 
 @pytest.mark.parametrize("solver", ["closed_form", "exact"])
