@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from safe_marl.progress import progress_bar
-from safe_marl.training.logging import MetricsSink, make_logger, make_run_logger, run_id
+from safe_marl.training.logging import MetricsSink, make_run_logger, run_id
 from safe_marl.training.records import protocol_variant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,8 +75,9 @@ def _info(wandb_id: str) -> dict:
     """A run.json as scripts/train.py writes it (the parts the logger reads)."""
     return {"name": "reach__rsgsm__iddpg__code__3", "study": "s", "env": "reach", "safety": "rsgsm",
             "safety_preset": "rsgsm", "algo": "iddpg", "seed": 3, "agents": 2, "protocol": CODE,
-            "config": {"agents": 2, "seed": 3, "study": "s", "protocol": {}, "algo": {"actor_lr": 0.001, "hidden": [64]},
-                       "safety": {"model": "rsgsm"}, "env": {"reward": "delta"}},
+            "config": {"agents": 2, "seed": 3, "study": "s", "protocol": {},
+                       "algo": {"actor_lr": 0.001, "hidden": [64]}, "safety": {"model": "rsgsm"},
+                       "env": {"reward": "delta"}},
             "code": {"package": "0", "commit": None, "dirty": None}, "wandb_id": wandb_id}
 
 
@@ -171,12 +172,12 @@ def test_progress_off_a_terminal_is_plain_lines(monkeypatch):
     assert sys.stderr.getvalue() == ""
 
 
-def test_a_pybullet_rollout_prints_no_build_time_banner(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "scripts" / "rollout.py"), "env.backend=pybullet",
-                          "env.num_envs=1", "rollout.steps=10"], capture_output=True, text=True, timeout=300,
-                         cwd=tmp_path)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "mean reward/step" in out.stdout
+def test_a_pybullet_rollout_and_render_print_no_build_time_banner(tmp_path):
+    rollout = ("from safe_marl.envs import ReachEnv\n"
+               "env = ReachEnv(num_envs=1, backend='pybullet', render_mode='rgb_array')\n"
+               "env.rollout(3); env.render(); print('rolled out')")
+    out = subprocess.run([sys.executable, "-c", rollout], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert out.returncode == 0 and "rolled out" in out.stdout, out.stderr[-2000:]
     assert "pybullet build time" not in out.stdout + out.stderr
 
 
@@ -188,27 +189,40 @@ def _train(cwd: Path, *overrides: str) -> subprocess.CompletedProcess:
                           preexec_fn=lambda: os.umask(0o022))
 
 
+def test_the_safety_model_file_has_the_umask_mode_like_every_run_file(tmp_path):
+    from safe_marl.safety import ConstraintModel
+    from safe_marl.safety.pretrain import save_constraint_model
+
+    old = os.umask(0o027)
+    try:
+        save_constraint_model(ConstraintModel("rsgsm", 2, 6), tmp_path / "safety_model.pt")
+        (tmp_path / "other").write_text("")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "safety_model.pt").stat().st_mode) == 0o640  # mkstemp made 0600
+    assert stat.S_IMODE((tmp_path / "other").stat().st_mode) == 0o640
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
 def test_a_logged_run_in_a_log_file_is_quiet_and_named_after_its_protocol(tmp_path):
-    out = _train(tmp_path, "safety=rsgsm", "protocol=code", "progress=true")
+    out = _train(tmp_path, "protocol=code", "progress=true")
     assert out.returncode == 0, out.stderr[-3000:]
     console = out.stdout + out.stderr
     assert "\r" not in console and not [line for line in console.splitlines() if line.startswith("wandb:")]
     (run_dir,) = (tmp_path / "outputs" / "default").iterdir()
-    assert run_dir.name.endswith("__rsgsm__iddpg__code__0")
+    assert run_dir.name.endswith("__none__iddpg__code__0")
     info = json.loads((run_dir / "run.json").read_text())
-    assert info["name"] == "reach__rsgsm__iddpg__code__0"
-    for name in ("run.json", "metrics.jsonl", "safety_model.pt", "timing.json"):
-        assert stat.S_IMODE((run_dir / name).stat().st_mode) == 0o644, name  # the umask's mode, 0600 before
+    assert info["name"] == "reach__none__iddpg__code__0"
     run = wandb_run(run_dir)
     assert run["id"] == info["wandb_id"] and run["group"] == "default__code"
     assert run["config"]["algo"]["actor_lr"] == info["config"]["algo"]["actor_lr"]
-    assert run["config"]["setting"] == "rsgsm" and run["config"]["protocol"] == "code"
+    assert run["config"]["setting"] == "none" and run["config"]["protocol"] == "code"
     assert len(run["rows"]) == len((run_dir / "metrics.jsonl").read_text().splitlines())
 
     from safe_marl.report import find_runs, variant
 
     (found,) = find_runs([tmp_path / "outputs"])  # the report reads run.json, whatever the folder's name
-    assert variant(found) == "code" and found.setting == "rsgsm"
+    assert variant(found) == "code" and found.setting == "none"
 
 
 @pytest.mark.slow
