@@ -119,6 +119,15 @@ def _lookup(config: dict, key: str):
     return node
 
 
+@functools.lru_cache(maxsize=8)
+def _compose(conf_dir: str, groups: tuple[str, ...]):
+    """The config ``conf_dir`` composes with these group choices (read only: shared between calls)."""
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
+        return compose(config_name="config", overrides=list(groups))
+
+
 def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") -> list[str]:
     """The command-line overrides a run was started with, rebuilt from its ``run.json`` as settings, not strings.
 
@@ -137,7 +146,6 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
     Raises:
         ValueError: one line naming the refused override.
     """
-    from hydra import compose, initialize_config_dir
     from hydra.errors import HydraException
     from omegaconf import DictConfig, ListConfig
 
@@ -148,7 +156,7 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
     for override in overrides:
         key = override.split("=", 1)[0]
         match = _OVERRIDE_KEY.fullmatch(key)
-        refuse = lambda why: ValueError(f"{where}: override {key[:60]!r} {why}; refused")  # noqa: B023, E731
+        refuse = lambda why: ValueError(f"{where}: override {key[:60]!r} {why}; refused")  # noqa: B023
         if match is None or "=" not in override:
             raise refuse("is not a config setting or group (a Hydra flag, a deletion or a built object's key)")
         plus, name = match.groups()
@@ -176,8 +184,7 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
             raise refuse(str(exc)) from None
     if settings:  # each setting must exist in the config the recorded groups compose, as a value (not a node)
         try:
-            with initialize_config_dir(config_dir=str(conf_dir.absolute()), version_base="1.3"):
-                schema = compose(config_name="config", overrides=groups)
+            schema = _compose(str(conf_dir.absolute()), tuple(groups))
         except HydraException as exc:
             raise ValueError(f"{where}: its config groups {' '.join(groups)} do not compose "
                              f"({str(exc).splitlines()[0]})") from None

@@ -172,7 +172,7 @@ def test_render_never_builds_what_the_run_folder_names(where, run_copy, tmp_path
 
 def _cli(cwd, *overrides):
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), *TINY, *overrides]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=cwd)
+    return subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300, cwd=cwd)
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -211,12 +211,12 @@ def test_resume_alone_continues_a_run_as_started_and_a_finished_one_exits_0(tmp_
     before = tree_digest(run)
     # only resume=: the run's own overrides (rsgsm, the tiny protocol, train.epochs=1) come back from run.json
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), f"resume={run}", f"hydra.run.dir={tmp_path / 'new'}"]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    out = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "has already trained 1 of train.epochs=1 epoch(s): nothing to do" in out.stdout
     assert not (tmp_path / "new").exists() and tree_digest(run) == before
-    out = subprocess.run([*cmd[:2], f"resume={run}", f"hydra.run.dir={run}", "train.epochs=2"], capture_output=True,
-                         text=True, timeout=300, cwd=tmp_path)
+    out = subprocess.run([*cmd[:2], f"resume={run}", f"hydra.run.dir={run}", "train.epochs=2"], check=False,
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     assert [c.name for c in list_checkpoints(run)] == ["epoch_001", "epoch_002"]
 
@@ -299,7 +299,8 @@ def test_resume_of_a_run_without_a_checkpoint_starts_it_from_scratch(tmp_path):
     assert _cli(tmp_path, f"hydra.run.dir={run}", "train.epochs=1").returncode == 0
     _kill_before_first_checkpoint(run)
     out = subprocess.run([sys.executable, str(ROOT / "scripts" / "train.py"), f"resume={run}",
-                          f"hydra.run.dir={run}"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+                          f"hydra.run.dir={run}"], check=False, capture_output=True, text=True, timeout=300,
+                         cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "stopped before its first checkpoint: starting it from scratch" in out.stderr
     assert [c.name for c in (run / "checkpoints").iterdir()] == ["epoch_001"]

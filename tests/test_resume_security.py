@@ -71,7 +71,7 @@ def _plant(run: Path, *overrides: str) -> None:
 def _resume(run: Path, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(ROOT / "scripts" / "train.py"), f"resume={run}", f"hydra.run.dir={run}",
            "train.epochs=2", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=cwd)
+    return subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=300, cwd=cwd)
 
 
 @pytest.mark.parametrize("attack", ["rerun", "instantiate"])
