@@ -23,7 +23,7 @@ from safe_marl.cli import user_errors_exit
 from safe_marl.envs import ReachEnv
 from safe_marl.envs.params import ArenaParams
 from safe_marl.safety import PretrainSettings, build_safety_layer
-from safe_marl.training.checkpoint import SETTINGS_FILE, read_checkpoint
+from safe_marl.training.checkpoint import SETTINGS_FILE, STATE_FILE, checkpoint_dirs, read_checkpoint
 
 FORMATS = (".gif", ".mp4")
 # Recorded safety settings that concern pre-training, not the layer a checkpoint's weights go into.
@@ -84,23 +84,49 @@ def check_writer(out: Path) -> None:
                 from None
 
 
+def check_checkpoint(path: Path) -> None:
+    """Fail in render's own words when ``path`` is neither a checkpoint nor a run directory with checkpoints."""
+    hint = "give a run directory or one of its checkpoints/epoch_*"
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint path {str(path)!r} does not exist: {hint}")
+    if not (path / STATE_FILE).is_file() and not (path.is_dir() and checkpoint_dirs(path)):
+        raise FileNotFoundError(f"{str(path)!r} is neither a checkpoint directory (with {STATE_FILE}) nor a run "
+                                f"directory with checkpoints: {hint}")
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return value
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """Argument errors as one line ``error: ...`` and exit status 2, like every other user error."""
+
+    def error(self, message: str):
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
 @user_errors_exit
 def main(argv: list[str] | None = None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = OneLineParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", type=Path, help="a checkpoint directory, or a run directory (its last one)")
     parser.add_argument("--out", type=Path, default=None, help="output .gif or .mp4 (default: <run>/policy.gif)")
-    parser.add_argument("--steps", type=int, default=300, help="env steps to render (an episode is 300)")
-    parser.add_argument("--fps", type=int, default=30)
-    parser.add_argument("--size", type=int, default=320, help="frame height and width in pixels")
+    parser.add_argument("--steps", type=positive_int, default=300, help="env steps to render (an episode is 300)")
+    parser.add_argument("--fps", type=positive_int, default=30, help="frames per second of the video")
+    parser.add_argument("--size", type=positive_int, default=320, help="frame height and width in pixels")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}")
-    if args.size < 1:
-        raise ValueError(f"--size must be >= 1, got {args.size}")
-    out = args.out or (args.checkpoint / "policy.gif" if not (args.checkpoint / "state.pt").is_file()
+    out = args.out or (args.checkpoint / "policy.gif" if not (args.checkpoint / STATE_FILE).is_file()
                        else args.checkpoint.parent.parent / "policy.gif")
     check_writer(out)
+    check_checkpoint(args.checkpoint)
     env, policy = load_policy(args.checkpoint, args.seed, args.size)
     frames, td = [], env.reset()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
