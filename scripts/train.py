@@ -27,6 +27,7 @@ from omegaconf import DictConfig, OmegaConf
 from safe_marl.algorithms import DDPGAgents, DDPGSettings
 from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
 from safe_marl.envs import ReachEnv
+from safe_marl.overrides import check_overrides
 from safe_marl.safety import PretrainSettings
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
 from safe_marl.training.checkpoint import SETTINGS_FILE, STATE_FILE, Checkpoint, checkpoint_dirs, read_checkpoint
@@ -48,7 +49,7 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
         device = torch.device(name)
-    except RuntimeError:
+    except (RuntimeError, TypeError):  # TypeError: not a string (device=null, device=1.5)
         raise ValueError(f"unknown device {name!r}; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'") from None
     if device.type == "cuda":
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
@@ -285,4 +286,6 @@ if __name__ == "__main__":
     check_output_dirs(sys.argv[1:])
     # a crafted run.json is refused in one line here, before Hydra sees any of it
     sys.argv[1:] = user_errors_exit(with_recorded_overrides)(sys.argv[1:], Path(__file__).parents[1] / "conf")
+    # an unknown key or group option, or an added or deleted setting: one line, before Hydra makes the run folder
+    user_errors_exit(check_overrides)(sys.argv[1:], Path(__file__).parents[1] / "conf")
     main()
