@@ -6,7 +6,10 @@
 Runs under several protocol variants (``protocol=text``, ``protocol=code`` and ablations that flip one family of
 rows, as each run's ``run.json`` records) give one report over all of them: the claims side by side, the ablation
 tables, the constraint models' quality and the runs' cost, then a full section with figures per base protocol.
-Two runs of the same (variant, agents, setting, seed) are refused: pass the folders of one of them only.
+Two runs of the same (variant, agents, setting, seed) are refused: pass the folders of one of them only. So are
+runs of one variant with different protocol lengths (``train.epochs x train.steps_per_epoch`` in ``run.json``).
+Unfinished runs (fewer epochs done than ``train.epochs``) are left out, with a warning and a line in the report,
+which lists the runs it used and their protocol length.
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ import sys
 from pathlib import Path
 
 from safe_marl.cli import user_errors_exit
-from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, draw_all, find_runs, group,
-                              variant, write_protocol_report, write_report)
+from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, check_lengths, draw_all,
+                              find_runs, finished_runs, group, used_runs_lines, variant, write_protocol_report,
+                              write_report)
 from safe_marl.report.markdown import read_notes
 
 DEFAULT_OUT = Path("outputs/report")
@@ -35,17 +39,22 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--notes-file", type=Path, help="a markdown file whose text goes to the report's head "
                         "(after --notes); the regenerate command names it")
     args = parser.parse_args(argv)
-    runs = find_runs(args.runs)
+    runs, left_out = finished_runs(find_runs(args.runs))
+    for line in left_out:
+        print(f"warning: left out {line}", file=sys.stderr)
     check_distinct(runs, variant)
+    check_lengths(runs, variant)
     notes = "\n\n".join(t for t in (args.notes, read_notes(args.notes_file)) if t)
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"
     members = by_variant(runs)
+    used = used_runs_lines(runs, left_out, variant if len(members) > 1 else None)
     if len(members) == 1:
         groups, single, two = split(runs)
         figures = draw_all(single, two, args.out / "figures")
-        report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, notes)
+        report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, notes,
+                              used)
         print(f"{len(runs)} runs, {len(figures)} figures -> {report}")
         for line in report.read_text().splitlines():
             if line.startswith("| **C"):
@@ -56,7 +65,7 @@ def main(argv: list[str] | None = None) -> Path:
         groups, single, two = split(chosen)
         figures = draw_all(single, two, args.out / "figures" / name) if name in BASES else {}
         variants[name] = Variant(all_claims(single, two), groups, figures)
-    report = write_protocol_report(args.out / "report.md", variants, command, notes, BASES)
+    report = write_protocol_report(args.out / "report.md", variants, command, notes, BASES, used)
     print(f"{len(runs)} runs in {len(variants)} protocol variants -> {report}")
     for name, v in variants.items():
         verdicts = ", ".join(f"{c.key} {c.verdict}" for c in v.claims if not c.verdict.startswith("not measured"))

@@ -1,5 +1,6 @@
 """The report on synthetic runs: every figure is drawn and the claim verdicts follow the numbers."""
 
+import importlib.util
 import json
 import re
 import subprocess
@@ -10,8 +11,8 @@ import numpy as np
 import pytest
 
 from safe_marl.report import (
-    FAILS, FAMILIES, HOLDS, MIXED, ablation_table, all_claims, claims_by_variant, ema, find_runs, group, mean_band,
-    side_by_side, variant,
+    FAILS, FAMILIES, HOLDS, MIXED, ablation_table, all_claims, claims_by_variant, ema, find_runs, finished_runs, group,
+    mean_band, side_by_side, variant,
 )
 from safe_marl.report.claims import c1_zero_violations, c3_episode_length, c5_dominance, c6_action_magnitude
 
@@ -22,16 +23,20 @@ FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7",
 
 def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 200.0, violations: float = 10.0,
              failures: float = 2.0, reward=lambda t, i: 10.0 * t + i, magnitude: float = 0.5, windows: int = 20,
-             norm: float | None = None, reward_kind: str = "absolute", eval_length: float | None = None):
-    """A run directory with ``windows`` train records, one eval record every 5 windows."""
+             norm: float | None = None, reward_kind: str = "absolute", eval_length: float | None = None,
+             epochs: int | None = None, step: int = 1000):
+    """A run directory with ``windows`` train records of ``step`` steps, one eval record every 5 windows (an
+    epoch); its ``run.json`` records ``epochs`` (default: as many as the windows make) of ``5 step`` steps."""
     run = root / f"{setting}_{agents}_{seed}"
     run.mkdir(parents=True)
-    (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed, "reward": reward_kind}))
+    train = {"epochs": epochs if epochs is not None else -(-windows // 5), "steps_per_epoch": 5 * step}
+    (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed, "reward": reward_kind,
+                                              "config": {"train": train}}))
     rng = np.random.default_rng(seed)
     lines = []
     for w in range(1, windows + 1):
         t = w / windows
-        rec = {"step": 1000 * w, "epoch": (w - 1) // 5, "train/updates": 10 * w,
+        rec = {"step": step * w, "epoch": (w - 1) // 5, "train/updates": 10 * w,
                "train/violations_cumulative": violations * t, "train/failures": failures * t,
                "train/deep_violations_cumulative": violations * t / 2, "train/violation_depth_max": 0.01 * violations,
                "train/episode_length": length + rng.normal(0, 1), "time/fps": 1000.0}
@@ -40,7 +45,7 @@ def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 2
             rec[f"train/actor_loss/agent_{i}"] = -t - i
         lines.append(rec)
         if w % 5 == 0:
-            ev = {"step": 1000 * w, "epoch": w // 5 - 1, "eval/violations": 0.0,
+            ev = {"step": step * w, "epoch": w // 5 - 1, "eval/violations": 0.0,
                   "eval/episode_length": length if eval_length is None else eval_length}
             ev.update({f"eval/action_abs_mean/agent_{i}": magnitude for i in range(agents)})
             ev.update({f"eval/action_magnitude/agent_{i}": magnitude if norm is None else norm for i in range(agents)})
@@ -290,3 +295,68 @@ def test_notes_file_goes_to_the_head_and_into_the_regenerate_command(tmp_path):
     assert res.returncode == 0, res.stderr
     head = (tmp_path / "out" / "report.md").read_text().split("## Runs", 1)[0]
     assert "Ran on 2 cores; seeds 0-4." in head and f"--notes-file {notes}`" in head
+
+
+def _report(args, capsys):
+    """scripts/report.py's main in process: ``(exit code, stdout, stderr)``."""
+    spec = importlib.util.spec_from_file_location("report_script", ROOT / "scripts" / "report.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    try:
+        module.main([str(a) for a in args])
+        code = 0
+    except SystemExit as exit_:
+        code = exit_.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_finished_is_every_recorded_epoch_done(tmp_path):
+    done = find_runs([make_run(tmp_path, "rsgsm", 2, 0)])[0]
+    assert done.length == (4, 5000) and done.epochs_done() == 4 and done.finished
+    for windows, epochs_done in ((10, 2), (12, 2), (4, 0)):  # killed at an epoch's end, within one, in the first
+        killed = find_runs([make_run(tmp_path / f"killed_{windows}", "rsgsm", 2, 0, windows=windows, epochs=4)])[0]
+        assert killed.epochs_done() == epochs_done and not killed.finished
+    legacy = tmp_path / "legacy" / "run"
+    legacy.mkdir(parents=True)
+    (legacy / "run.json").write_text(json.dumps({"safety": "none", "agents": 2, "seed": 0}))
+    (legacy / "metrics.jsonl").write_text(json.dumps({"step": 5, "epoch": 0}) + "\n")
+    (old,) = find_runs([legacy])
+    assert old.length is None and old.epochs_done() is None and old.finished
+    with pytest.raises(ValueError, match=r"no finished runs: all 1 left out .*killed_4.*0 of 4 epochs done"):
+        finished_runs(find_runs([tmp_path / "killed_4"]))
+
+
+def test_report_leaves_out_unfinished_runs_and_lists_the_runs_it_used(tmp_path, capsys):
+    for s in (0, 1):
+        make_run(tmp_path / "runs", "rsgsm", 2, s)
+    killed = make_run(tmp_path / "runs", "rsgsm", 2, 2, windows=12, epochs=4)  # killed in its third epoch
+    out = tmp_path / "out"
+    code, stdout, stderr = _report([tmp_path / "runs", "--out", out], capsys)
+    assert code == 0, stderr
+    assert f"warning: left out {killed}: unfinished, 2 of 4 epochs done (4 epochs x 5000 steps recorded)" in stderr
+    assert "2 runs, " in stdout
+    report = (out / "report.md").read_text()
+    used = report.split("## Runs used", 1)[1].split("\n## ", 1)[0]
+    assert "- 2 runs of 4 epochs x 5000 steps (`train.epochs x train.steps_per_epoch`)." in used
+    assert all(f"- `{tmp_path / 'runs' / f'rsgsm_2_{s}'}`" in used for s in (0, 1))
+    assert f"- {killed}: unfinished, 2 of 4 epochs done" in used.split("Left out, unfinished (1):", 1)[1]
+    runs_table = report.split("## Runs\n", 1)[1].split("##", 1)[0]
+    assert "| 2 | RSGSM | 0, 1 |" in runs_table
+
+
+def test_report_refuses_runs_of_one_variant_with_different_lengths(tmp_path, capsys):
+    long = make_run(tmp_path / "runs" / "long", "rsgsm", 2, 0, windows=70, step=200)  # 14 epochs x 1000 steps
+    short = make_run(tmp_path / "runs" / "short", "none", 2, 0, windows=5, step=16)  # 1 epoch x 80 steps
+    code, _, stderr = _report([tmp_path / "runs", "--out", tmp_path / "out"], capsys)
+    assert code == 2 and len(stderr.strip().splitlines()) == 1
+    assert stderr.startswith("error: runs of different protocol lengths: ")
+    assert f"14 epochs x 1000 steps (1 run, e.g. {long})" in stderr
+    assert f"1 epoch x 80 steps (1 run, e.g. {short})" in stderr
+    assert not (tmp_path / "out").exists()
+    _with_protocol(short, base="code")  # another variant may have its own length: each is stated
+    code, _, stderr = _report([tmp_path / "runs", "--out", tmp_path / "out"], capsys)
+    assert code == 0, stderr
+    used = (tmp_path / "out" / "report.md").read_text().split("## Runs used", 1)[1].split("\n## ", 1)[0]
+    assert "- protocol=text: 1 run of 14 epochs x 1000 steps" in used
+    assert "- protocol=code: 1 run of 1 epoch x 80 steps" in used

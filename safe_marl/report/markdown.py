@@ -8,6 +8,7 @@ ablation tables, the constraint models' quality, the runs' cost, then the full s
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -103,12 +104,21 @@ def figure_lines(figures: dict[str, Path], report: Path) -> list[str]:
     return lines
 
 
+def used_section(used: Sequence[str]) -> list[str]:
+    """The ``## Runs used`` section from :func:`~safe_marl.report.runs.used_runs_lines` (nothing without lines)."""
+    return ["## Runs used", "", *used, ""] if used else []
+
+
 def write_report(path: Path, claims: list[Claim], groups: Groups, figures: dict[str, Path],
-                 command: str, notes: str = "") -> Path:
-    """Write ``path`` (markdown) for the runs of one protocol variant and return it."""
+                 command: str, notes: str = "", used: Sequence[str] = ()) -> Path:
+    """Write ``path`` (markdown) for the runs of one protocol variant and return it.
+
+    ``used``: the lines saying which runs the report used and their protocol length, and which it left out.
+    """
     lines = ["# Reproduction of the thesis's claims", "", f"Regenerate: `{command}`", ""]
     if notes:
         lines += [notes, ""]
+    lines += used_section(used)
     lines += ["## Runs", "", *runs_table(groups), "", "## Safety while training", "", *safety_table({"": groups}), ""]
     quality = quality_table({"–": groups}, label)
     if quality:
@@ -119,18 +129,20 @@ def write_report(path: Path, claims: list[Claim], groups: Groups, figures: dict[
 
 
 def write_protocol_report(path: Path, variants: dict[str, Variant], command: str, notes: str = "",
-                          bases: tuple[str, ...] = ("text", "code")) -> Path:
+                          bases: tuple[str, ...] = ("text", "code"), used: Sequence[str] = ()) -> Path:
     """Write ``path`` (markdown) over several protocol variants and return it.
 
     Args:
         variants: variant name (:func:`~safe_marl.report.protocols.variant`) -> its claims, runs and figures.
         bases: the base protocols, which get a full section each (runs, claims, per-seed numbers, figures).
+        used: as :func:`write_report`'s.
     """
     claims = {name: v.claims for name, v in variants.items()}
     lines = ["# Reproduction of the thesis's claims: the thesis text's protocol and its original code's", "",
              f"Regenerate: `{command}`", ""]
     if notes:
         lines += [notes, ""]
+    lines += used_section(used)
     table = side_by_side(claims, bases)
     if table:
         lines += ["## The claims under both protocols", "",

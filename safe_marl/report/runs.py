@@ -57,6 +57,32 @@ class Run:
         """The last recorded step (frames collected), NaN without records."""
         return float(self.records[-1]["step"]) if self.records else math.nan
 
+    @property
+    def length(self) -> tuple[int, int] | None:
+        """The protocol length the run was started for, ``(train.epochs, train.steps_per_epoch)`` from its
+        ``run.json``; ``None`` where it records no train settings."""
+        train = (self.info.get("config") or {}).get("train") or {}
+        try:
+            return int(train["epochs"]), int(train["steps_per_epoch"])
+        except (KeyError, TypeError, ValueError):
+            return None
+
+    def epochs_done(self) -> int | None:
+        """Epochs whose steps were all collected by the last record (the trainer logs each epoch's end at
+        ``step >= (epoch + 1) steps_per_epoch``), at most ``train.epochs``; ``None`` without a :attr:`length`."""
+        if self.length is None:
+            return None
+        epochs, steps_per_epoch = self.length
+        done = [int(r["epoch"]) + 1 for r in self.records
+                if r.get("epoch", -1) >= 0 and r.get("step", 0) >= (r["epoch"] + 1) * steps_per_epoch]
+        return min(max(done, default=0), epochs)
+
+    @property
+    def finished(self) -> bool:
+        """Every recorded epoch done (a run without a :attr:`length` counts as finished: nothing says otherwise)."""
+        done = self.epochs_done()
+        return done is None or done >= self.length[0]
+
     def leader(self) -> int:
         """The agent with the highest mean training episode reward over the run."""
         means = [np.nanmean(self.series(f"train/episode_reward/agent_{i}")[1]) for i in range(self.agents)]
@@ -82,6 +108,77 @@ def find_runs(paths: list[str | os.PathLike]) -> list[Run]:
     if not runs:
         raise ValueError(f"no runs (run.json + {METRICS_FILE}) under {', '.join(map(str, paths))}")
     return runs
+
+
+def length_text(length: tuple[int, int] | None) -> str:
+    """``"10 epochs x 6000 steps"`` (``train.epochs x train.steps_per_epoch``), or ``"unknown length"``."""
+    if length is None:
+        return "unknown length (run.json records no train settings)"
+    epochs, steps = length
+    return f"{epochs} epoch{'s' * (epochs != 1)} x {steps} steps"
+
+
+def finished_runs(runs: list[Run]) -> tuple[list[Run], list[str]]:
+    """The finished runs, and one line for each unfinished one left out (path, epochs done of how many).
+
+    An unfinished run (killed, or still running) beside finished ones would enter the means with a shorter
+    curve and fewer failures; it is left out rather than mixed in.
+    """
+    kept, left_out = [], []
+    for run in runs:
+        if run.finished:
+            kept.append(run)
+        else:
+            left_out.append(f"{run.path}: unfinished, {run.epochs_done()} of {run.length[0]} epochs done "
+                            f"({length_text(run.length)} recorded)")
+    if not kept:
+        raise ValueError(f"no finished runs: all {len(runs)} left out ({'; '.join(left_out)})")
+    return kept, left_out
+
+
+def check_lengths(runs: list[Run], variant_of: Callable[[Run], str] | None = None) -> None:
+    """Every run of one variant must share a protocol length: a mean over curves of different lengths, or a
+    claim from a short run beside long ones, compares unlike things.
+
+    ``variant_of`` names a run's protocol variant (:func:`~safe_marl.report.protocols.variant`); ``None``: one.
+    """
+    lengths: dict[object, dict[tuple[int, int] | None, list[Run]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        lengths[variant_of(run) if variant_of else None][run.length].append(run)
+    clashes = []
+    for name, by_length in lengths.items():
+        if len(by_length) > 1:
+            where = f"protocol={name!r}: " if variant_of else ""
+            clashes.append(where + ", ".join(f"{length_text(length)} ({_runs(len(members))}, e.g. {members[0].path})"
+                                             for length, members in by_length.items()))
+    if clashes:
+        raise ValueError(f"runs of different protocol lengths: {'; '.join(clashes)}; pass the folders of one "
+                         "length only (a report per length)")
+
+
+def used_runs_lines(runs: list[Run], left_out: list[str], variant_of: Callable[[Run], str] | None = None
+                    ) -> list[str]:
+    """Markdown: how many runs of which protocol length (per variant) the report used, each run's folder, and
+    the unfinished runs left out."""
+    by_variant: dict[object, list[Run]] = defaultdict(list)
+    for run in runs:
+        by_variant[variant_of(run) if variant_of else None].append(run)
+    lines = []
+    for name, members in by_variant.items():
+        lengths = sorted({length_text(r.length) for r in members})
+        where = f"protocol={name}: " if variant_of else ""
+        lines.append(f"- {where}{_runs(len(members))} of {', '.join(lengths)} "
+                     "(`train.epochs x train.steps_per_epoch`).")
+    lines += ["", "<details><summary>The run folders</summary>", ""]
+    lines += [f"- `{run.path}`" for run in sorted(runs, key=lambda r: str(r.path))]
+    lines += ["", "</details>"]
+    if left_out:
+        lines += ["", f"Left out, unfinished ({len(left_out)}):", "", *[f"- {line}" for line in left_out]]
+    return lines
+
+
+def _runs(n: int) -> str:
+    return f"{n} run{'s' * (n != 1)}"
 
 
 def check_distinct(runs: list[Run], variant_of: Callable[[Run], str] | None = None) -> None:
