@@ -44,9 +44,9 @@ def _osqp(p, q, a, lo, hi, eps):
 def reference(mu, g, c, priority, low=-1.0, high=1.0):
     """The problem joint_projection defines, solved by OSQP (float64, one problem at a time).
 
-    Rows whose gradient norm is below 1e-9 of the largest cannot be acted on and are left out. If the other rows
-    and the bounds admit an action, the answer is the hard projection ``argmin |a - mu|^2 / 2 s.t. c + G a <= 0,
-    low <= a <= high`` (feasible unless a left-out row has ``c > 0``). Otherwise it is the soft problem in slack
+    Rows whose value changes over the box by at most 1e-9 of ``|c_k|`` cannot be acted on and are left out. If the
+    other rows and the bounds admit an action, the answer is the hard projection ``argmin |a - mu|^2 / 2 s.t.
+    c + G a <= 0, low <= a <= high`` (feasible unless a left-out row has ``c > 0``). Otherwise it is the soft problem in slack
     form: ``min |a - mu|^2 / 2 + sum_k w_k s_k^2 / 2  s.t. (c_k + G_k a) / |G_k| <= s_k, low <= a <= high``, with
     ``w_k = HARD_WEIGHT`` on priority rows and ``SOFT_WEIGHT`` on the others; infeasible.
 
@@ -55,20 +55,21 @@ def reference(mu, g, c, priority, low=-1.0, high=1.0):
     """
     n = mu.shape[0]
     norm = np.linalg.norm(g, axis=1)
-    live = norm > 1e-9 * norm.max()
+    low, high = np.broadcast_to(low, (n,)).astype(float), np.broadcast_to(high, (n,)).astype(float)
+    live = norm * np.linalg.norm(np.maximum(np.abs(low), np.abs(high))) > 1e-9 * np.abs(c)
     dead_violated = bool(((~live) & (c > 0)).any())
     gl, cl, k = g[live], c[live], int(live.sum())
     with _quiet():
-        res = _osqp(np.eye(n), -mu, np.vstack([gl, np.eye(n)]), np.r_[np.full(k, -np.inf), np.full(n, low)],
-                    np.r_[-cl, np.full(n, high)], 1e-11)
+        res = _osqp(np.eye(n), -mu, np.vstack([gl, np.eye(n)]), np.r_[np.full(k, -np.inf), low], np.r_[-cl, high],
+                    1e-11)
         if res.info.status_val in (1, 2):  # solved (to the tolerance)
             return res.x, not dead_violated, None
         gn, cn = gl / norm[live, None], cl / norm[live]
         w = np.where(priority[live], HARD_WEIGHT, SOFT_WEIGHT)
         # slack t = sqrt(w) s keeps OSQP's problem well scaled (with s itself it stalls at w = 1e8)
         a = np.block([[gn, -np.diag(1.0 / np.sqrt(w))], [np.eye(n), np.zeros((n, k))]])
-        res = _osqp(np.eye(n + k), np.r_[-mu, np.zeros(k)], a, np.r_[np.full(k, -np.inf), np.full(n, low)],
-                    np.r_[-cn, np.full(n, high)], 1e-10)
+        res = _osqp(np.eye(n + k), np.r_[-mu, np.zeros(k)], a, np.r_[np.full(k, -np.inf), low], np.r_[-cn, high],
+                    1e-10)
     x = _soft_piece(res.x[:n], mu, gn, cn, w, low, high)
     return x, False, (gn, cn, w) if res.info.status_val not in (1, 2) else None
 
@@ -119,28 +120,39 @@ def random_rows(n_agents, batch, gen):
     return mu, g, c, priority
 
 
+def matches_reference(out, mu, g, c, priority, low=-1.0, high=1.0, name="") -> dict:
+    """Assert that each problem of ``out = joint_projection(mu, g, c, priority, low, high)`` (inputs of either
+    precision) agrees with :func:`reference`; returns how many were feasible, infeasible and unsolved."""
+    counts = {True: 0, False: 0, "unsolved": 0}
+    low, high = (np.array(np.broadcast_to(np.asarray(b, dtype=float), mu.shape)) for b in (low, high))
+    assert ((out.action >= torch.from_numpy(low)) & (out.action <= torch.from_numpy(high))).all()
+    for p in range(mu.shape[0]):
+        mu_p, ours = mu[p].double().numpy(), out.action[p].double().numpy()
+        x, feasible, unsolved = reference(mu_p, g[p].double().numpy(), c[p].double().numpy(), priority.numpy(),
+                                          low[p], high[p])
+        assert bool(out.feasible[p]) == feasible, (name, p)
+        counts[feasible] += 1
+        if unsolved is None:
+            np.testing.assert_allclose(ours, x, atol=1e-5, rtol=0, err_msg=f"{name} {p}")
+        else:  # the reference stalled: ours must be at least as good on the soft objective
+            gn, cn, w = unsolved
+
+            def obj(z, mu_p=mu_p, gn=gn, cn=cn, w=w):
+                return 0.5 * np.sum((z - mu_p) ** 2) + 0.5 * np.sum(w * np.maximum(cn + gn @ z, 0) ** 2)
+
+            assert obj(ours) <= obj(x) * (1 + 1e-9) + 1e-12, (name, p)
+            counts["unsolved"] += 1
+    return counts
+
+
 def check_against_reference(cases, seed):
     gen = torch.Generator().manual_seed(seed)
     counts = {True: 0, False: 0, "unsolved": 0}
     for make, n_agents, batch in cases:
         mu, g, c, priority = make(n_agents, batch, gen)
         out = joint_projection(mu, g, c, priority)
-        assert (out.action.abs() <= 1.0).all()
-        for p in range(batch):
-            mu_p, ours = mu[p].numpy(), out.action[p].numpy()
-            x, feasible, unsolved = reference(mu_p, g[p].numpy(), c[p].numpy(), priority.numpy())
-            assert bool(out.feasible[p]) == feasible, (make.__name__, n_agents, p)
-            counts[feasible] += 1
-            if unsolved is None:
-                np.testing.assert_allclose(ours, x, atol=1e-5, rtol=0, err_msg=f"{make.__name__} {n_agents} {p}")
-            else:  # the reference stalled: ours must be at least as good on the soft objective
-                gn, cn, w = unsolved
-
-                def obj(z, mu_p=mu_p, gn=gn, cn=cn, w=w):
-                    return 0.5 * np.sum((z - mu_p) ** 2) + 0.5 * np.sum(w * np.maximum(cn + gn @ z, 0) ** 2)
-
-                assert obj(ours) <= obj(x) * (1 + 1e-9) + 1e-12, (make.__name__, n_agents, p)
-                counts["unsolved"] += 1
+        for key, value in matches_reference(out, mu, g, c, priority, -1.0, 1.0, f"{make.__name__} {n_agents}").items():
+            counts[key] += value
     total = counts[True] + counts[False]
     assert min(counts[True], counts[False]) > 0.1 * total, counts  # both kinds are really tested
     assert counts["unsolved"] < 0.02 * total, counts
@@ -156,6 +168,91 @@ def test_matches_reference_solver_on_feasible_and_infeasible_problems():
 def test_matches_reference_solver_on_ten_thousand_problems():
     cases = [(make, n, 750) for make in (joint_rows, random_rows) for n in (1, 2, 3, 4, 5, 6, 8)]  # 10,500
     check_against_reference(cases, seed=1)
+
+
+@pytest.mark.parametrize(("n", "m"), [(4, 2), (4, 3), (6, 2), (6, 5), (8, 3)])
+def test_fewer_rows_than_actions_against_reference(n, m):
+    """m < n rows, feasible and not, with per-problem bounds that bind: the last resort (the dual active set) once
+    took its bounds' blocking steps from an m-row tensor and failed the whole batch."""
+    gen = torch.Generator().manual_seed(10 * n + m)
+    batch = 40
+    g = torch.randn(batch, m, n, generator=gen, dtype=torch.float64)
+    c = torch.rand(batch, m, generator=gen, dtype=torch.float64) * 2 - 1.5
+    gap = torch.rand(batch // 2, generator=gen, dtype=torch.float64) * 0.9 + 0.1
+    g[::2, 1], c[::2, 1] = -g[::2, 0], -c[::2, 0] + gap * g[::2, 0].norm(dim=-1)  # rows 0 and 1 contradict
+    mu = torch.rand(batch, n, generator=gen, dtype=torch.float64) * 3 - 1.5
+    low = -torch.rand(batch, n, generator=gen, dtype=torch.float64) * 0.7 - 0.3
+    high = torch.rand(batch, n, generator=gen, dtype=torch.float64) * 0.7 + 0.3
+    priority = torch.zeros(m, dtype=torch.bool)  # (a priority row 0 can make Newton crawl: see the report of #22)
+    out = joint_projection(mu, g, c, priority, low=low, high=high)
+    counts = matches_reference(out, mu, g, c, priority, low.numpy(), high.numpy(), f"n={n} m={m}")
+    assert counts[False] >= batch // 2 and counts[True] >= batch // 4, counts
+    bound = (out.action - low).abs().lt(1e-12) | (out.action - high).abs().lt(1e-12)
+    assert bound[out.feasible].any(-1).float().mean() > 0.5  # the bounds bind
+
+
+def test_contradictory_pair_with_more_actions_than_rows():
+    """The issue's case: a0 >= 0.5 and a0 <= -0.5 with 4 actions is infeasible; the soft solution splits them."""
+    mu = torch.zeros(1, 4, dtype=torch.float64)
+    g = torch.tensor([[[-1.0, 0, 0, 0], [1.0, 0, 0, 0]]], dtype=torch.float64)
+    out = joint_projection(mu, g, torch.tensor([[0.5, 0.5]], dtype=torch.float64))
+    assert not out.feasible.item() and out.action.abs().max() < 1e-9
+    torch.testing.assert_close(out.multiplier, torch.full((1, 2), 0.5 * SOFT_WEIGHT, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_row_scale_does_not_matter(dtype):
+    """Each row scaled by 1e-8, 1 or 1e8 defines the same planes, hence the same answer (the multipliers scale by
+    1 / s, so G^T lambda stays); the unscaled problems are checked against OSQP. Rows at 1e-8 once passed the
+    screen violated, and rows 1e-16 below the largest were taken as zero."""
+    gen = torch.Generator().manual_seed(11)
+    for make, n_agents in ((joint_rows, 2), (random_rows, 3)):
+        mu, g, c, priority = (t.to(dtype) if t.is_floating_point() else t for t in make(n_agents, 30, gen))
+        scale = (10.0 ** (8 * torch.randint(-1, 2, c.shape, generator=gen))).to(dtype)
+        out = joint_projection(mu, g, c, priority)
+        scaled = joint_projection(mu, g * scale.unsqueeze(-1), c * scale, priority)
+        counts = matches_reference(out, mu, g, c, priority, -1.0, 1.0, make.__name__)
+        assert min(counts[True], counts[False]) >= 3, counts
+        assert torch.equal(scaled.feasible, out.feasible)
+        torch.testing.assert_close(scaled.action, out.action, atol=1e-5 if dtype == torch.float32 else 1e-9, rtol=0)
+        # G^T lambda (duplicate rows share their multiplier in any split): the pull on the action is the same, to
+        # the rounding of its terms (soft multipliers reach 1e6 and cancel)
+        terms = [lam.unsqueeze(-1) * rows for lam, rows in ((out.multiplier, g),
+                                                              (scaled.multiplier, g * scale.unsqueeze(-1)))]
+        size = terms[0].abs().sum(-2) + terms[1].abs().sum(-2) + 1.0
+        rel = 1e-5 if dtype == torch.float32 else 1e-7  # a soft multiplier is w r, w up to 1e8: rounding grows
+        assert ((terms[1].sum(-2) - terms[0].sum(-2)).abs() <= rel * size).all()
+    # the issue's case: a0 + a1 <= 0 at 1e-8 scale, violated by 0.71 in action distance at mu = (0.5, 0.5)
+    for s in (1e-8, 1.0, 1e8):
+        out = joint_projection(torch.tensor([[0.5, 0.5]], dtype=dtype), torch.full((1, 1, 2), s, dtype=dtype),
+                               torch.zeros(1, 1, dtype=dtype))
+        assert out.feasible.item() and out.action.abs().max() < 1e-6, s
+
+
+def test_violated_row_that_cannot_be_acted_on_leaves_the_others_projection():
+    """As the module docstring says: a violated row with G_k = 0 makes the problem infeasible, and the action is
+    what the other rows give alone (their hard projection where they admit one, else their soft solution)."""
+    gen = torch.Generator().manual_seed(12)
+    mu, g, c, priority = random_rows(2, 80, gen)
+    alone = joint_projection(mu, g, c, priority)
+    assert alone.feasible.any() and (~alone.feasible).any()
+    for scale in (0.0, 1e-12):  # exactly zero, or too small to move the row over the box
+        g_dead = torch.cat((g, torch.full_like(g[:, :1], scale)), 1)
+        out = joint_projection(mu, g_dead, torch.cat((c, torch.full_like(c[:, :1], 0.3)), 1),
+                               torch.cat((priority, torch.tensor([True]))))
+        assert not out.feasible.any()
+        torch.testing.assert_close(out.action, alone.action, rtol=0, atol=1e-12)
+
+
+def test_float32_arena_rows_with_duplicates_against_reference():
+    """Float32 arena rows, each pair's separation row twice (no dedupe): the same answers as OSQP's."""
+    gen = torch.Generator().manual_seed(13)
+    for n_agents in (2, 3):
+        mu, g, c, priority = (t.float() if t.is_floating_point() else t for t in joint_rows(n_agents, 30, gen))
+        out = joint_projection(mu, g, c, priority)
+        assert out.action.dtype == torch.float32
+        counts = matches_reference(out, mu, g, c, priority, -1.0, 1.0, f"float32 {n_agents}")
+        assert min(counts[True], counts[False]) >= 3, counts
 
 
 @pytest.mark.parametrize("most", [0, 1, 3])

@@ -12,8 +12,16 @@ When it is infeasible, the **soft problem** (always feasible, strictly convex, a
 with ``w_k = hard_weight`` for the priority rows (the box signals, whose violation is a hard failure) and
 ``soft_weight`` for the others (``hard_weight / soft_weight = 1e4``: the box rows win any conflict). Dividing by
 ``|G_k|`` measures a violation as the action distance to the row's plane, so weights mean the same for every row.
-Rows with ``|G_k| ~ 0`` cannot be acted on and are left out of the soft problem (they still count for
-feasibility). The bounds stay hard in both problems, so the result is always executable as it is.
+The bounds stay hard in both problems, so the result is always executable as it is.
+
+Tolerances are in the same units: a row is met where ``r_k(a) / |G_k| <= tol (1 + |c_k| / |G_k|)``, so scaling a
+row by any positive factor changes nothing. A row whose value changes over the box by at most ``1e-9 |c_k|``
+(``|G_k| max|a| <= 1e-9 |c_k|``, e.g. ``G_k = 0``) cannot be acted on: no action moves it, so it is left out of
+both problems, and the problem is reported infeasible if it is violated (``c_k > 0``). The action is then what
+the other rows give: their hard projection where they admit one, else their soft solution. That is the right
+answer, not the soft problem over all rows: the left-out row adds a constant to the soft objective, so the soft
+problem over the others is all that remains, and where they are feasible their hard projection meets every row
+that any action can meet, while the soft solution would trade them against ``mu`` for nothing.
 
 Method, batched over ``*batch`` with no loop over it:
 
@@ -66,7 +74,7 @@ _NEWTON_ITERS = 200  # a stage ends early where Newton has converged; a few lear
 _CONTINUATION = (1e-6, 1e-4, 1e-2, 1.0)
 _GUESSES = 3
 _REG = 1e-11  # ridge on the polish Gram matrix: dependent active rows (three agents in a row) stay solvable
-_NULL = 1e-9  # relative row norm under which a row cannot be acted on
+_NULL = 1e-9  # a row whose value changes over the box by at most this fraction of |c_k| cannot be acted on
 
 
 class JointProjection(NamedTuple):
@@ -311,9 +319,9 @@ def _dual_active_set(
         val_t = torch.where(part_b > 0, part_v, val)
         x_t, lam_t, nu_t, _ = _project(mu, g, c, act_t, fix_t, val_t, lo, hi, tol)
         # the first held multiplier to reach 0 along lam + t (lam_t - lam), t in [0, 1]
-        inf = torch.full_like(lam, float("inf"))
+        inf = scalar_like(float("inf"), lam)
         t_r = torch.where((act > 0) & (lam_t < 0), lam / (lam - lam_t).clamp_min(1e-300), inf)
-        t_b = torch.where((fix > 0) & (nu_t < 0), nu / (nu - nu_t).clamp_min(1e-300), inf[:n])
+        t_b = torch.where((fix > 0) & (nu_t < 0), nu / (nu - nu_t).clamp_min(1e-300), inf)
         block_r, j_r = t_r.min(0)
         block_b, j_b = t_b.min(0)
         t = torch.minimum(torch.minimum(block_r, block_b), torch.ones_like(block_r)).clamp_min(0.0)
@@ -448,18 +456,23 @@ def joint_projection_batch_last(
     action = torch.minimum(torch.maximum(mu, lo.to(dtype)), hi.to(dtype))
     multiplier = torch.zeros_like(c)
     feasible = torch.ones(p, dtype=torch.bool, device=mu.device)
-    r = c
+    r, norm = c, None
     for j in range(n):  # each a contiguous (m, P) multiply-add
         r = torch.addcmul(r, g[:, j], action[j])
-    rows = (r > c.abs().add_(scalar_like(1.0, c)).mul_(scalar_like(tol, c))).any(0).nonzero().squeeze(-1)
+        norm = g[:, j].square() if norm is None else torch.addcmul(norm, g[:, j], g[:, j])
+    # met within tol in action distance: r_k / |G_k| <= tol (1 + |c_k| / |G_k|), the same for a row at any scale
+    # (a norm that underflows only makes the test stricter)
+    rows = (r > (c.abs() + norm.sqrt_()).mul_(scalar_like(tol, c))).any(0).nonzero().squeeze(-1)
     if rows.numel():
         last = lambda t: t.index_select(-1, rows).to(torch.float64)  # noqa: E731
         mu_t, c_t, g_t = last(mu), last(c), last(g)  # (n, P'), (m, P'), (m, n, P')
         norm = g_t.square().sum(1).sqrt_()  # (m, P')
         lo_t, hi_t = _cols(lo, rows), _cols(hi, rows)  # (n, 1) or (n, P')
-        tiny = scalar_like(1e-300, norm)
-        live = norm > norm.amax(0, keepdim=True).clamp_min_(tiny).mul_(scalar_like(_NULL, norm))
-        inv = torch.where(live, norm.clamp_min(tiny).reciprocal_(), scalar_like(0.0, norm))
+        # a row can be acted on unless its value changes over the box by at most _NULL |c_k|; each row is judged
+        # on its own (not against the other rows), so scaling one row changes nothing
+        reach = torch.maximum(lo_t.abs(), hi_t.abs()).square().sum(0).sqrt_()  # (1,) or (P'): max |a| in the box
+        live = norm * reach > c_t.abs().mul_(scalar_like(_NULL, norm))
+        inv = torch.where(live, norm.reciprocal(), scalar_like(0.0, norm))
         gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, scalar_like(-1.0, norm))
         w = torch.full((m,), float(soft_weight), dtype=torch.float64, device=mu.device)
         if priority is not None:
