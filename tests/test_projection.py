@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -86,6 +89,59 @@ def qp_oracle(mu: np.ndarray, g: np.ndarray, c: np.ndarray, lo=(-1.0, -1.0), hi=
         options={"ftol": 1e-14, "maxiter": 500},
     )
     return res.x, bool(res.success and np.all(c + g @ res.x <= 1e-9))
+
+
+def unit_rows(g: np.ndarray, c: np.ndarray, reach: float = np.sqrt(2.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The rows ``g (K, 2)``, ``c (K,)`` that can be acted on (``|g_k| max|a| > 1e-9 |c_k|``), divided by
+    ``|g_k|``: their values are signed action distances."""
+    norm = np.linalg.norm(g, axis=-1)
+    live = norm * reach > 1e-9 * np.abs(c)
+    return g[live] / norm[live, None], c[live] / norm[live]
+
+
+@contextlib.contextmanager
+def _quiet():
+    """OSQP's C code prints 'Polishing not needed' to fd 1 whatever its verbosity."""
+    saved = os.dup(1)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def osqp_projection(mu: np.ndarray, g: np.ndarray, c: np.ndarray, lo=(-1.0, -1.0), hi=(1.0, 1.0)):
+    """The projection solved by OSQP (float64, polished), an independent QP solver; ``None`` where infeasible."""
+    osqp = pytest.importorskip("osqp")
+    sparse = pytest.importorskip("scipy.sparse")
+    gu, cu = unit_rows(g, c)  # the same planes, well scaled for OSQP
+    solver = osqp.OSQP()
+    with _quiet():
+        solver.setup(sparse.csc_matrix(np.eye(2)), -mu, sparse.csc_matrix(np.vstack([gu, np.eye(2)])),
+                     np.r_[np.full(len(cu), -np.inf), lo], np.r_[-cu, hi], verbose=False, eps_abs=1e-11,
+                     eps_rel=1e-11, eps_prim_inf=1e-9, max_iter=400_000, polishing=True)
+        res = solver.solve()
+    assert res.info.status in ("solved", "solved inaccurate", "primal infeasible"), res.info.status
+    return None if res.info.status == "primal infeasible" else res.x
+
+
+def arena_like_duplicates(batch: int, seed: int) -> tuple[torch.Tensor, ...]:
+    """Float32 problems like the arena's rows (box rows +-dt e_d, perturbed, and two dense rows at dt scale), where
+    about a third of the rows are exact copies of another row of the same problem (as the per-agent layer sees)."""
+    gen = torch.Generator().manual_seed(seed)
+    k, dt = 6, 0.01
+    eye = torch.eye(2, dtype=torch.float64)
+    g = torch.empty(batch, k, 2, dtype=torch.float64)
+    g[:, :4] = torch.cat((-dt * eye, dt * eye)) + 0.003 * torch.randn(batch, 4, 2, generator=gen, dtype=torch.float64)
+    g[:, 4:] = dt * torch.randn(batch, 2, 2, generator=gen, dtype=torch.float64)
+    c = torch.rand(batch, k, generator=gen, dtype=torch.float64) * 0.03 - 0.025
+    copy = torch.where(torch.rand(batch, k, generator=gen) < 0.3, torch.randint(0, k, (batch, k), generator=gen),
+                       torch.arange(k))
+    g, c = g.gather(1, copy.unsqueeze(-1).expand(batch, k, 2)), c.gather(1, copy)
+    mu = torch.rand(batch, 2, generator=gen, dtype=torch.float64) * 2.4 - 1.2
+    return mu.float(), g.float(), c.float()
 
 
 def least_violation(g: np.ndarray, c: np.ndarray, lo=(-1.0, -1.0), hi=(1.0, 1.0)) -> float:
@@ -246,17 +302,18 @@ def test_infeasible_rows_fall_back_to_least_violation(problem):
     out = exact_correction(mu, g, c)
     assert not out.feasible.any() and not out.multiplier.any()
     assert (out.action.abs() <= 1.0).all()
-    worst = residual(out.action, g, c).amax(-1).reshape(-1)
     rng = np.random.default_rng(0)
-    points = torch.from_numpy(rng.uniform(-1.0, 1.0, (200, 2)))
-    axis = torch.linspace(-1.0, 1.0, 101, dtype=torch.float64)
-    grid = torch.cartesian_prod(axis, axis)
-    for w, gk, ck in zip(worst, g.reshape(-1, *g.shape[-2:]), c.reshape(-1, c.shape[-1])):
-        assert w <= (ck + points @ gk.T).amax(-1).min() + 1e-9
-        grid_best = (ck + grid @ gk.T).amax(-1).min()
-        lipschitz = gk.abs().sum(-1).max()
+    points = rng.uniform(-1.0, 1.0, (200, 2))
+    axis = np.linspace(-1.0, 1.0, 101)
+    grid = np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
+    for a, gk, ck in zip(out.action.reshape(-1, 2), g.reshape(-1, *g.shape[-2:]), c.reshape(-1, c.shape[-1])):
+        gk, ck = unit_rows(gk.numpy(), ck.numpy())  # the least violation is measured in action distance
+        w = np.max(ck + gk @ a.numpy())
+        assert w <= (ck + points @ gk.T).max(-1).min() + 1e-9
+        grid_best = (ck + grid @ gk.T).max(-1).min()
+        lipschitz = np.abs(gk).sum(-1).max()
         assert grid_best - lipschitz * 0.01 - 1e-9 <= w <= grid_best + 1e-9
-        assert abs(float(w) - least_violation(gk.numpy(), ck.numpy())) <= 1e-7
+        assert abs(w - least_violation(gk, ck)) <= 1e-7
 
 
 @ORACLE
@@ -274,12 +331,13 @@ def test_exact_per_row_bounds(problem, seed):
         if abs(t_star) < 1e-6:
             continue
         assert bool(ok) == (t_star < 0)
-        if t_star < 0:
-            x, good = qp_oracle(m, gk, ck, lk, hk)
+        gu, cu = unit_rows(gk, ck)
+        if t_star < 0 or least_violation(gu, cu, lk, hk) < -1e-6:  # feasible, or only a zero row is violated
+            x, good = qp_oracle(m, gu, cu, lk, hk)
             if good:
                 np.testing.assert_allclose(a, x, atol=1e-4)
-        else:
-            assert abs(float(np.max(ck + gk @ a)) - t_star) <= 1e-7
+        else:  # the least violation in action distance
+            assert abs(float(np.max(cu + gu @ a)) - least_violation(gu, cu, lk, hk)) <= 1e-7
 
 
 def test_empty_batch():
@@ -309,6 +367,70 @@ def test_float32_close_to_float64(problem):
     out = exact_correction(mu.float(), g.float(), c.float())
     assert out.action.dtype == torch.float32 and torch.isfinite(out.action).all()
     assert (residual(out.action.double(), g, c)[out.feasible] <= 1e-4).all()
+
+
+def check_with_osqp(out: ExactProjection, mu, g, c, problems, atol: float) -> int:
+    """``out`` agrees with OSQP on ``problems`` (borderline feasibility skipped); returns how many were feasible."""
+    feasible = 0
+    for p in problems.tolist():
+        m, gk, ck, a = (t[p].double().numpy() for t in (mu, g, c, out.action))
+        if abs(least_violation(*unit_rows(gk, ck))) < 1e-6:  # decided by the tolerance
+            continue
+        x = osqp_projection(m, gk, ck)
+        assert bool(out.feasible[p]) == (x is not None), p
+        if x is not None:
+            np.testing.assert_allclose(a, x, atol=atol, rtol=0, err_msg=str(p))
+            feasible += 1
+    return feasible
+
+
+def test_float32_duplicate_rows_against_osqp():
+    """Float32 with exact duplicate rows: the pair search once took rounding for independence and returned points
+    up to 0.9 from the optimum as feasible (12 of 18,000 feasible problems here, none any more)."""
+    mu, g, c = arena_like_duplicates(20_000, seed=0)
+    out, wide = exact_correction(mu, g, c), exact_correction(mu.double(), g.double(), c.double())
+    assert out.action.dtype == torch.float32
+    differ = ((out.action.double() - wide.action).norm(dim=-1) > 1e-5) | (out.feasible != wide.feasible)
+    # OSQP on 150 problems and on every one where the two precisions disagree
+    problems = torch.cat((torch.arange(150), differ.nonzero().squeeze(1)))
+    assert check_with_osqp(out, mu, g, c, problems, atol=1e-5) > 100
+    assert not differ.any()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_row_scale_does_not_matter(dtype):
+    """Rows scaled by 1e-8, 1 or 1e8 are the same planes: the same actions and feasibility, the multipliers scaled
+    by 1 / s (checked against OSQP unscaled). Rows at 1e-8 were once accepted while violated in action distance."""
+    rng = np.random.default_rng(5)
+    p, k = 400, 5
+    g = torch.from_numpy(rng.uniform(-1.0, 1.0, (p, k, 2))).to(dtype)
+    c = torch.from_numpy(rng.uniform(-1.0, 0.6, (p, k))).to(dtype)
+    mu = torch.from_numpy(rng.uniform(-1.5, 1.5, (p, 2))).to(dtype)
+    scale = torch.from_numpy(10.0 ** (8 * rng.integers(-1, 2, (p, k)))).to(dtype)
+    out, scaled = exact_correction(mu, g, c), exact_correction(mu, g * scale.unsqueeze(-1), c * scale)
+    assert check_with_osqp(out, mu, g, c, torch.arange(80), atol=1e-5) > 10
+    assert 0 < out.feasible.sum() < p and torch.equal(scaled.feasible, out.feasible)
+    torch.testing.assert_close(scaled.action, out.action, rtol=0, atol=1e-5 if dtype == torch.float32 else 1e-9)
+    torch.testing.assert_close(scaled.multiplier * scale, out.multiplier, rtol=1e-4, atol=1e-6)
+    for s in (1e-8, 1.0, 1e8):  # a_1 <= 0 at mu = (2, 0.5): the clip (1, 0.5) violates it by 0.5
+        one = exact_correction(torch.tensor([2.0, 0.5], dtype=dtype), torch.tensor([[0.0, s]], dtype=dtype),
+                               torch.zeros(1, dtype=dtype))
+        assert one.feasible and torch.allclose(one.action, torch.tensor([1.0, 0.0], dtype=dtype), atol=1e-6), s
+
+
+def test_violated_row_that_cannot_be_acted_on():
+    """A violated row with g = 0 (or too small to move over the box) makes the problem infeasible whatever the
+    action; the action is what the other rows give alone, as in the joint projection."""
+    mu, g, c = (torch.from_numpy(t) for t in (np.random.default_rng(6).uniform(-1.5, 1.5, (300, 2)),
+                                              np.random.default_rng(7).uniform(-1.0, 1.0, (300, 4, 2)),
+                                              np.random.default_rng(8).uniform(-1.0, 0.3, (300, 4))))
+    alone = exact_correction(mu, g, c)
+    assert alone.feasible.any() and (~alone.feasible).any()
+    for size in (0.0, 1e-12):
+        out = exact_correction(mu, torch.cat((g, torch.full_like(g[:, :1], size)), 1),
+                               torch.cat((c, torch.full_like(c[:, :1], 0.3)), 1))
+        assert not out.feasible.any() and not out.multiplier.any()
+        torch.testing.assert_close(out.action, alone.action, rtol=0, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- batching
@@ -348,8 +470,10 @@ def test_permutation_equivariance(problem, rnd):
     assert torch.equal(ok, permuted.feasible)
     assert torch.allclose(base.action[ok], permuted.action[ok], atol=1e-6)
     # An empty safe set can have several least-violating actions (the nearest to mu is
-    # returned, but ties are decided by rounding): compare the violation they reach.
-    worst = [residual(out.action, flat[1], flat[2]).amax(-1) for out in (base, permuted)]
+    # returned, but ties are decided by rounding): compare the violation they reach, in action distance.
+    norm = flat[1].norm(dim=-1)
+    unit = flat[1] / norm.clamp_min(1e-300).unsqueeze(-1), torch.where(norm > 0, flat[2] / norm.clamp_min(1e-300), -1.0)
+    worst = [residual(out.action, *unit).amax(-1) for out in (base, permuted)]
     assert torch.allclose(worst[0][~ok], worst[1][~ok], atol=1e-9)
 
 

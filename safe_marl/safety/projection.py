@@ -22,6 +22,7 @@ _BIG = 1e20
 _TINY = 1e-30  # keeps denominators nonzero; candidates that need it are rejected anyway
 _PAR = 1e-10  # sin^2 of the angle under which two constraint lines count as parallel
 _RHO = 1e-6  # relative size under which an LP multiplier or slope counts as degenerate
+_NULL = 1e-9  # a row whose value changes over the box by at most this fraction of |c_k| cannot be acted on
 
 
 class ExactProjection(NamedTuple):
@@ -182,9 +183,14 @@ def _family(kind: int, m: Tensor, gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor)
 
 
 def _within(x: Tensor, gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float) -> Tensor:
-    """Whether ``x (2, P)`` meets ``c + g^T x <= 0`` and the box within ``tol * (1 + |terms|)``."""
+    """Whether ``x (2, P)`` meets the box and every row within ``tol`` in action distance.
+
+    A row is met where ``(c + g^T x) / |g| <= tol (1 + (|c| + |g_1 x_1| + |g_2 x_2|) / |g|)`` (the terms bound its
+    rounding): scaling a row by any positive factor changes nothing.
+    """
     t = gt * x.unsqueeze(1)
-    excess = (c + t[0] + t[1]) - tol * (1.0 + c.abs() + t[0].abs() + t[1].abs())
+    norm = torch.addcmul(gt[0] * gt[0], gt[1], gt[1]).sqrt_()  # an underflow only makes the test stricter
+    excess = (c + t[0] + t[1]) - tol * (norm + c.abs() + t[0].abs() + t[1].abs())
     box = torch.maximum(x - hi - tol * (1.0 + hi.abs()), lo - x - tol * (1.0 + lo.abs()))
     return torch.maximum(excess.amax(0), box.amax(0)) <= 0  # float max: bool reductions are slow
 
@@ -318,31 +324,50 @@ def _bounds(low: float | Tensor, high: float | Tensor, batch: torch.Size, ref: T
     return out[0], out[1]
 
 
+def _take(t: Tensor, rows: Tensor | None) -> Tensor:
+    """The problems ``rows`` of ``t``; bounds shared by every problem (``(1, 2)``) stay as they are."""
+    return t if rows is None or t.shape[0] == 1 else t.index_select(0, rows)
+
+
+def _settle(kind: int, mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float,
+            rows: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """One family (:func:`_family`) on the problems ``rows`` (all: ``None``) of flat rows, as in :func:`_solve`.
+
+    Returns ``x (P, 2)``, multipliers ``(P, K)`` and where ``x`` is the KKT point ``(P,)``.
+    """
+    gt = _take(g, rows).permute(2, 1, 0).contiguous()
+    mt, ct, lt, ht = _take(mu, rows).t(), _take(c, rows).t().contiguous(), _take(lo, rows).t(), _take(hi, rows).t()
+    x, lam, smax = _family(kind, mt, gt, ct, lt, ht)
+    return x.t(), lam.t(), _within(x, gt, ct, lt, ht, tol) & ((smax > 0) | (kind == 0))
+
+
 def _solve(
-    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, fallback: Tensor | None = None
+    mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, fallback: Tensor | None = None,
+    screened: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Exact QP on flat rows ``mu (n, 2)``, ``g (n, K, 2)``, ``c (n, K)``, ``lo/hi (n or 1, 2)``.
 
     Families of active sets run cheapest first; a row settles in the first family whose
     farthest dual-feasible candidate is primal feasible (it is then the KKT point) and
     later stages overwrite the rows still pending. ``fallback (n, 2)`` marks the inner
-    solve of the least-violation set: its unsolved rows take these points.
+    solve of the least-violation set: its unsolved rows take these points. ``screened``:
+    family 0 has already failed on every row (the caller ran it), so it is skipped.
     """
     n, k = c.shape
-
-    def take(t: Tensor, rows: Tensor | None) -> Tensor:
-        return t if rows is None or t.shape[0] == 1 else t.index_select(0, rows)
+    take = _take
 
     def rows_last(rows: Tensor | None) -> tuple[Tensor, ...]:
         gt = take(g, rows).permute(2, 1, 0).contiguous()
         return take(mu, rows).t(), gt, take(c, rows).t().contiguous(), take(lo, rows).t(), take(hi, rows).t()
 
     def settle(kind: int, rows: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        mt, gt, ct, lt, ht = rows_last(rows)
-        x, lam, smax = _family(kind, mt, gt, ct, lt, ht)
-        return x.t(), lam.t(), _within(x, gt, ct, lt, ht, tol) & ((smax > 0) | (kind == 0))
+        return _settle(kind, mu, g, c, lo, hi, tol, rows)
 
-    action, multiplier, done = settle(0, None)  # safe proposals settle here with x = mu exactly
+    if screened:
+        action, multiplier = torch.maximum(torch.minimum(mu, hi), lo), torch.zeros_like(c)
+        done = torch.zeros(n, dtype=torch.bool, device=mu.device)
+    else:
+        action, multiplier, done = settle(0, None)  # safe proposals settle here with x = mu exactly
     feasible, pending = done.clone(), (~done).nonzero().squeeze(1)
     if pending.numel() and k > 1:
         x, lam, done = settle(1, pending)
@@ -412,6 +437,22 @@ def exact_correction(
     return _exact(mu, g, c, low, high, tol)
 
 
+def _unit_rows(g: Tensor, c: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Rows ``g (n, K, 2)``, ``c (n, K)`` divided by ``|g_k|``: row values become signed action distances.
+
+    A row whose value changes over the box by at most ``_NULL |c_k|`` (``|g_k| max|a| <= _NULL |c_k|``, e.g.
+    ``g_k = 0``) cannot be acted on: it becomes ``0^T a - 1 <= 0`` (never active), and if it is violated
+    (``c_k > 0``) its problem is infeasible whatever the action.
+
+    Returns ``(g_unit (n, K, 2), c_unit (n, K), 1 / |g_k|`` (0 where left out) ``(n, K), violated (n,))``.
+    """
+    norm = torch.addcmul(g[..., 0] * g[..., 0], g[..., 1], g[..., 1]).sqrt_()  # float64: 0 only below ~1e-154
+    reach = torch.maximum(lo.abs(), hi.abs()).square().sum(-1, keepdim=True).sqrt_()  # max |a| over the box
+    live = norm * reach > _NULL * c.abs()
+    inv = torch.where(live, norm.reciprocal(), 0.0)
+    return g * inv.unsqueeze(-1), torch.where(live, c * inv, -1.0), inv, ((c > 0) & ~live).any(-1)
+
+
 def _exact(mu: Tensor, g: Tensor, c: Tensor, low: float | Tensor = -1.0, high: float | Tensor = 1.0,
            tol: float = 1e-6) -> ExactProjection:
     """:func:`exact_correction` without the finiteness checks (for callers that made them, e.g. the layer)."""
@@ -426,8 +467,23 @@ def _exact(mu: Tensor, g: Tensor, c: Tensor, low: float | Tensor = -1.0, high: f
         feasible = torch.ones(mu2.shape[0], dtype=torch.bool, device=mu.device)
     else:
         g2, c2 = g.reshape(-1, k, 2).to(dtype), c.reshape(-1, k).to(dtype)
-        # float32 rounding alone exceeds tol = 1e-6 on moderately conditioned vertices
-        action, multiplier, feasible = _solve(mu2, g2, c2, lo, hi, max(tol, 32 * torch.finfo(dtype).eps))
+        # The screen in the input precision: the clip or one row's projection settles most problems (a safe
+        # proposal with x = mu exactly). Its tolerance covers its rounding (in float32 alone it exceeds 1e-6).
+        action, multiplier, feasible = _settle(0, mu2, g2, c2, lo, hi, max(tol, 32 * torch.finfo(dtype).eps))
+        pending = (~feasible).nonzero().squeeze(1)
+        if pending.numel():
+            # The rest in float64: in float32 the rounding of a pair's Gram determinant exceeds the test for
+            # parallel rows, so exact duplicate rows looked independent and gave a wrong action reported feasible.
+            f64 = lambda t: _take(t, pending).to(torch.float64)  # noqa: E731
+            lo_p, hi_p = f64(lo), f64(hi)
+            g_p, c_p, inv, violated = _unit_rows(f64(g2), f64(c2), lo_p, hi_p)
+            x, lam, ok = _solve(f64(mu2), g_p, c_p, lo_p, hi_p, tol, screened=True)
+            action.index_copy_(0, pending, x.to(dtype))
+            ok &= ~violated
+            # back to the rows' own scale; 0 where infeasible (a violated row that cannot be acted on included)
+            multiplier.index_copy_(0, pending, (lam * inv * ok.unsqueeze(1)).to(dtype))
+            feasible.index_copy_(0, pending, ok)
+        action = torch.maximum(torch.minimum(action, hi), lo)
     return ExactProjection(
         action.reshape(mu.shape).to(mu.dtype), multiplier.reshape(c.shape).to(mu.dtype), feasible.reshape(batch)
     )
