@@ -13,8 +13,9 @@ agents: 2              # number of agents N in the arena
 seed: 0                # seeds torch, the envs and the safety pre-training data
 device: auto           # auto (cuda if available, else cpu) | cpu | cuda | cuda:1 ...
 threads: 1             # torch CPU threads for stepping, the safety layer and pre-training (1 is fastest for their small ops)
-update_threads: auto   # torch CPU threads for the learner's updates (batched matmuls): auto = the CPU cores this run
-                       # may use, divided by the parallel jobs of a joblib multirun; same results for 1 or 2 here
+update_threads: auto   # torch CPU threads for the learner's updates (batched matmuls): auto = each update on 1 thread
+                       # or on this run's share of the cores (over a sweep's parallel jobs), whichever the run measures
+                       # faster, so a busy machine never gets the collapsing count; an integer fixes it. Same floats either way
 study: default         # names a group of runs (the wandb group and output folder): study=my_sweep
 resume: null           # a checkpoint directory (or a run directory) to continue from
 progress: true         # tqdm progress bars

@@ -31,6 +31,7 @@ from tensordict import TensorDict
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms.flops import matmul_rate, update_flops
 from safe_marl.algorithms.update import actor_loss, critic_loss, polyak_update, td_target
 from safe_marl.envs import ReachEnv
 from safe_marl.training.trainer import torch_threads
@@ -122,30 +123,6 @@ def ddpgloss_cell(n_agents: int, updates: int, repeats: int) -> dict:
         updater.step()
 
     return timed(step, updates, repeats)
-
-
-def update_flops(agents: DDPGAgents, m: int) -> float:
-    """Matmul FLOPs of one update: forwards, weight gradients and the input gradients the update computes.
-
-    With ``F`` a network's forward (``2 N m sum in*out``) and ``F'`` the same without its first layer: the critic
-    runs 3 forwards (TD target, critic loss, actor loss), one weight-gradient pass ``F`` and two input-gradient
-    passes ``F'`` (plus the action rows of its first layer); the actor 2 forwards, one ``F`` and one ``F'``.
-    """
-    def forward(params):
-        weights = params[0::2]
-        return [2.0 * w.shape[0] * m * w.shape[1] * w.shape[2] for w in weights]
-
-    critic, actor = forward(agents._critic_params), forward(agents._actor_params)
-    act_rows = agents.critic.module.act_in / agents._critic_params[0].shape[1]
-    return 4 * sum(critic) + 2 * sum(critic[1:]) + act_rows * critic[0] + 3 * sum(actor) + sum(actor[1:])
-
-
-def matmul_rate(threads: int, n_agents: int = 2, m: int = BATCH, width: int = 128) -> float:
-    """FLOP/s of ``bmm`` on the thesis critic's widest layer, ``(N, m, 128) @ (N, 128, 128)``, at ``threads``."""
-    x, w = torch.randn(n_agents, m, width), torch.randn(n_agents, width, width)
-    with torch_threads(threads):
-        cell = timed(lambda: torch.bmm(x, w), 200, 5)
-    return 2.0 * n_agents * m * width * width / (cell["ms_min"] * 1e-3)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -1,0 +1,310 @@
+"""Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
+
+    python scripts/reproduce.py                       # everything: ~300 full-protocol runs, then the four reports
+    python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
+    python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
+    python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
+
+The same command picks up where it stopped: a run whose record says it finished is skipped, a run with a
+checkpoint is resumed from it, and a run killed before its first checkpoint starts again. Runs live under
+``multirun/reproduce/<code>/<study>/<run>``, where ``<code>`` hashes the code that makes results (``safe_marl``
+less its report package, ``conf``, ``scripts/train.py``) and the ``--set`` overrides: other code, or another
+protocol, gets other folders, and the same code finds its finished runs whatever changed in docs or tests.
+``--jobs`` runs (default: one per core) go at once, each with one update thread; one progress bar counts them.
+Killing this command kills its runs (they die with it), and a second command on the same root is refused while
+one runs. Before it starts, it prints the CPU floor of the job: the fewest and most updates the runs can make
+(the thesis schedule's bounds), times each update's matmul FLOPs, over this machine's measured matmul rate times
+its cores; at the end the wall time beside the floor of the updates the runs made. Reports go to ``docs/results``
+(the committed pages), or to ``<root>/reports`` with ``--set``, or to ``--reports-out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import fcntl
+import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from safe_marl.cli import user_errors_exit
+from safe_marl.reproduction import (ROOT, RunSpec, Study, code_fingerprint, expand, reused, run_dir, state,
+                                    updates_bounds, write_done)
+
+FAMILIES = "reward,clipping,geometry,observation,stored_observation,init,safety_model,learner"
+# Each study as the committed reports used it (docs/results/*: the sweeps their heads list).
+STUDIES = (
+    Study("thesis_single", "thesis_single"),
+    Study("thesis_two", "thesis_two", {"safety": "none,rasm,rsgsm"}),
+    Study("thesis_code_single", "thesis_code_single"),
+    Study("thesis_code_two", "thesis_code_two"),
+    # the ablations' "none" rows are the base protocols' own sweeps (thesis_code_two, thesis_two)
+    Study("ablation_two", "ablation_two", {"+ablation/to_text": FAMILIES}),
+    Study("ablation_two_reverse", "ablation_two_reverse", {"+ablation/to_code": FAMILIES, "seed": "0,1,2"}),
+    Study("converged_two", "converged_two", reuse={"thesis_two": {"safety": "none"}}),
+    Study("joint_two", "joint_two", {"safety": "joint,joint_analytic"}, reuse={"thesis_two": {"safety": "none,rsgsm"}}),
+    Study("scaling", "scaling", {"train.epochs": "3"}),
+)
+
+
+@dataclass(frozen=True)
+class Report:
+    """A committed page: the script that writes it, the studies it reads, where it goes, its notes file."""
+
+    script: str
+    studies: tuple[str, ...]
+    out: str
+    notes: str | None
+
+
+REPORTS = (
+    Report("report.py", ("thesis_single", "thesis_two", "thesis_code_single", "thesis_code_two", "ablation_two",
+                         "ablation_two_reverse"), ".", "docs/results/report_notes.md"),
+    Report("report.py", ("converged_two",), "converged", "docs/results/converged/notes.md"),
+    Report("report.py", ("joint_two",), "joint_two", None),
+    Report("scaling_report.py", ("scaling",), ".", "docs/results/scaling_notes.md"),
+)
+
+
+def plan(only: list[str] | None, extra: tuple[str, ...], where: dict[str, set[str]] | None = None,
+         ) -> tuple[list[RunSpec], dict[str, list[RunSpec]]]:
+    """The runs to make (each once) and, per study, every run it reads (its own and the ones it reuses);
+    ``where`` keeps only the runs whose sweep values are among those given (``{"seed": {"0", "1"}}``)."""
+    names = [s.name for s in STUDIES]
+    for name in only or []:
+        if name not in names:
+            raise ValueError(f"unknown study {name!r}; allowed: {', '.join(names)}")
+    own = {s.name: expand(s, extra) for s in STUDIES}
+    members = {s.name: own[s.name] + reused(s, own) for s in STUDIES}
+    for key, values in (where or {}).items():
+        members = {n: [r for r in m if r.value(key) is None or r.value(key) in values] for n, m in members.items()}
+    chosen = only or names
+    runs, seen = [], set()
+    for name in chosen:
+        for run in members[name]:
+            if run.key not in seen:
+                seen.add(run.key)
+                runs.append(run)
+    return runs, {n: members[n] for n in chosen}
+
+
+# ------------------------------------------------------------------------------------------------ the floor
+def floor_model(runs: list[RunSpec]) -> dict[str, tuple[int, int, float]]:
+    """Per run: the fewest and most updates it can make and one update's matmul FLOPs, from its composed config
+    (one composition per distinct learner shape: the values other than seed and safety)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+
+    from safe_marl.algorithms import DDPGAgents
+    from safe_marl.algorithms.flops import update_flops
+
+    shapes: dict[tuple, tuple] = {}
+    out = {}
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        for run in runs:
+            shape = tuple(o for o in run.overrides if not o.startswith(("seed=", "safety=")))
+            if shape not in shapes:
+                cfg = compose("config", overrides=[*shape, "hydra.mode=RUN"])
+                algo, env = instantiate(cfg.algo), instantiate(cfg.env, num_envs=1)
+                flops = update_flops(DDPGAgents(env, algo), algo.batch_size)
+                bounds = updates_bounds(cfg.train.epochs * cfg.train.steps_per_epoch, algo.update_after,
+                                        env.params.max_steps, algo.updates_per_episode, algo.utd_ratio)
+                shapes[shape] = (*bounds, flops)
+            out[run.key] = shapes[shape]
+    return out
+
+
+def cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+# ------------------------------------------------------------------------------------------------- running
+def _die_with_parent() -> None:
+    """In the child: get SIGKILL when this command dies, however it dies (Linux), so no run outlives it."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def launch(run: RunSpec, root: Path, status: str) -> tuple[int, float]:
+    """Run (or resume) one run to its end in a subprocess; on success write its record. Returns (rc, seconds)."""
+    folder = run_dir(root, run)
+    if status == "start" and folder.exists():
+        shutil.rmtree(folder)  # killed before its first checkpoint: nothing in it to continue from
+    args = [sys.executable, str(ROOT / "scripts" / "train.py"), *run.overrides, "hydra.mode=RUN",
+            f"hydra.run.dir={folder}", "update_threads=1", "progress=false"]
+    if status == "resume":
+        args.append(f"resume={folder}")
+    log = root / "logs" / f"{run.key}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log, "a", encoding="utf-8") as f:
+        f.write(f"$ {shlex.join(args)}\n")
+        f.flush()
+        rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, preexec_fn=_die_with_parent,
+                            check=False).returncode
+    wall = time.perf_counter() - t0
+    if rc == 0:
+        write_done(root, run, {"wall_s": wall, **_made(folder)})
+    return rc, wall
+
+
+def _made(folder: Path) -> dict:
+    """What a finished run made: its updates (the last record's counter) and the commit it ran."""
+    updates, code = None, None
+    try:
+        with open(folder / "metrics.jsonl", encoding="utf-8") as f:
+            for line in f:
+                updates = json.loads(line).get("train/updates", updates)
+        with open(folder / "run.json", encoding="utf-8") as f:
+            code = json.load(f).get("code")
+    except (OSError, ValueError):
+        pass
+    return {"updates": updates, "code": code}
+
+
+def lock(root: Path):
+    """Hold ``<root>/.lock`` for this process (released when it exits, however it exits)."""
+    root.mkdir(parents=True, exist_ok=True)
+    handle = open(root / ".lock", "a")  # noqa: SIM115 - held open for the process's life
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise ValueError(f"another scripts/reproduce.py is running on {str(root)!r}; wait for it or stop it") from None
+    return handle
+
+
+def run_all(todo: list[tuple[RunSpec, str]], root: Path, jobs: int, done: int, total: int) -> list[RunSpec]:
+    """Run ``todo`` ``jobs`` at a time under one progress bar; return the runs that failed."""
+    failed = []
+    bar = tqdm(total=total, initial=done, unit="run", desc="reproduce", dynamic_ncols=True,
+               mininterval=1.0 if sys.stderr.isatty() else 60.0)
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        pending = list(todo)
+        running: dict[Future, RunSpec] = {}
+        while pending or running:
+            while pending and len(running) < jobs:
+                run, status = pending.pop(0)
+                running[pool.submit(launch, run, root, status)] = run
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                run = running.pop(future)
+                rc, _ = future.result()
+                if rc != 0:
+                    failed.append(run)
+                    tqdm.write(f"failed (rc {rc}): {run.key}; log: {root / 'logs' / (run.key + '.log')}")
+                bar.update(1)
+    bar.close()
+    return failed
+
+
+def reports(members: dict[str, list[RunSpec]], root: Path, out: Path, committed: bool) -> None:
+    """Write every report whose runs here are all complete. Into the committed pages (``committed``) only a report
+    whose every study ran; elsewhere also one over the studies of it that ran (``--only``)."""
+    for report in REPORTS:
+        studies = tuple(s for s in report.studies if s in members)
+        missing = [s for s in report.studies if s not in members]
+        if not studies or (missing and committed):
+            if studies:
+                print(f"skipped {report.script} --out {out / report.out}: it also reads {', '.join(missing)}")
+            continue
+        runs = [r for s in studies for r in members[s]]
+        if any(state(root, r).status != "complete" for r in runs):
+            print(f"skipped {report.script} --out {out / report.out}: not every run of {', '.join(studies)} "
+                  "is complete")
+            continue
+        own = []
+        for study in studies:  # a study's folder, unless it also holds runs that are not wanted here (--where)
+            wanted = {run_dir(root, r) for r in runs if r.study == study}
+            held = {p for p in (root / study).iterdir() if p.is_dir()}
+            own += [str(root / study)] if held == wanted else sorted(map(str, wanted))
+        borrowed = [str(run_dir(root, r)) for r in runs if r.study not in studies]
+        args = [sys.executable, str(ROOT / "scripts" / report.script), *own, *borrowed, "--out", str(out / report.out)]
+        if report.notes and (ROOT / report.notes).is_file():
+            args += ["--notes-file", report.notes]
+        subprocess.run(args, cwd=ROOT, check=True)
+
+
+@user_errors_exit
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", nargs="+", metavar="STUDY", help="these studies only: "
+                        + ", ".join(s.name for s in STUDIES))
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a Hydra override for every run (repeatable), e.g. train.epochs=1")
+    parser.add_argument("--where", action="append", default=[], metavar="KEY=V1,V2",
+                        help="only the runs whose sweep value of KEY is one of these (repeatable), e.g. seed=0,1")
+    parser.add_argument("--jobs", type=int, default=cores(), help="runs at once (default: the CPU cores)")
+    parser.add_argument("--root", type=Path, default=ROOT / "multirun" / "reproduce",
+                        help="where the runs go, one folder per code version (default: multirun/reproduce)")
+    parser.add_argument("--reports-out", type=Path, help="where the reports go (default: docs/results; "
+                        "<root>/<code>/reports with --set)")
+    parser.add_argument("--no-reports", action="store_true", help="run, but write no report")
+    parser.add_argument("--plan", action="store_true", help="print what would run and the floor; run nothing")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+    for override in args.set:
+        if "=" not in override or override.startswith(("hydra", "-")):
+            raise ValueError(f"--set takes KEY=VALUE for a run setting, got {override!r}")
+    extra = tuple(args.set)
+    where = {}
+    for item in args.where:
+        key, _, values = item.partition("=")
+        if not key or not values:
+            raise ValueError(f"--where takes KEY=V1,V2 (a sweep key and its values), got {item!r}")
+        where[key] = {v.strip() for v in values.split(",")}
+    runs, members = plan(args.only, extra, where)
+    root = args.root / code_fingerprint(extra=extra)
+    states = {r.key: state(root, r) for r in runs}
+    todo = [(r, states[r.key].status) for r in runs if states[r.key].status != "complete"]
+    done = len(runs) - len(todo)
+    print(f"{len(runs)} runs in {len(members)} studies under {root}: {done} complete, "
+          f"{sum(s == 'resume' for _, s in todo)} to resume, {sum(s == 'start' for _, s in todo)} to start")
+
+    from safe_marl.algorithms.flops import matmul_rate
+
+    model = floor_model([r for r, _ in todo] or runs)
+    rate, n_cores = matmul_rate(1), cores()
+    low = sum(model[r.key][0] * model[r.key][2] for r, _ in todo) / (rate * n_cores)
+    high = sum(model[r.key][1] * model[r.key][2] for r, _ in todo) / (rate * n_cores)
+    print(f"CPU floor of the {len(todo)} runs to make: their updates' matmuls at {rate / 1e9:.1f} GFLOP/s per core "
+          f"x {n_cores} cores take {low:.0f}-{high:.0f} s ({low / 3600:.2f}-{high / 3600:.2f} h; the thesis schedule "
+          f"allows {sum(model[r.key][0] for r, _ in todo)}-{sum(model[r.key][1] for r, _ in todo)} updates; load "
+          f"average {os.getloadavg()[0]:.1f})")
+    if args.plan:
+        for r in runs:
+            print(f"  {states[r.key].status:>8}  {r.key}")
+        return 0
+    handle = lock(root)
+    t0 = time.perf_counter()
+    failed = run_all(todo, root, args.jobs, done, len(runs))
+    wall = time.perf_counter() - t0
+    made = {r.key: state(root, r).record or {} for r, _ in todo if r not in failed}
+    floor = sum((m.get("updates") or 0) * model[k][2] for k, m in made.items()) / (rate * n_cores)
+    if todo:
+        print(f"wall time {wall:.0f} s for {len(todo) - len(failed)} runs; the floor of the updates they made "
+              f"(resumed runs: all their updates) is {floor:.3g} s: {wall / max(floor, 1e-9):.3g}x the floor")
+    handle.close()
+    if failed:
+        print(f"error: {len(failed)} run(s) failed; run the same command again to retry them", file=sys.stderr)
+        return 1
+    if not args.no_reports:
+        out = args.reports_out or (root / "reports" if extra else ROOT / "docs" / "results")
+        reports(members, root, out, committed=out.resolve() == (ROOT / "docs" / "results").resolve())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
