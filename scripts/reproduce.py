@@ -124,6 +124,40 @@ def floor_model(runs: list[RunSpec]) -> dict[str, tuple[int, int, float]]:
     return out
 
 
+COUNTS = ROOT / "docs" / "results" / "update_counts.json"
+
+
+def read_counts(path: Path) -> dict[str, int]:
+    """Updates per run key made by an earlier full-protocol reproduction (``{}`` without one)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            counts = json.load(f)
+    except (OSError, ValueError):
+        return {}
+    return {k: v for k, v in counts.items() if isinstance(k, str) and isinstance(v, int) and v >= 0}
+
+
+def write_counts(path: Path, counts: dict[str, int]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(dict(sorted(counts.items())), indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def floor_line(todo: list[tuple[RunSpec, str]], model: dict, counts: dict[str, int], rate: float, n_cores: int) -> str:
+    """The job's CPU floor: its updates' matmul FLOPs over the matmul rate of every core, estimated from the
+    updates the same runs made before where known (``counts``) and the schedule's fewest elsewhere, with the
+    schedule's bounds beside it."""
+    over = rate * n_cores
+    estimate = sum(counts.get(r.key, model[r.key][0]) * model[r.key][2] for r, _ in todo) / over
+    low = sum(model[r.key][0] * model[r.key][2] for r, _ in todo) / over
+    high = sum(model[r.key][1] * model[r.key][2] for r, _ in todo) / over
+    known = sum(r.key in counts for r, _ in todo)
+    return (f"CPU floor of the {len(todo)} runs to make: {estimate:.0f} s ({estimate / 3600:.2f} h) of update matmuls "
+            f"at {rate / 1e9:.1f} GFLOP/s per core x {n_cores} cores ({known} runs' update counts from "
+            f"{COUNTS.relative_to(ROOT)}, the rest at the schedule's fewest); the schedule allows "
+            f"{low:.0f}-{high:.0f} s; load average {os.getloadavg()[0]:.1f}")
+
+
 def cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
@@ -277,12 +311,8 @@ def main(argv: list[str] | None = None) -> int:
 
     model = floor_model([r for r, _ in todo] or runs)
     rate, n_cores = matmul_rate(1), cores()
-    low = sum(model[r.key][0] * model[r.key][2] for r, _ in todo) / (rate * n_cores)
-    high = sum(model[r.key][1] * model[r.key][2] for r, _ in todo) / (rate * n_cores)
-    print(f"CPU floor of the {len(todo)} runs to make: their updates' matmuls at {rate / 1e9:.1f} GFLOP/s per core "
-          f"x {n_cores} cores take {low:.0f}-{high:.0f} s ({low / 3600:.2f}-{high / 3600:.2f} h; the thesis schedule "
-          f"allows {sum(model[r.key][0] for r, _ in todo)}-{sum(model[r.key][1] for r, _ in todo)} updates; load "
-          f"average {os.getloadavg()[0]:.1f})")
+    counts = read_counts(COUNTS)
+    print(floor_line(todo, model, counts, rate, n_cores))
     if args.plan:
         for r in runs:
             print(f"  {states[r.key].status:>8}  {r.key}")
@@ -297,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wall time {wall:.0f} s for {len(todo) - len(failed)} runs; the floor of the updates they made "
               f"(resumed runs: all their updates) is {floor:.3g} s: {wall / max(floor, 1e-9):.3g}x the floor")
     handle.close()
+    if not extra:  # full-protocol counts: the next reproduction's floor estimate
+        write_counts(COUNTS, {**counts, **{k: m["updates"] for k, m in made.items() if m.get("updates")}})
     if failed:
         print(f"error: {len(failed)} run(s) failed; run the same command again to retry them", file=sys.stderr)
         return 1
