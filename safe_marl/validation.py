@@ -22,10 +22,22 @@ def all_finite(x: Tensor) -> bool:
     return (x.detach() if x.requires_grad else x).mul(_ZERO).sum().item() == 0
 
 
-def require_int(name: str, value, minimum: int = 1) -> None:
-    """``value`` must be an integer (not a bool) ``>= minimum``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+# Seeds are kept to numpy's range: every seed a run derives from one (seed + 1 for the eval env, seed + 10_000 +
+# epoch for each evaluation) then stays far inside the 64 bits torch's generators take.
+SEED_MAX = 2**32 - 1
+
+
+def require_int(name: str, value, minimum: int = 1, maximum: int | None = None) -> None:
+    """``value`` must be an integer (not a bool) ``>= minimum`` (and ``<= maximum``)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum or (
+            maximum is not None and value > maximum):
+        allowed = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} must be an integer {allowed}, got {value!r}")
+
+
+def require_seed(name: str, value) -> None:
+    """``value`` must be a seed, an integer in ``[0, SEED_MAX]``."""
+    require_int(name, value, 0, SEED_MAX)
 
 
 def require_real(name: str, value, low: float = -math.inf, high: float = math.inf, *, low_open: bool = False,
@@ -63,10 +75,14 @@ def require_lr(name: str, value) -> float:
     """``value`` must be an Adam learning rate in ``(0, 1]``. Adam moves every weight by about ``lr`` per step,
     so a larger one (1e30 passes ``> 0``) turns the weights to inf/NaN within a few updates, and the run
     then fails far from its cause, on a non-finite action."""
-    lr = require_positive(name, value)
-    if lr > 1:
-        raise ValueError(f"{name} must be at most 1 (an Adam learning rate, in (0, 1]), got {value!r}")
-    return lr
+    return require_at_most(name, require_positive(name, value), 1.0, "an Adam learning rate, in (0, 1]")
+
+
+def require_at_most(name: str, number: float, maximum: float, why: str) -> float:
+    """``number`` (already checked finite) must be ``<= maximum``; ``why`` names the range and its reason."""
+    if number > maximum:
+        raise ValueError(f"{name} must be at most {maximum:g} ({why}), got {number!r}")
+    return number
 
 
 def require_sizes(name: str, value) -> tuple[int, ...]:

@@ -35,7 +35,7 @@ from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logg
 from safe_marl.training.records import (FAMILIES, code_version, plain_settings, protocol_variant, resume_mismatches,
                                        setting_name, write_json_atomic)
 from safe_marl.training.threads import UpdateThreads
-from safe_marl.validation import require_int
+from safe_marl.validation import require_int, require_seed
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines break into the progress bar
 
@@ -188,6 +188,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     settings = plain_settings(OmegaConf.to_container(cfg, resolve=True))
     train = TrainSettings(**OmegaConf.to_container(cfg.train))
     require_int("threads", cfg.threads)
+    require_seed("seed", cfg.seed)  # before the env seeds derived from it (seed + 1, ...) can overflow
     update_threads = resolve_update_threads(cfg.update_threads)
     device = resolve_device(cfg.device)
     if cfg.collector.kind not in COLLECTORS:

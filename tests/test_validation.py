@@ -45,6 +45,35 @@ def test_ddpg_settings_refuse_values_that_failed_mid_run(kwargs, message):
         DDPGSettings(**kwargs)
 
 
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(dt=1e30), r"dt must be at most 1 \(a length in arena units; the arena is \[0, 1\]\^2\), got 1e\+30"),
+    (dict(target_noise_std=1e30), "target_noise_std must be at most 1"),
+    (dict(agent_size=2.0), "agent_size must be at most 1"),
+    (dict(seed={"a": 1}), r"seed must be an integer in \[-9223372036854775808, 18446744073709551615\], got \{'a': 1\}"),
+])
+def test_env_settings_that_overflowed_mid_run_are_refused(kwargs, message):
+    """Found by the command-line fuzz test: each passed validation, then the run failed on a non-finite action
+    (lengths of 1e30 arena units) or a TypeError traceback (a seed that is not an integer)."""
+    from safe_marl.envs import ReachEnv
+
+    with pytest.raises(ValueError, match=message):
+        ReachEnv(**kwargs)
+
+
+def test_safety_settings_found_by_the_fuzz_test_are_refused():
+    from safe_marl.envs import ReachEnv
+    from safe_marl.safety import build_safety_layer
+
+    env = ReachEnv()
+    with pytest.raises(ValueError, match="safety.checkpoint must be the path of a saved constraint model or null, "
+                                         "got nan"):
+        build_safety_layer(env, checkpoint=math.nan, progress=False)
+    with pytest.raises(ValueError, match="safety.finetune must be true or false, got 'yes'"):
+        build_safety_layer(env, finetune="yes", progress=False)
+    with pytest.raises(ValueError, match=r"safety.pretrain.seed must be an integer in \[0, 4294967295\], got -1"):
+        PretrainSettings(seed=-1)
+
+
 def test_ddpg_settings_keep_their_edge_values():
     settings = DDPGSettings(actor_lr=1.0, critic_lr=1e-8, actor_hidden=[4], buffer_size=20, update_after=20,
                             noise_std=0.0)
@@ -66,6 +95,8 @@ def _compose(*overrides):
     ("algo.critic_hidden=[0]", "algo.critic_hidden must be a non-empty list of integers >= 1"),
     ("algo.buffer_size=10", "algo.buffer_size=10 must be >= algo.update_after=2000"),
     ("device=null", "unknown device None; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'"),
+    ("seed=18446744073709550000", "seed must be an integer in [0, 4294967295], got 18446744073709550000"),
+    ("algo.noise_std=1e30", "algo.noise_std must be at most 1 (in action units: actions lie in [-1, 1]), got 1e+30"),
 ])
 def test_the_validation_pass_refuses_before_writing(override, message, tmp_path):
     train_script = _load_script("train")

@@ -6,7 +6,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from safe_marl.algorithms.nets import INITS
-from safe_marl.validation import require_flag, require_int, require_lr, require_positive, require_real, require_sizes
+from safe_marl.validation import (require_at_most, require_flag, require_int, require_lr, require_positive,
+                                  require_real, require_sizes)
 
 LOSSES = ("l2", "smooth_l1")
 UPDATE_ORDERS = ("critic_first", "simultaneous")
@@ -30,7 +31,7 @@ class DDPGSettings:
         actor_lr, critic_lr: Adam learning rates, in ``(0, 1]``.
         gamma: discount; polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
         loss_function: critic loss, ``smooth_l1`` (the original code) or ``l2`` (the DDPG paper).
-        noise_std: std of the additive Gaussian exploration noise.
+        noise_std: std of the additive Gaussian exploration noise, in ``[0, 1]``.
         batch_size: replay batch size; buffer_size: replay capacity (transitions).
         start_steps: first env steps taken with uniform random actions.
         update_after: updates start once the buffer holds this many transitions.
@@ -92,7 +93,9 @@ class DDPGSettings:
             require_lr(f"algo.{name}", getattr(self, name))
         for name in ("gamma", "polyak"):
             require_real(f"algo.{name}", getattr(self, name), 0.0, 1.0, high_open=True)
-        require_real("algo.noise_std", self.noise_std, 0.0)
+        # actions lie in [-1, 1]; a far larger std (unclipped, env.clip_actions=false) overflows the critic's loss
+        require_at_most("algo.noise_std", require_real("algo.noise_std", self.noise_std, 0.0), 1.0,
+                        "in action units: actions lie in [-1, 1]")
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")

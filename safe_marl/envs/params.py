@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-from safe_marl.validation import require_flag, require_int, require_real
+from safe_marl.validation import require_at_most, require_flag, require_int, require_real
 
 REWARDS = ("absolute", "delta")
 FAILURES = ("boundary", "collision", "constraint")
@@ -45,14 +45,14 @@ class ArenaParams:
     Args:
         n_agents: number of agents N >= 1; with ``spawn="separated"`` at most as many as fit separated in the
             safe box.
-        dt: integration step of ``x' = x + dt * v``.
-        agent_size: side of each agent's cube.
-        separation: minimum per-axis distance between two agents' centres (separation signals).
+        dt: integration step of ``x' = x + dt * v``, in ``(0, 1]``.
+        agent_size: side of each agent's cube, in ``(0, 1]``.
+        separation: minimum per-axis distance between two agents' centres (separation signals), in ``[0, 1]``.
         safe_box: ``[low, high]`` per axis; box signals are ``low - x[d]`` and ``x[d] - high`` (row 3: the
             code's box is ``[0.05, 0.95]``).
         target_box: ``[low, high]`` per axis where the target spawns.
         target_noise_std: std of the Gaussian noise on the observed target (fresh each step, drawn separately
-            for each agent).
+            for each agent), in ``[0, 1]``.
         respawn_every: period of the target's respawn, in steps of an episode.
         max_steps: episodes are truncated after this many steps.
         reward: row 1. ``"absolute"`` (``r_t = max(1 - 10 d_t^2, 0)``) or ``"delta"`` (``r_t - r_{t-1}``, the
@@ -97,8 +97,11 @@ class ArenaParams:
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # frozen dataclass
         require_int("n_agents", self.n_agents)
+        # lengths in arena units (the arena is [0, 1]^2): larger ones take positions or observations far outside
+        # it, where the learner's float32 losses overflow and the run fails on a non-finite action
         for name, strict in (("dt", True), ("agent_size", True), ("separation", False), ("target_noise_std", False)):
-            set_(name, require_real(name, getattr(self, name), 0.0, low_open=strict))
+            number = require_real(name, getattr(self, name), 0.0, low_open=strict)
+            set_(name, require_at_most(name, number, 1.0, "a length in arena units; the arena is [0, 1]^2"))
         for name in ("respawn_every", "max_steps", "respawn_window"):
             require_int(name, getattr(self, name))
         set_("safe_box", _interval("safe_box", self.safe_box, *ARENA))

@@ -19,7 +19,7 @@ from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.fast_step import FastStepMixin
 from safe_marl.envs.params import ARENA, ArenaParams
-from safe_marl.validation import all_finite
+from safe_marl.validation import all_finite, require_int
 
 BACKENDS = ("pybullet", "torch")
 RENDER_MODES = (None, "rgb_array", "human")
@@ -117,6 +117,8 @@ class ReachEnv(FastStepMixin, EnvBase):
             )
         params = ArenaParams(n_agents=n_agents, **arena)
         render_size = _render_size(render_size)
+        if seed is not None:
+            require_int("seed", seed, -(2**63), 2**64 - 1)  # what torch's generators take
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if backend not in BACKENDS:

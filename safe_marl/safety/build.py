@@ -20,6 +20,7 @@ from safe_marl.safety.pretrain import (
     pretrain_constraint_model,
     save_constraint_model,
 )
+from safe_marl.validation import require_flag
 
 # A velocity of 1000 crosses the arena 10 times in one step (dt = 0.01): no correction of a bounded proposal gets there.
 UNCLIPPED_BOUND = 1e3
@@ -75,6 +76,10 @@ def build_safety_layer(
         raise ValueError(f"unknown safety model {model!r}; allowed: {', '.join(map(repr, CHOICES))}")
     if signal_model not in SIGNAL_MODELS:
         raise ValueError(f"unknown signal model {signal_model!r}; allowed: {', '.join(map(repr, SIGNAL_MODELS))}")
+    if checkpoint is not None and (isinstance(checkpoint, str) and not checkpoint
+                                   or not isinstance(checkpoint, (str, os.PathLike))):
+        raise ValueError(f"safety.checkpoint must be the path of a saved constraint model or null, got {checkpoint!r}")
+    require_flag("safety.finetune", finetune)
     if model == "none":
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms

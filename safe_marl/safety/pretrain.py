@@ -18,7 +18,7 @@ from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
-from safe_marl.validation import require_flag, require_int, require_lr
+from safe_marl.validation import require_flag, require_int, require_lr, require_seed
 
 BATCH_UNITS = ("env_step", "agent_step")
 OPTIMISERS = ("joint", "per_signal")
@@ -75,6 +75,7 @@ class PretrainSettings:
         for name in ("epochs", "quality_steps"):
             require_int(f"safety.pretrain.{name}", getattr(self, name), minimum=0)
         require_lr("safety.pretrain.lr", self.lr)
+        require_seed("safety.pretrain.seed", self.seed)
         for name in ("shuffle", "post_step_positions"):
             require_flag(f"safety.pretrain.{name}", getattr(self, name))
         for name, allowed in (("batch_unit", BATCH_UNITS), ("optimiser", OPTIMISERS)):
