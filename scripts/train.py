@@ -30,12 +30,13 @@ from safe_marl.envs import ReachEnv
 from safe_marl.overrides import check_overrides
 from safe_marl.safety import PretrainSettings
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
-from safe_marl.training.checkpoint import SETTINGS_FILE, STATE_FILE, Checkpoint, checkpoint_dirs, read_checkpoint
+from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE, Checkpoint, checkpoint_dirs,
+                                          read_checkpoint)
 from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logger, run_id
 from safe_marl.training.records import (FAMILIES, code_version, plain_settings, protocol_variant, resume_mismatches,
                                        setting_name, write_json_atomic)
 from safe_marl.training.threads import UpdateThreads
-from safe_marl.validation import require_int, require_seed
+from safe_marl.validation import require_flag, require_int, require_seed
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines break into the progress bar
 
@@ -166,8 +167,11 @@ RUN_FILES = (SETTINGS_FILE, METRICS_FILE, METRICS_FILE + ".tmp", "timing.json", 
 
 def unstarted(path: Path) -> bool:
     """``path`` is a run directory that holds a ``run.json`` but no checkpoint yet (a run killed in pre-training or
-    its first epoch): nothing in it can be continued."""
-    return (path / SETTINGS_FILE).is_file() and not (path / STATE_FILE).is_file() and not checkpoint_dirs(path)
+    its first epoch): nothing in it can be continued. A checkpoint directory (which holds a copy of run.json) is
+    never one, whatever it lacks."""
+    is_checkpoint = path.parent.name == "checkpoints" or any((path / name).exists() for name in
+                                                             (STATE_FILE, SUMS_FILE, "carrier", "buffer"))
+    return (path / SETTINGS_FILE).is_file() and not is_checkpoint and not checkpoint_dirs(path)
 
 
 def remove_run_files(run_dir: Path) -> None:
@@ -189,6 +193,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     train = TrainSettings(**OmegaConf.to_container(cfg.train))
     require_int("threads", cfg.threads)
     require_seed("seed", cfg.seed)  # before the env seeds derived from it (seed + 1, ...) can overflow
+    require_flag("progress", cfg.progress)
     update_threads = resolve_update_threads(cfg.update_threads)
     device = resolve_device(cfg.device)
     if cfg.collector.kind not in COLLECTORS:

@@ -49,6 +49,7 @@ def test_ddpg_settings_refuse_values_that_failed_mid_run(kwargs, message):
     (dict(dt=1e30), r"dt must be at most 1 \(a length in arena units; the arena is \[0, 1\]\^2\), got 1e\+30"),
     (dict(target_noise_std=1e30), "target_noise_std must be at most 1"),
     (dict(agent_size=2.0), "agent_size must be at most 1"),
+    (dict(terminate_on=0.4), "terminate_on must be a list of any of 'boundary', 'collision', 'constraint', got 0.4"),
     (dict(seed={"a": 1}), r"seed must be an integer in \[-9223372036854775808, 18446744073709551615\], got \{'a': 1\}"),
 ])
 def test_env_settings_that_overflowed_mid_run_are_refused(kwargs, message):
@@ -95,6 +96,7 @@ def _compose(*overrides):
     ("algo.critic_hidden=[0]", "algo.critic_hidden must be a non-empty list of integers >= 1"),
     ("algo.buffer_size=10", "algo.buffer_size=10 must be >= algo.update_after=2000"),
     ("device=null", "unknown device None; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'"),
+    ("progress=1", "progress must be true or false, got 1"),
     ("seed=18446744073709550000", "seed must be an integer in [0, 4294967295], got 18446744073709550000"),
     ("algo.noise_std=1e30", "algo.noise_std must be at most 1 (in action units: actions lie in [-1, 1]), got 1e+30"),
 ])

@@ -114,7 +114,10 @@ class ArenaParams:
                 f"respawn_window={self.respawn_window} must be <= respawn_every={self.respawn_every} "
                 "under respawn='window'"
             )
-        terminate_on = [self.terminate_on] if isinstance(self.terminate_on, str) else list(self.terminate_on)
+        terminate_on = [self.terminate_on] if isinstance(self.terminate_on, str) else self.terminate_on
+        if not isinstance(terminate_on, (list, tuple)):
+            raise ValueError(f"terminate_on must be a list of any of {', '.join(map(repr, FAILURES))}, "
+                             f"got {self.terminate_on!r}")
         set_("terminate_on", _choices("terminate_on", terminate_on, FAILURES))
         for name in ("clip_actions", "reset_zero_step", "observe_velocity"):
             require_flag(name, getattr(self, name))
