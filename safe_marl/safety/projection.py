@@ -6,6 +6,7 @@ Every agent's linearised constraints are ``c_k + g_k^T a <= 0`` (k = 1..K) with
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from itertools import combinations
 from typing import NamedTuple
@@ -182,15 +183,17 @@ def _family(kind: int, m: Tensor, gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor)
     return x, mult, smax
 
 
-def _within(x: Tensor, gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float) -> Tensor:
+def _within(x: Tensor, gt: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, unit: bool) -> Tensor:
     """Whether ``x (2, P)`` meets the box and every row within ``tol`` in action distance.
 
     A row is met where ``(c + g^T x) / |g| <= tol (1 + (|c| + |g_1 x_1| + |g_2 x_2|) / |g|)`` (the terms bound its
-    rounding): scaling a row by any positive factor changes nothing.
+    rounding): scaling a row by any positive factor changes nothing. ``unit``: the rows are unit rows (or
+    ``0^T x - 1``) from :func:`_unit_rows`, so ``|g| = 1`` is not computed.
     """
     t = gt * x.unsqueeze(1)
-    norm = torch.addcmul(gt[0] * gt[0], gt[1], gt[1]).sqrt_()  # an underflow only makes the test stricter
-    excess = (c + t[0] + t[1]) - tol * (norm + c.abs() + t[0].abs() + t[1].abs())
+    # an underflow of the norm only makes the test stricter
+    norm = 1.0 if unit else torch.addcmul(gt[0] * gt[0], gt[1], gt[1]).sqrt_()
+    excess = (c + t[0] + t[1]) - tol * (c.abs() + t[0].abs() + t[1].abs() + norm)
     box = torch.maximum(x - hi - tol * (1.0 + hi.abs()), lo - x - tol * (1.0 + lo.abs()))
     return torch.maximum(excess.amax(0), box.amax(0)) <= 0  # float max: bool reductions are slow
 
@@ -330,22 +333,24 @@ def _take(t: Tensor, rows: Tensor | None) -> Tensor:
 
 
 def _settle(kind: int, mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float,
-            rows: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+            rows: Tensor | None = None, unit: bool = True) -> tuple[Tensor, Tensor, Tensor]:
     """One family (:func:`_family`) on the problems ``rows`` (all: ``None``) of flat rows, as in :func:`_solve`.
 
-    Returns ``x (P, 2)``, multipliers ``(P, K)`` and where ``x`` is the KKT point ``(P,)``.
+    Returns ``x (P, 2)``, multipliers ``(P, K)`` and where ``x`` is the KKT point ``(P,)``; ``unit`` as
+    :func:`_within`.
     """
     gt = _take(g, rows).permute(2, 1, 0).contiguous()
     mt, ct, lt, ht = _take(mu, rows).t(), _take(c, rows).t().contiguous(), _take(lo, rows).t(), _take(hi, rows).t()
     x, lam, smax = _family(kind, mt, gt, ct, lt, ht)
-    return x.t(), lam.t(), _within(x, gt, ct, lt, ht, tol) & ((smax > 0) | (kind == 0))
+    return x.t(), lam.t(), _within(x, gt, ct, lt, ht, tol, unit) & ((smax > 0) | (kind == 0))
 
 
 def _solve(
     mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, fallback: Tensor | None = None,
     screened: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Exact QP on flat rows ``mu (n, 2)``, ``g (n, K, 2)``, ``c (n, K)``, ``lo/hi (n or 1, 2)``.
+    """Exact QP on flat unit rows (:func:`_unit_rows`) ``mu (n, 2)``, ``g (n, K, 2)``, ``c (n, K)``, ``lo/hi (n or
+    1, 2)``.
 
     Families of active sets run cheapest first; a row settles in the first family whose
     farthest dual-feasible candidate is primal feasible (it is then the KKT point) and
@@ -363,13 +368,17 @@ def _solve(
     def settle(kind: int, rows: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         return _settle(kind, mu, g, c, lo, hi, tol, rows)
 
-    if screened:
+    if screened and k > 1:  # the pair family on every row: no copy of the pending ones
+        action, multiplier, done = settle(1, None)
+        feasible, pending = done.clone(), (~done).nonzero().squeeze(1)
+    elif screened:
         action, multiplier = torch.maximum(torch.minimum(mu, hi), lo), torch.zeros_like(c)
-        done = torch.zeros(n, dtype=torch.bool, device=mu.device)
+        feasible = torch.zeros(n, dtype=torch.bool, device=mu.device)
+        pending = torch.arange(n, device=mu.device)
     else:
         action, multiplier, done = settle(0, None)  # safe proposals settle here with x = mu exactly
-    feasible, pending = done.clone(), (~done).nonzero().squeeze(1)
-    if pending.numel() and k > 1:
+        feasible, pending = done.clone(), (~done).nonzero().squeeze(1)
+    if pending.numel() and k > 1 and not screened:
         x, lam, done = settle(1, pending)
         action.index_copy_(0, pending, x)
         multiplier.index_copy_(0, pending, lam)
@@ -437,17 +446,17 @@ def exact_correction(
     return _exact(mu, g, c, low, high, tol)
 
 
-def _unit_rows(g: Tensor, c: Tensor, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _unit_rows(g: Tensor, c: Tensor, reach: float | Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Rows ``g (n, K, 2)``, ``c (n, K)`` divided by ``|g_k|``: row values become signed action distances.
 
     A row whose value changes over the box by at most ``_NULL |c_k|`` (``|g_k| max|a| <= _NULL |c_k|``, e.g.
     ``g_k = 0``) cannot be acted on: it becomes ``0^T a - 1 <= 0`` (never active), and if it is violated
     (``c_k > 0``) its problem is infeasible whatever the action.
 
+    Args: ``reach`` the largest ``|a|`` in the box, a float or ``(n or 1, 1)``.
     Returns ``(g_unit (n, K, 2), c_unit (n, K), 1 / |g_k|`` (0 where left out) ``(n, K), violated (n,))``.
     """
     norm = torch.addcmul(g[..., 0] * g[..., 0], g[..., 1], g[..., 1]).sqrt_()  # float64: 0 only below ~1e-154
-    reach = torch.maximum(lo.abs(), hi.abs()).square().sum(-1, keepdim=True).sqrt_()  # max |a| over the box
     live = norm * reach > _NULL * c.abs()
     inv = torch.where(live, norm.reciprocal(), 0.0)
     return g * inv.unsqueeze(-1), torch.where(live, c * inv, -1.0), inv, ((c > 0) & ~live).any(-1)
@@ -469,14 +478,19 @@ def _exact(mu: Tensor, g: Tensor, c: Tensor, low: float | Tensor = -1.0, high: f
         g2, c2 = g.reshape(-1, k, 2).to(dtype), c.reshape(-1, k).to(dtype)
         # The screen in the input precision: the clip or one row's projection settles most problems (a safe
         # proposal with x = mu exactly). Its tolerance covers its rounding (in float32 alone it exceeds 1e-6).
-        action, multiplier, feasible = _settle(0, mu2, g2, c2, lo, hi, max(tol, 32 * torch.finfo(dtype).eps))
+        action, multiplier, feasible = _settle(0, mu2, g2, c2, lo, hi, max(tol, 32 * torch.finfo(dtype).eps),
+                                               unit=False)
         pending = (~feasible).nonzero().squeeze(1)
         if pending.numel():
             # The rest in float64: in float32 the rounding of a pair's Gram determinant exceeds the test for
             # parallel rows, so exact duplicate rows looked independent and gave a wrong action reported feasible.
             f64 = lambda t: _take(t, pending).to(torch.float64)  # noqa: E731
             lo_p, hi_p = f64(lo), f64(hi)
-            g_p, c_p, inv, violated = _unit_rows(f64(g2), f64(c2), lo_p, hi_p)
+            if isinstance(low, (int, float)) and isinstance(high, (int, float)):
+                reach = math.sqrt(2.0) * max(abs(low), abs(high))  # the largest |a| in the box
+            else:
+                reach = torch.maximum(lo_p.abs(), hi_p.abs()).square().sum(-1, keepdim=True).sqrt_()
+            g_p, c_p, inv, violated = _unit_rows(f64(g2), f64(c2), reach)
             x, lam, ok = _solve(f64(mu2), g_p, c_p, lo_p, hi_p, tol, screened=True)
             action.index_copy_(0, pending, x.to(dtype))
             ok &= ~violated
