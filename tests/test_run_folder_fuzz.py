@@ -20,7 +20,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDictBase
 
 from safe_marl.cli import USER_ERRORS, with_recorded_overrides
-from safe_marl.training.checkpoint import read_checkpoint
+from safe_marl.training.checkpoint import read_checkpoint, write_checksums
 
 pytestmark = pytest.mark.slow
 
@@ -62,15 +62,19 @@ def tree_digest(root: Path) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
-    """A finished two-epoch rsgsm run (recorded as its command line would have) and its checkpoints as read."""
+    """A finished two-epoch rsgsm run (its run.json and its checkpoints' copies recording the overrides, as its
+    command line would have) and its checkpoints as read."""
     import json
 
     run = tmp_path_factory.mktemp("fuzz") / "run"
     torch.set_num_threads(1)
     train_script.train(compose_cfg(TINY), run)
-    info = json.loads((run / "run.json").read_text())
-    info["overrides"] = TINY
-    (run / "run.json").write_text(json.dumps(info))
+    for checkpoint in [run, *sorted((run / "checkpoints").iterdir())]:
+        info = json.loads((checkpoint / "run.json").read_text())
+        info["overrides"] = TINY
+        (checkpoint / "run.json").write_text(json.dumps(info))
+        if checkpoint != run:
+            write_checksums(checkpoint)
     originals = {c.name: read_checkpoint(c) for c in sorted((run / "checkpoints").iterdir())}
     return run, originals
 
@@ -134,6 +138,18 @@ def _resume_in_process(folder: Path, new_dir: Path, originals) -> str:
     return "warned" if caught else "ok"
 
 
+def _read_in_process(checkpoint_dir: Path, originals) -> str:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            checkpoint = read_checkpoint(checkpoint_dir)
+        except USER_ERRORS as exc:
+            assert "\n" not in str(exc)
+            return "refused"
+    _assert_not_invented(checkpoint, originals)
+    return "warned" if caught else "ok"
+
+
 def _render_in_process(folder: Path, originals) -> str:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -168,6 +184,9 @@ def test_every_file_truncated_flipped_and_deleted(finished, tmp_path, capsys):
         before = tree_digest(folder)
         resumed = _resume_in_process(folder, tmp_path / f"case{i}" / "new", originals)
         rendered = _render_in_process(folder, originals)
+        if name.startswith("checkpoints/"):  # this very checkpoint read (resume=<it>): nowhere to fall back to
+            direct = _read_in_process(folder / Path(name).parts[0] / Path(name).parts[1], originals)
+            assert direct != "ok", (name, kind)  # refused, or read with a warning (its checksums deleted)
         assert tree_digest(folder) == before, (name, kind)
         assert not (tmp_path / f"case{i}" / "new").exists()
         outcomes[name, kind] = (resumed, rendered)

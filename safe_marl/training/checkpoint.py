@@ -288,7 +288,7 @@ def read_checkpoint(path: str | os.PathLike) -> Checkpoint:
         ValueError: the checkpoint (every checkpoint of the run) cannot be read safely.
     """
     path = Path(path)
-    if (path / STATE_FILE).is_file():
+    if (path / STATE_FILE).is_file() or (path / SUMS_FILE).is_file():  # a checkpoint (one that lost state.pt too)
         return _read_one(path)
     candidates = checkpoint_dirs(path) if path.is_dir() else []
     if not candidates:
