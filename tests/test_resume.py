@@ -318,3 +318,14 @@ def test_a_fresh_run_replaces_a_run_without_a_checkpoint_and_says_so(run_copy, c
     assert "stale" not in (run_copy / "metrics.jsonl").read_text()
     assert [c.name for c in list_checkpoints(run_copy)] == ["epoch_001"] and (run_copy / "notes.txt").exists()
     assert not (run_copy / "checkpoints" / "epoch_001.tmp").exists()
+
+
+def test_a_checkpoint_that_lost_its_state_is_refused_not_started_afresh(run_copy, tmp_path):
+    checkpoint = run_copy / "checkpoints" / "epoch_002"
+    (checkpoint / "state.pt").unlink()
+    assert not train_script.unstarted(checkpoint)
+    with pytest.raises(ValueError, match="epoch_002' is corrupt: state.pt is missing"):
+        tiny_train(tmp_path / "new", f"resume={checkpoint}", "train.epochs=3")
+    with pytest.warns(UserWarning, match="state.pt is missing; falling back to .*epoch_001"):
+        assert read_checkpoint(run_copy).directory.name == "epoch_001"
+    assert not (tmp_path / "new").exists()
