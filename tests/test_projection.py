@@ -390,11 +390,17 @@ def test_float32_duplicate_rows_against_osqp():
     mu, g, c = arena_like_duplicates(20_000, seed=0)
     out, wide = exact_correction(mu, g, c), exact_correction(mu.double(), g.double(), c.double())
     assert out.action.dtype == torch.float32
-    differ = ((out.action.double() - wide.action).norm(dim=-1) > 1e-5) | (out.feasible != wide.feasible)
+    apart = (out.action.double() - wide.action).norm(dim=-1) > 1e-5
+    differ = (apart & wide.feasible) | (out.feasible != wide.feasible)
     # OSQP on 150 problems and on every one where the two precisions disagree
     problems = torch.cat((torch.arange(150), differ.nonzero().squeeze(1)))
     assert check_with_osqp(out, mu, g, c, problems, atol=1e-5) > 100
     assert not differ.any()
+    # where infeasible, both reach the least violation (in action distance; its points can tie)
+    norm = g.double().norm(dim=-1)
+    worst = [((c.double() + (g.double() * a.double().unsqueeze(-2)).sum(-1)) / norm).amax(-1)
+             for a in (out.action, wide.action)]
+    assert (~wide.feasible).sum() > 1000 and (worst[0] - worst[1])[~wide.feasible].abs().max() < 1e-5
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

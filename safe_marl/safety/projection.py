@@ -347,7 +347,7 @@ def _settle(kind: int, mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor,
 
 def _solve(
     mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, tol: float, fallback: Tensor | None = None,
-    screened: bool = False,
+    screened: bool = False, lp_dtype: torch.dtype = torch.float64,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Exact QP on flat unit rows (:func:`_unit_rows`) ``mu (n, 2)``, ``g (n, K, 2)``, ``c (n, K)``, ``lo/hi (n or
     1, 2)``.
@@ -356,7 +356,8 @@ def _solve(
     farthest dual-feasible candidate is primal feasible (it is then the KKT point) and
     later stages overwrite the rows still pending. ``fallback (n, 2)`` marks the inner
     solve of the least-violation set: its unsolved rows take these points. ``screened``:
-    family 0 has already failed on every row (the caller ran it), so it is skipped.
+    family 0 has already failed on every row (the caller ran it), so it is skipped. ``lp_dtype``:
+    the precision of the least-violation LP (its point is verified, and a degenerate one is solved again).
     """
     n, k = c.shape
     take = _take
@@ -389,7 +390,8 @@ def _solve(
         # Mostly infeasible rows. If the least violation t* is positive, the answer is the
         # least-violating action nearest to mu: the projection onto {c - t* + g^T a <= 0}.
         _, gt, ct, lt, ht = rows_last(pending)
-        x, best, unique = _lp_dual(gt, ct, lt, ht)
+        x, best, unique = _lp_dual(*(t.to(lp_dtype) for t in (gt, ct, lt, ht)))
+        x, best = x.to(gt.dtype), best.to(gt.dtype)
         bound = torch.maximum(lt.abs(), ht.abs()).unsqueeze(1)
         slack = tol * (1.0 + (ct.abs() + (gt.abs() * bound).sum(0)).amax(0))
         empty = best > slack
@@ -491,7 +493,9 @@ def _exact(mu: Tensor, g: Tensor, c: Tensor, low: float | Tensor = -1.0, high: f
             else:
                 reach = torch.maximum(lo_p.abs(), hi_p.abs()).square().sum(-1, keepdim=True).sqrt_()
             g_p, c_p, inv, violated = _unit_rows(f64(g2), f64(c2), reach)
-            x, lam, ok = _solve(f64(mu2), g_p, c_p, lo_p, hi_p, tol, screened=True)
+            # (the least-violation LP stays in the input precision: the heaviest stage, verified, and float64
+            # would double its time on the infeasible rows)
+            x, lam, ok = _solve(f64(mu2), g_p, c_p, lo_p, hi_p, tol, screened=True, lp_dtype=dtype)
             action.index_copy_(0, pending, x.to(dtype))
             ok &= ~violated
             # back to the rows' own scale; 0 where infeasible (a violated row that cannot be acted on included)
