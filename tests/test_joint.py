@@ -46,9 +46,9 @@ def reference(mu, g, c, priority, low=-1.0, high=1.0):
 
     Rows whose value changes over the box by at most 1e-9 of ``|c_k|`` cannot be acted on and are left out. If the
     other rows and the bounds admit an action, the answer is the hard projection ``argmin |a - mu|^2 / 2 s.t.
-    c + G a <= 0, low <= a <= high`` (feasible unless a left-out row has ``c > 0``). Otherwise it is the soft problem in slack
-    form: ``min |a - mu|^2 / 2 + sum_k w_k s_k^2 / 2  s.t. (c_k + G_k a) / |G_k| <= s_k, low <= a <= high``, with
-    ``w_k = HARD_WEIGHT`` on priority rows and ``SOFT_WEIGHT`` on the others; infeasible.
+    c + G a <= 0, low <= a <= high`` (feasible unless a left-out row has ``c > 0``). Otherwise it is the soft
+    problem in slack form: ``min |a - mu|^2 / 2 + sum_k w_k s_k^2 / 2  s.t. (c_k + G_k a) / |G_k| <= s_k,
+    low <= a <= high``, with ``w_k = HARD_WEIGHT`` on priority rows and ``SOFT_WEIGHT`` on the others; infeasible.
 
     Returns ``(x, feasible, unsolved)``: ``unsolved`` holds the soft problem's normalised rows and weights where
     OSQP stopped short of its tolerance (a few ill-conditioned soft problems); ``x`` is then only a good point.

@@ -21,7 +21,7 @@ from safe_marl.validation import all_finite
 # min(d2, _BIG * margin) instead of masks.
 _BIG = 1e20
 _TINY = 1e-30  # keeps denominators nonzero; candidates that need it are rejected anyway
-_PAR = 1e-10  # sin^2 of the angle under which two constraint lines count as parallel
+_PAR = 1e-10  # sin^2 under which two rows count as parallel (float64: float32 rounding of a Gram det exceeds it)
 _RHO = 1e-6  # relative size under which an LP multiplier or slope counts as degenerate
 _NULL = 1e-9  # a row whose value changes over the box by at most this fraction of |c_k| cannot be acted on
 
@@ -429,8 +429,13 @@ def exact_correction(
     ``a* = argmin_a |a - mu|^2 / 2  s.t.  c_k + g_k^T a <= 0 (k = 1..K),  low <= a <= high``;
     ``a* = mu - sum_k lambda_k g_k - nu`` with KKT multipliers ``lambda, nu >= 0``. If the
     set is empty, ``a*`` is the point nearest to ``mu`` among the least-violating actions
-    ``argmin_{low <= a <= high} max_k (c_k + g_k^T a)``, with ``lambda = 0``. Feasibility is
-    judged with the tolerance ``max(tol, 32 eps) * (1 + |terms|)`` (eps of the dtype). No autograd.
+    ``argmin_{low <= a <= high} max_k (c_k + g_k^T a) / |g_k|`` (violations in action distance),
+    with ``lambda = 0``. A row is met within ``tol`` in action distance, ``(c_k + g_k^T a) / |g_k|
+    <= tol (1 + |terms| / |g_k|)``, so scaling a row changes nothing (the float32 screen uses
+    ``max(tol, 32 eps)``). A row whose value changes over the box by at most ``1e-9 |c_k|`` (e.g.
+    ``g_k = 0``) cannot be acted on: it is left out, and if violated the problem is infeasible,
+    with ``a*`` what the other rows give. float32 inputs are screened in float32 (the clip or one
+    row's projection) and the rest is solved in float64, the least-violation LP aside. No autograd.
 
     Args:
         mu: proposed actions, ``(*batch, 2)``.
