@@ -15,7 +15,7 @@ Killing this command kills its runs (they die with it), and a second command on 
 one runs. Before it starts, it prints the CPU floor of the job: the fewest and most updates the runs can make
 (the thesis schedule's bounds), times each update's matmul FLOPs, over this machine's measured matmul rate times
 its cores; at the end the wall time beside the floor of the updates the runs made. Reports go to ``docs/results``
-(the committed pages), or to ``<root>/reports`` with ``--set``, or to ``--reports-out``.
+(the committed pages), or to ``<root>/reports`` with ``--set`` or ``--where``, or to ``--reports-out``.
 """
 
 from __future__ import annotations
@@ -86,7 +86,11 @@ def plan(only: list[str] | None, extra: tuple[str, ...], where: dict[str, set[st
             raise ValueError(f"unknown study {name!r}; allowed: {', '.join(names)}")
     own = {s.name: expand(s, extra) for s in STUDIES}
     members = {s.name: own[s.name] + reused(s, own) for s in STUDIES}
+    swept = {k for n in (only or names) for r in members[n] for k, _ in r.params}
     for key, values in (where or {}).items():
+        if key not in swept:
+            raise ValueError(f"--where {key}=...: {key!r} is not swept by these studies; allowed: "
+                             f"{', '.join(sorted(swept))}")
         members = {n: [r for r in m if r.value(key) is None or r.value(key) in values] for n, m in members.items()}
     chosen = only or names
     runs, seen = [], set()
@@ -283,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", type=Path, default=ROOT / "multirun" / "reproduce",
                         help="where the runs go, one folder per code version (default: multirun/reproduce)")
     parser.add_argument("--reports-out", type=Path, help="where the reports go (default: docs/results; "
-                        "<root>/<code>/reports with --set)")
+                        "<root>/<code>/reports with --set or --where)")
     parser.add_argument("--no-reports", action="store_true", help="run, but write no report")
     parser.add_argument("--plan", action="store_true", help="print what would run and the floor; run nothing")
     args = parser.parse_args(argv)
@@ -333,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {len(failed)} run(s) failed; run the same command again to retry them", file=sys.stderr)
         return 1
     if not args.no_reports:
-        out = args.reports_out or (root / "reports" if extra else ROOT / "docs" / "results")
+        # a shortened protocol or a subset of the seeds is not what the committed pages report
+        out = args.reports_out or (root / "reports" if extra or where else ROOT / "docs" / "results")
         reports(members, root, out, committed=out.resolve() == (ROOT / "docs" / "results").resolve())
     return 0
 

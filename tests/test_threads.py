@@ -77,3 +77,14 @@ def test_the_caller_thread_count_is_restored_and_fixed_counts_never_probe():
 def test_bad_counts_are_refused():
     with pytest.raises(ValueError, match="update_threads"):
         UpdateThreads(0)
+
+
+def test_load_that_comes_and_goes_on_one_thread_does_not_bring_extra_probes():
+    """On one thread a busier machine slows the update, but more threads would only be slower still: the probes
+    keep their back-off (about log2 of the run's updates)."""
+    clock = FakeClock({1: 5e-3, 2: 200e-3})
+    tuner = UpdateThreads(2, clock=clock)
+    for block in range(90):  # 4500 updates, the 1-thread cost tripling every other block of 50
+        clock.cost[1] = 15e-3 if block % 2 else 5e-3
+        run(tuner, clock, 50)
+    assert tuner.current == 1 and tuner.probes <= 9, tuner.summary()

@@ -29,8 +29,8 @@ class UpdateThreads:
     median time is below ``switch_below`` times the current count's recent median. A probe that loses doubles the
     wait before the next (from ``probe_every`` updates up to ``max_interval``); a probe update slower than
     ``abort_above`` times the current median ends the probe at once, so a collapsed count costs one slow update.
-    When the current count's recent median rises above ``retry_above`` times its best since the last switch
-    (load came or went), the next probe comes at once.
+    When the run is on ``most`` threads and their recent median rises above ``retry_above`` times its best since
+    the last switch (the cores got busy), the next probe comes at once.
 
     Fixed (``adaptive=False`` or ``most == 1``): every update on ``most`` threads.
 
@@ -91,7 +91,9 @@ class UpdateThreads:
         if full:
             median = statistics.median(self._recent)
             self._best = min(self._best, median)
-            if median > self.retry_above * self._best:
+            # on `most` threads a rise means the cores got busy: try one at once (on one, more load never
+            # makes more threads faster; the periodic probe finds cores that came free)
+            if self.current == self.most and median > self.retry_above * self._best:
                 self._until_probe, self._interval, self._best = 0, self.probe_every, median
         self._until_probe -= 1
         if self._until_probe <= 0 and full:
