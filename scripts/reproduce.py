@@ -138,7 +138,8 @@ def read_counts(path: Path) -> dict[str, int]:
             counts = json.load(f)
     except (OSError, ValueError):
         return {}
-    return {k: v for k, v in counts.items() if isinstance(k, str) and isinstance(v, int) and v >= 0}
+    return {k: int(v) for k, v in counts.items()
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 and v == int(v)}
 
 
 def write_counts(path: Path, counts: dict[str, int]) -> None:
@@ -209,7 +210,7 @@ def _made(folder: Path) -> dict:
             code = json.load(f).get("code")
     except (OSError, ValueError):
         pass
-    return {"updates": updates, "code": code}
+    return {"updates": None if updates is None else int(updates), "code": code}
 
 
 def lock(root: Path):
