@@ -75,7 +75,8 @@ def test_cuda_without_a_gpu_is_one_line_error(tmp_path):
     assert not (tmp_path / "outputs").exists() or not any((tmp_path / "outputs").rglob("*.json"))
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+# the basic launcher's sweep is the joblib one run in turn: slow, to keep the default suite under 10 minutes
+@pytest.mark.parametrize("launcher", [pytest.param("basic", marks=pytest.mark.slow), "joblib"])
 def test_sweep_with_the_default_wandb_logger(launcher, tmp_path):
     """Two jobs in one process (or a reused joblib worker) with the default, offline wandb logger."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}  # the user's default: offline
