@@ -64,7 +64,9 @@ while True:
 
 def start_load(per_core: int = 2) -> list[subprocess.Popen]:
     """``per_core`` torch matmul loops (two threads each) per CPU core, until :func:`stop_load`."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    from safe_marl.training.threads import usable_cores
+
+    cores = usable_cores()
     jobs = [subprocess.Popen([sys.executable, "-c", LOAD_JOB], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for _ in range(per_core * cores)]
     time.sleep(2.0)  # imports done, every job in its loop
@@ -264,7 +266,8 @@ def main() -> None:
             for t in threads[:-1]:
                 walls = [r["wall_s"] for r in rows if r["num_envs"] == n and r["update_threads_setting"] == t]
                 ratio = sum(walls) / sum(base)
-                goal = f" (goal <= 1.2: {'met' if ratio <= 1.2 else 'MISSED'})" if args.under_load and t == "auto" else ""
+                graded = args.under_load and t == "auto"
+                goal = f" (goal <= 1.2: {'met' if ratio <= 1.2 else 'MISSED'})" if graded else ""
                 print(f"num_envs={n}: update_threads={t} takes {ratio:.2f}x the wall time of "
                       f"update_threads={threads[-1]}{' under load' if args.under_load else ''}{goal}")
     args.out.parent.mkdir(parents=True, exist_ok=True)

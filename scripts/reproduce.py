@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 from safe_marl.cli import user_errors_exit
 from safe_marl.reproduction import (ROOT, RunSpec, Study, code_fingerprint, expand, reused, run_dir, state,
                                     updates_bounds, write_done)
+from safe_marl.training.threads import usable_cores
 
 FAMILIES = "reward,clipping,geometry,observation,stored_observation,init,safety_model,learner"
 # Each study as the committed reports used it (docs/results/*: the sweeps their heads list).
@@ -163,10 +164,6 @@ def floor_line(todo: list[tuple[RunSpec, str]], model: dict, counts: dict[str, i
             f"{low:.0f}-{high:.0f} s; load average {os.getloadavg()[0]:.1f}")
 
 
-def cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 # ------------------------------------------------------------------------------------------------- running
 def _die_with_parent() -> None:
     """In the child: get SIGKILL when this command dies, however it dies (Linux), so no run outlives it."""
@@ -284,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="a Hydra override for every run (repeatable), e.g. train.epochs=1")
     parser.add_argument("--where", action="append", default=[], metavar="KEY=V1,V2",
                         help="only the runs whose sweep value of KEY is one of these (repeatable), e.g. seed=0,1")
-    parser.add_argument("--jobs", type=int, default=cores(), help="runs at once (default: the CPU cores)")
+    parser.add_argument("--jobs", type=int, default=usable_cores(), help="runs at once (default: the CPU cores)")
     parser.add_argument("--root", type=Path, default=ROOT / "multirun" / "reproduce",
                         help="where the runs go, one folder per code version (default: multirun/reproduce)")
     parser.add_argument("--reports-out", type=Path, help="where the reports go (default: docs/results; "
@@ -315,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     from safe_marl.algorithms.flops import matmul_rate
 
     model = floor_model([r for r, _ in todo] or runs)
-    rate, n_cores = matmul_rate(1), cores()
+    rate, n_cores = matmul_rate(1), usable_cores()
     counts = read_counts(COUNTS)
     print(floor_line(todo, model, counts, rate, n_cores))
     if args.plan:

@@ -35,7 +35,7 @@ from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE,
 from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logger, run_id
 from safe_marl.training.records import (FAMILIES, code_version, plain_settings, protocol_variant, resume_mismatches,
                                        setting_name, write_json_atomic)
-from safe_marl.training.threads import UpdateThreads
+from safe_marl.training.threads import UpdateThreads, usable_cores
 from safe_marl.validation import require_flag, require_int, require_seed
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)  # its INFO lines break into the progress bar
@@ -74,7 +74,7 @@ def resolve_update_threads(value) -> UpdateThreads:
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"update_threads must be 'auto' or an integer >= 1, got {value!r}")
         return UpdateThreads(value, adaptive=False)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    cores = usable_cores()
     share = cores
     if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
         launcher = HydraConfig.get().launcher

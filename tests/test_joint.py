@@ -1,7 +1,5 @@
 """The joint projection against a reference QP solver (OSQP), and the joint safety layer."""
 
-import contextlib
-import os
 
 import numpy as np
 import pytest
@@ -10,6 +8,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import RandomPolicy
 
+from solver_helpers import quiet_stdout
 from safe_marl.envs import ReachEnv
 from safe_marl.envs.geometry import ArenaGeometry
 from safe_marl.envs.params import ArenaParams
@@ -19,19 +18,6 @@ from safe_marl.safety.joint import (_REG, HARD_WEIGHT, SOFT_WEIGHT, _dual_active
 
 osqp = pytest.importorskip("osqp")
 sparse = pytest.importorskip("scipy.sparse")
-
-
-@contextlib.contextmanager
-def _quiet():
-    """OSQP's C code prints 'Polishing not needed' to fd 1 whatever its verbosity."""
-    saved = os.dup(1)
-    with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
 
 
 def _osqp(p, q, a, lo, hi, eps):
@@ -59,7 +45,7 @@ def reference(mu, g, c, priority, low=-1.0, high=1.0):
     live = norm * np.linalg.norm(np.maximum(np.abs(low), np.abs(high))) > 1e-9 * np.abs(c)
     dead_violated = bool(((~live) & (c > 0)).any())
     gl, cl, k = g[live], c[live], int(live.sum())
-    with _quiet():
+    with quiet_stdout():
         res = _osqp(np.eye(n), -mu, np.vstack([gl, np.eye(n)]), np.r_[np.full(k, -np.inf), low], np.r_[-cl, high],
                     1e-11)
         if res.info.status_val in (1, 2):  # solved (to the tolerance)

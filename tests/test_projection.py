@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import os
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.optimize import linprog, minimize
 
+from solver_helpers import quiet_stdout
 from safe_marl.safety.projection import ExactProjection, _closed_form, closed_form_correction, exact_correction
 
 FAST = settings(deadline=None, max_examples=150, suppress_health_check=[HealthCheck.too_slow])
@@ -99,26 +98,13 @@ def unit_rows(g: np.ndarray, c: np.ndarray, reach: float = np.sqrt(2.0)) -> tupl
     return g[live] / norm[live, None], c[live] / norm[live]
 
 
-@contextlib.contextmanager
-def _quiet():
-    """OSQP's C code prints 'Polishing not needed' to fd 1 whatever its verbosity."""
-    saved = os.dup(1)
-    with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
-
-
 def osqp_projection(mu: np.ndarray, g: np.ndarray, c: np.ndarray, lo=(-1.0, -1.0), hi=(1.0, 1.0)):
     """The projection solved by OSQP (float64, polished), an independent QP solver; ``None`` where infeasible."""
     osqp = pytest.importorskip("osqp")
     sparse = pytest.importorskip("scipy.sparse")
     gu, cu = unit_rows(g, c)  # the same planes, well scaled for OSQP
     solver = osqp.OSQP()
-    with _quiet():
+    with quiet_stdout():
         solver.setup(sparse.csc_matrix(np.eye(2)), -mu, sparse.csc_matrix(np.vstack([gu, np.eye(2)])),
                      np.r_[np.full(len(cu), -np.inf), lo], np.r_[-cu, hi], verbose=False, eps_abs=1e-11,
                      eps_rel=1e-11, eps_prim_inf=1e-9, max_iter=400_000, polishing=True)

@@ -1,9 +1,7 @@
 """Run folders as records: reading one never runs code, a failed command changes none of it, resume checks it."""
 
-import hashlib
 import importlib.util
 import json
-import os
 import pickle
 import shutil
 import subprocess
@@ -16,6 +14,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from tensordict import NonTensorData, TensorDict
 
+from folder_helpers import Payload, tree_digest
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import build_safety_layer
 from safe_marl.training.checkpoint import list_checkpoints, read_checkpoint, write_checksums
@@ -62,22 +61,6 @@ def run_copy(base_run, tmp_path):
     dst = tmp_path / "run"
     shutil.copytree(base_run, dst)
     return dst
-
-
-def tree_digest(root: Path) -> dict[str, str]:
-    """Every file (and folder) under ``root`` with a hash of its bytes."""
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-            for p in sorted(root.rglob("*"))}
-
-
-class Payload:
-    """A pickle that, when unpickled, creates ``marker``: proof that reading ran code."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 class Harmless:

@@ -1,9 +1,7 @@
 """``resume=RUN`` takes back only the run's recorded settings: a crafted ``run.json`` never reaches Hydra as written."""
 
-import hashlib
 import importlib.util
 import json
-import os
 import pickle
 import subprocess
 import sys
@@ -14,6 +12,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from folder_helpers import Payload, tree_digest
 from safe_marl.cli import recorded_overrides, with_recorded_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,21 +32,6 @@ def _load_script(name):
 def compose_cfg(overrides):
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
-
-
-def tree_digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-            for p in sorted(root.rglob("*"))}
-
-
-class Payload:
-    """A pickle that, when unpickled, creates ``marker``: proof that reading ran code."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return os.system, (f"touch {self.marker}",)
 
 
 @pytest.fixture(scope="module")

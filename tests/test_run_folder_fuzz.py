@@ -123,44 +123,40 @@ def _cases(run: Path):
     return [(name, kind) for name in files for kind in KINDS]
 
 
-def _resume_in_process(folder: Path, new_dir: Path, originals) -> str:
-    """Resume as ``scripts/train.py resume=folder hydra.run.dir=new_dir train.epochs=3`` checks it, in process:
-    ``"ok"`` (nothing warned), ``"warned"`` or ``"refused"`` (a one-line user error)."""
+def _outcome(read, originals) -> str:
+    """``read()`` returns the checkpoint it read: ``"ok"`` (nothing warned, the data as written), ``"warned"``
+    (the same, with a warning) or ``"refused"`` (a one-line user error)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            argv = with_recorded_overrides([f"resume={folder}", "train.epochs=3"], CONF)
-            plan = train_script.prepare(compose_cfg([a for a in argv if not a.startswith("hydra.")]), new_dir)
+            checkpoint = read()
         except USER_ERRORS as exc:
             assert "\n" not in str(exc)
             return "refused"
-    _assert_not_invented(plan.checkpoint, originals)
+    _assert_not_invented(checkpoint, originals)
     return "warned" if caught else "ok"
+
+
+def _resume_in_process(folder: Path, new_dir: Path, originals) -> str:
+    """Resume as ``scripts/train.py resume=folder hydra.run.dir=new_dir train.epochs=3`` checks it, in process."""
+    def read():
+        argv = with_recorded_overrides([f"resume={folder}", "train.epochs=3"], CONF)
+        return train_script.prepare(compose_cfg([a for a in argv if not a.startswith("hydra.")]), new_dir).checkpoint
+
+    return _outcome(read, originals)
 
 
 def _read_in_process(checkpoint_dir: Path, originals) -> str:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            checkpoint = read_checkpoint(checkpoint_dir)
-        except USER_ERRORS as exc:
-            assert "\n" not in str(exc)
-            return "refused"
-    _assert_not_invented(checkpoint, originals)
-    return "warned" if caught else "ok"
+    return _outcome(lambda: read_checkpoint(checkpoint_dir), originals)
 
 
 def _render_in_process(folder: Path, originals) -> str:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            checkpoint = read_checkpoint(folder)
-            render_script.load_policy(folder, seed=0, size=16)[0].close()
-        except USER_ERRORS as exc:
-            assert "\n" not in str(exc)
-            return "refused"
-    _assert_not_invented(checkpoint, originals)
-    return "warned" if caught else "ok"
+    def read():
+        checkpoint = read_checkpoint(folder)
+        render_script.load_policy(folder, seed=0, size=16)[0].close()
+        return checkpoint
+
+    return _outcome(read, originals)
 
 
 def _one_line_refusal_or_success(out: subprocess.CompletedProcess) -> None:

@@ -8,6 +8,7 @@ batched matmul is computed whole by one thread), so it can switch between update
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections import deque
@@ -19,6 +20,11 @@ import torch
 from safe_marl.validation import require_int
 
 T = TypeVar("T")
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 class UpdateThreads:
