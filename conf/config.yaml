@@ -38,9 +38,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   sweep:
     dir: multirun/${study}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${hydra:runtime.choices.algo}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   job:
     chdir: false

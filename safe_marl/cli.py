@@ -14,7 +14,7 @@ from typing import TypeVar
 
 from omegaconf import OmegaConf
 
-from safe_marl.training.records import protocol_suffix, setting_name
+from safe_marl.training.records import algo_name, protocol_suffix, setting_name
 
 T = TypeVar("T")
 
@@ -222,12 +222,15 @@ def with_recorded_overrides(argv: list[str], conf_dir: str | os.PathLike) -> lis
 
 def register_resolvers() -> None:
     """The config's resolvers (``conf/config.yaml``): ``safe_marl.setting`` names a safety setting after its preset
-    plus the solver/iterations that differ from it, ``safe_marl.protocol`` is ``__<variant>`` for a protocol other
+    plus the solver/iterations that differ from it, ``safe_marl.algo`` an algo preset plus a Lagrangian learner's
+    cost limit, ``safe_marl.protocol`` is ``__<variant>`` for a protocol other
     than plain ``text`` (``__code``, ``__code-reward_text``) and empty for ``text``, ``safe_marl.zpad`` zero-pads
     sweep job numbers so that the folders sort in job order. Registered on import: a joblib worker imports this
     module with the task."""
     if not OmegaConf.has_resolver("safe_marl.setting"):
         OmegaConf.register_new_resolver("safe_marl.setting", setting_name)
+    if not OmegaConf.has_resolver("safe_marl.algo"):
+        OmegaConf.register_new_resolver("safe_marl.algo", algo_name)
     if not OmegaConf.has_resolver("safe_marl.protocol"):
         OmegaConf.register_new_resolver("safe_marl.protocol", protocol_suffix)
     if not OmegaConf.has_resolver("safe_marl.zpad"):

@@ -55,6 +55,11 @@ STUDIES = (
     Study("converged_two", "converged_two", reuse={"thesis_two": {"safety": "none"}}),
     Study("joint_two", "joint_two", {"safety": "joint,joint_analytic"}, reuse={"thesis_two": {"safety": "none,rsgsm"}}),
     Study("scaling", "scaling", {"train.epochs": "3"}),
+    # the Lagrangian baselines beside the safety layers; two agents' Unsafe runs are thesis_two's
+    Study("baselines_two", "baselines", {"+baseline": "iddpg_lag,iddpg_lag_tight,maddpg_lag,maddpg_lag_tight,"
+                                         "rsgsm_converged,joint_converged,joint_analytic", "agents": "2"},
+          reuse={"thesis_two": {"safety": "none"}}),
+    Study("baselines", "baselines", {"agents": "4"}),
 )
 
 

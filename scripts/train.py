@@ -33,8 +33,8 @@ from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
 from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE, Checkpoint, checkpoint_dirs,
                                           read_checkpoint)
 from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logger, run_id
-from safe_marl.training.records import (FAMILIES, code_version, plain_settings, protocol_variant, resume_mismatches,
-                                       setting_name, write_json_atomic)
+from safe_marl.training.records import (FAMILIES, algo_name, code_version, plain_settings, protocol_variant,
+                                       resume_mismatches, setting_name, write_json_atomic)
 from safe_marl.training.threads import UpdateThreads, usable_cores
 from safe_marl.validation import require_flag, require_int, require_seed
 
@@ -100,7 +100,8 @@ def choices(cfg: DictConfig) -> dict[str, str]:
     if HydraConfig.initialized():
         return dict(HydraConfig.get().runtime.choices)
     # composed without a Hydra run (tests, notebooks): name the groups after the settings
-    return {"env": "reach", "safety": cfg.safety.model, "algo": "maddpg" if cfg.algo.centralised else "iddpg"}
+    algo = ("maddpg" if cfg.algo.centralised else "iddpg") + ("_lag" if cfg.algo.get("lagrangian") else "")
+    return {"env": "reach", "safety": cfg.safety.model, "algo": algo}
 
 
 def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = None) -> dict:
@@ -110,6 +111,7 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
     ``wandb_id`` is the resumed run's, so a resumed run continues its wandb run, or a new one.
     """
     chosen = choices(cfg)
+    algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"))
     solver, iterations = cfg.safety.get("solver"), cfg.safety.get("iterations")
     signal_model = cfg.safety.get("signal_model")
     setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
@@ -118,8 +120,8 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
     variant = protocol_variant(protocol)
     suffix = "" if variant == "text" else f"__{variant}"
     recorded_id = (checkpoint.settings or {}).get("wandb_id") if checkpoint is not None else None
-    return {"name": f"{chosen['env']}__{setting}__{chosen['algo']}{suffix}__{cfg.seed}", "study": cfg.study,
-            "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": chosen["algo"],
+    return {"name": f"{chosen['env']}__{setting}__{algo}{suffix}__{cfg.seed}", "study": cfg.study,
+            "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": algo,
             "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
             "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
             "code": code_version(), "wandb_id": run_id(recorded_id),

@@ -22,3 +22,11 @@ update_order: critic_first # critic_first: actor loss on the updated critic (ori
 init: default              # default (DDPG paper) | thesis_code: the original code's odd init, on purpose (§6 row 9)
 random_start: through_policy  # through_policy: via noise and safety layer | direct: executed as drawn (§6 row 12)
 replay: shared             # shared: joint transitions | per_agent: each agent samples its own (§6 row 14; iddpg)
+lagrangian: false          # true: the Lagrangian learner (algo=iddpg_lag / maddpg_lag): cost critics and lambda_i
+cost: violations           # violations: violated signals per agent-step | failure: 1 on a hard failure's step
+cost_gamma: 0.99           # the cost critic's discount
+cost_limit: 7.5            # d, the episode cost each agent is held to (2.5% of a 300-step episode)
+lambda_lr: 1.0e-3          # dual ascent step: lambda += lambda_lr * (mean episode cost - d), per ended episode batch
+lambda_init: 0.0
+lambda_kp: 0.0             # PID-Lagrangian gains (Stooke et al. 2020); 0, 0: projected dual ascent
+lambda_kd: 0.0

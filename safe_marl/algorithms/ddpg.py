@@ -12,6 +12,7 @@ from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step
+from safe_marl.algorithms.lagrangian import PIDMultiplier
 from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
@@ -33,6 +34,10 @@ class DDPGAgents:
     ``update_order``: ``critic_first`` steps the critic, then takes the actor loss on the updated critic;
     ``simultaneous`` takes both on the pre-update critic, as TorchRL's ``DDPGLoss``.
 
+    ``lagrangian``: the critic holds two heads per agent (reward and cost, one stacked network: the same
+    matmuls), the update also reads the per-agent cost, and the actor maximises ``Q_i - lambda_i Q^c_i``
+    with ``lambda`` from :attr:`multiplier` (stepped by :meth:`update_multipliers` on finished episodes).
+
     Args:
         env: the env (for the specs).
         settings: hyperparameters.
@@ -43,9 +48,17 @@ class DDPGAgents:
         obs_dim = env.full_observation_spec_unbatched[OBSERVATION].shape[-1]
         act_dim = env.full_action_spec_unbatched[ACTION].shape[-1]
         s = settings
+        self.heads = 2 if s.lagrangian else 1
         actor = Actor(env.n_agents, obs_dim, act_dim, s.actor_hidden, init=s.init).to(env.device)
         critic = Critic(env.n_agents, obs_dim, act_dim, s.critic_obs_hidden, s.critic_act_hidden, s.critic_hidden,
-                        centralised=s.centralised, init=s.init).to(env.device)
+                        centralised=s.centralised, init=s.init, heads=self.heads).to(env.device)
+        # (actor, critic) for plain DDPG; the Lagrangian learner adds its cost critic's loss and mean Q^c
+        self.loss_names = ("actor_loss", "critic_loss") + (("cost_critic_loss", "cost_value") if s.lagrangian else ())
+        self.multiplier = (PIDMultiplier(env.n_agents, s.cost_limit, s.lambda_lr, s.lambda_init, s.lambda_kp,
+                                         s.lambda_kd, device=env.device) if s.lagrangian else None)
+        n = env.n_agents  # the reward critics' discount, then the cost critics'
+        self._gamma = (s.gamma if not s.lagrangian else
+                       torch.tensor([s.gamma] * n + [s.cost_gamma] * n, device=env.device).view(2 * n, 1, 1))
         self.actor = KeyModule(actor, [OBSERVATION], ACTION)
         self.critic = KeyModule(critic, [OBSERVATION, ACTION], (AGENTS, "state_action_value"))
         self.actor_target = copy.deepcopy(actor).requires_grad_(False)
@@ -98,15 +111,23 @@ class DDPGAgents:
         return from_agent_major(out, observation.shape[:-2])
 
     # ------------------------------------------------------------------------------------------------ update
-    def update(self, batch: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """:meth:`update_tensors` on a replay batch ``(M,)`` of the env's keys."""
+    def update(self, batch: TensorDictBase) -> tuple[Tensor, ...]:
+        """:meth:`update_tensors` on a replay batch ``(M,)`` of the env's keys (the Lagrangian learner's cost
+        under ``("next", "agents", "cost")``)."""
+        cost = batch.get(("next", AGENTS, "cost")) if self.multiplier is not None else None
         return self.update_tensors(batch.get(OBSERVATION), batch.get(ACTION), batch.get(("next", AGENTS, "reward")),
                                    batch.get(("next", AGENTS, "observation")),
-                                   batch.get(("next", AGENTS, "terminated")))
+                                   batch.get(("next", AGENTS, "terminated")), cost)
+
+    def update_multipliers(self, episode_cost: Tensor) -> Tensor:
+        """One step of every agent's ``lambda`` on the episodes that just ended, ``(E, N)``; returns ``(N,)``."""
+        if self.multiplier is None:
+            raise RuntimeError("update_multipliers needs a Lagrangian learner (algo.lagrangian=true)")
+        return self.multiplier.update(episode_cost)
 
     @torch.no_grad()
     def update_tensors(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor,
-                       terminated: Tensor) -> tuple[Tensor, Tensor]:
+                       terminated: Tensor, cost: Tensor | None = None) -> tuple[Tensor, ...]:
         """One DDPG step for every agent, then the soft target update.
 
         The gradients are those of :func:`~safe_marl.algorithms.update.critic_loss` and
@@ -116,16 +137,24 @@ class DDPGAgents:
             obs, next_obs: ``(M, N, obs_dim)``; action: ``(M, N, act_dim)``; reward: ``(M, N, 1)``;
                 terminated: ``(M, N, 1)`` bool. Agent ``i``'s rows may come from other transitions than agent
                 ``j``'s (per-agent replay) unless the critic is centralised.
+            cost: ``(M, N, 1)``, the Lagrangian learner's per-agent-step cost (required there, unused else).
 
         Returns:
-            actor and critic losses per agent, ``(N,)`` each (the actor's on the critic it read).
+            the losses of :attr:`loss_names` per agent, ``(N,)`` each: the actor's (on the critic it read;
+            the Lagrangian ``-Q + lambda Q^c``), the critic's, and for the Lagrangian learner the cost critic's
+            loss and its mean ``Q^c`` under the actor.
         """
-        s, critic, actor = self.settings, self._critic_params, self._actor_params
+        s, critic, actor, heads = self.settings, self._critic_params, self._actor_params, self.heads
         n, m, act_dim = action.shape[1], action.shape[0], action.shape[2]
         self._online[0].grad, self._online[1].grad = self._grads
-        target = td_target(*self._target_params, reward, next_obs, terminated, s.gamma, s.centralised)
-        # critic: L_i = mean_batch loss(Q_i(x, a), y_i)
-        acts = backprop.forward(critic, critic_inputs(obs, action.transpose(0, 1), s.centralised), tanh_out=False)
+        if heads > 1:
+            if cost is None:
+                raise ValueError("the Lagrangian learner's update needs the per-agent cost (M, N, 1)")
+            reward, terminated = torch.cat((reward, cost.to(reward.dtype)), 1), terminated.repeat(1, heads, 1)
+        target = td_target(*self._target_params, reward, next_obs, terminated, self._gamma, s.centralised, heads)
+        # critic: L_i = mean_batch loss(Q_i(x, a), y_i), for the cost critics alike
+        acts = backprop.forward(critic, critic_inputs(obs, action.transpose(0, 1), s.centralised, heads),
+                                tanh_out=False)
         q = acts[-1]
         value = DISTANCES[s.loss_function](q, target, reduction="none").mean((1, 2))
         dq = q - target
@@ -137,10 +166,20 @@ class DDPGAgents:
         # actor: J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i)); no critic weight gradients
         actor_acts = backprop.forward(actor, obs.transpose(0, 1), tanh_out=True)
         mu = actor_acts[-1]
-        critic_acts = backprop.forward(critic, own_action_inputs(obs, action, mu, s.centralised), tanh_out=False)
-        actor_value = critic_acts[-1].mean((1, 2)).neg_()
-        dq = torch.full_like(critic_acts[-1], -1.0 / m)
+        critic_acts = backprop.forward(critic, own_action_inputs(obs, action, mu, s.centralised, heads),
+                                       tanh_out=False)
+        if heads == 1:
+            actor_value = critic_acts[-1].mean((1, 2)).neg_()
+            dq = torch.full_like(critic_acts[-1], -1.0 / m)
+        else:  # J_i = mean_batch(-Q_i + lambda_i Q^c_i): the cost rows' gradient is lambda_i / m
+            lam = self.multiplier.value
+            q_mean = critic_acts[-1].mean((1, 2))
+            actor_value, cost_value = lam * q_mean[n:] - q_mean[:n], q_mean[n:]
+            dq = torch.cat((torch.full((n, m, 1), -1.0 / m, device=mu.device),
+                            (lam / m).view(n, 1, 1).expand(n, m, 1)))
         da = backprop.backward(critic, critic_acts, dq, input_rows=slice(self._obs_in, None))
+        if heads > 1:  # each agent's action gradient through both of its heads
+            da = da[:n] + da[n:]
         if s.centralised:  # critic i's gradient on its own action slot i
             da = torch.diagonal(da.view(n, m, n, act_dim), dim1=0, dim2=2).permute(2, 0, 1)
         backprop.backward(actor, actor_acts, torch.ops.aten.tanh_backward(da, mu), out=self._actor_grads)
@@ -148,7 +187,9 @@ class DDPGAgents:
             adam_step(self.critic_optimiser)
         adam_step(self.actor_optimiser)
         polyak_update(self._targets, self._online, s.polyak)
-        return actor_value, value
+        if heads == 1:
+            return actor_value, value
+        return actor_value, value[:n], value[n:], cost_value
 
     # ------------------------------------------------------------------------------------------- checkpoints
     def __deepcopy__(self, memo):
@@ -156,20 +197,29 @@ class DDPGAgents:
                         "which a copy would split); build another and load_state_dict(agents.state_dict())")
 
     def state_dict(self) -> dict:
-        return {"actor": self.actor.module.state_dict(), "critic": self.critic.module.state_dict(),
-                "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
-                "actor_optimiser": self.actor_optimiser.state_dict(),
-                "critic_optimiser": self.critic_optimiser.state_dict()}
+        state = {"actor": self.actor.module.state_dict(), "critic": self.critic.module.state_dict(),
+                 "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+                 "actor_optimiser": self.actor_optimiser.state_dict(),
+                 "critic_optimiser": self.critic_optimiser.state_dict()}
+        if self.multiplier is not None:
+            state["multiplier"] = self.multiplier.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         if "actor" not in state:
             raise ValueError("this checkpoint's learner state predates the fused update (it holds a DDPGLoss "
                              f"state: keys {sorted(state)}); it cannot be resumed by this version")
+        if ("multiplier" in state) != (self.multiplier is not None):
+            kind = lambda lagrangian: "Lagrangian" if lagrangian else "plain DDPG"  # noqa: E731
+            raise ValueError(f"this checkpoint's learner is {kind('multiplier' in state)}, this run's is "
+                             f"{kind(self.multiplier is not None)} (algo.lagrangian differs)")
         # in place (copy_), so the optimisers keep pointing at the live weights
         self.actor.module.load_state_dict(state["actor"])
         self.critic.module.load_state_dict(state["critic"])
         self.actor_target.load_state_dict(state["actor_target"])
         self.critic_target.load_state_dict(state["critic_target"])
+        if self.multiplier is not None:
+            self.multiplier.load_state_dict(state["multiplier"])
         # torch's Optimizer.load_state_dict keeps the very tensors it is given when their dtype and device already
         # match: loading another learner's live state_dict() would share its Adam moments and step counts
         for optimiser, key in ((self.actor_optimiser, "actor_optimiser"), (self.critic_optimiser, "critic_optimiser")):

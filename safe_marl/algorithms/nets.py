@@ -106,6 +106,11 @@ def _share_buffer(layers: Sequence[nn.Module], buffer: Tensor | None) -> Tensor:
     return buffer
 
 
+def tile_heads(x: Tensor, heads: int) -> Tensor:
+    """Agent-major ``(N, M, f) -> (H N, M, f)``: the same rows for every head of a stacked critic."""
+    return x if heads == 1 else x.repeat(heads, 1, 1)
+
+
 def actor_forward(params: Sequence[Tensor], obs: Tensor) -> Tensor:
     """``tanh(MLP(obs))`` with ReLU hidden layers: agent-major ``(N, M, obs_dim) -> (N, M, act_dim)``."""
     x, last = obs, len(params) // 2 - 1
@@ -169,35 +174,49 @@ class Critic(nn.Module):
     the off-diagonal blocks get exactly zero gradient: under Adam they stay exactly zero, and the network is
     the two-branch one however it is trained.
 
+    ``heads > 1`` stacks that many critics per agent on the leading dimension, head-major (``H N`` weight sets:
+    every agent's head 0, then every agent's head 1): the Lagrangian learner's reward and cost critics are one
+    network, evaluated by the same matmuls.
+
     Args:
         n_agents, obs_dim, act_dim: per-agent sizes.
         obs_hidden, act_hidden: widths of the observation and action branches (thesis: 64, 64).
         hidden: sizes after the concatenation (thesis: ``[128, 32]``), then one output.
         centralised: MADDPG critic.
         init: ``default`` or ``thesis_code`` (module docstring); the branches are hidden layers.
+        heads: critics per agent.
 
-    Shapes: ``observation (*batch, N, obs_dim)``, ``action (*batch, N, act_dim)`` -> ``(*batch, N, 1)``.
+    Shapes: ``observation (*batch, N, obs_dim)``, ``action (*batch, N, act_dim)`` -> ``(*batch, N, H)``.
     """
 
     def __init__(self, n_agents: int, obs_dim: int, act_dim: int = 2, obs_hidden: int = 64, act_hidden: int = 64,
-                 hidden: Sequence[int] = (128, 32), centralised: bool = False, init: str = "default"):
+                 hidden: Sequence[int] = (128, 32), centralised: bool = False, init: str = "default", heads: int = 1):
         super().__init__()
-        self.n_agents, self.centralised = n_agents, centralised
+        self.n_agents, self.centralised, self.heads = n_agents, centralised, heads
         scale = n_agents if centralised else 1
         self.obs_in, self.act_in = obs_dim * scale, act_dim * scale
         self.obs_hidden, self.act_hidden = obs_hidden, act_hidden
+        # one full critic per head, drawn in turn (head 0 draws as a one-head critic does), stacked head-major
+        drawn = [self._draw(n_agents, obs_hidden, act_hidden, hidden, init) for _ in range(heads)]
+        self.branches = AgentLinear.of(*(torch.cat([d[0][k] for d in drawn]) for k in range(2)))
+        self.head = nn.ModuleList(AgentLinear.of(*(torch.cat([d[1][layer][k] for d in drawn]) for k in range(2)))
+                                  for layer in range(len(drawn[0][1])))
+        mask = torch.zeros_like(self.branches.weight[:1])
+        mask[:, : self.obs_in, :obs_hidden] = 1
+        mask[:, self.obs_in:, obs_hidden:] = 1
+        self.register_buffer("block_mask", mask, persistent=False)
+
+    def _draw(self, n_agents: int, obs_hidden: int, act_hidden: int, hidden: Sequence[int], init: str):
+        """One head's initial ``(branch weight, branch bias)`` and ``[(weight, bias)]`` of the layers after them."""
         # drawn in the order of two separate branch layers (weight, bias, weight, bias)
         obs = AgentLinear(n_agents, self.obs_in, obs_hidden, init_bounds(init, self.obs_in, obs_hidden, False))
         act = AgentLinear(n_agents, self.act_in, act_hidden, init_bounds(init, self.act_in, act_hidden, False))
         weight = torch.zeros(n_agents, self.obs_in + self.act_in, obs_hidden + act_hidden)
         weight[:, : self.obs_in, :obs_hidden] = obs.weight.data
         weight[:, self.obs_in:, obs_hidden:] = act.weight.data
-        self.branches = AgentLinear.of(weight, torch.cat((obs.bias.data, act.bias.data), dim=-1))
-        mask = torch.zeros_like(weight[:1])
-        mask[:, : self.obs_in, :obs_hidden] = 1
-        mask[:, self.obs_in:, obs_hidden:] = 1
-        self.register_buffer("block_mask", mask, persistent=False)
-        self.head = nn.ModuleList(_mlp(n_agents, [obs_hidden + act_hidden, *hidden, 1], init))
+        branches = (weight, torch.cat((obs.bias.data, act.bias.data), dim=-1))
+        return branches, [(layer.weight.data, layer.bias.data)
+                          for layer in _mlp(n_agents, [obs_hidden + act_hidden, *hidden, 1], init)]
 
     def flat_params(self) -> list[Tensor]:
         """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`critic_forward` reads."""
@@ -213,12 +232,15 @@ class Critic(nn.Module):
         return w[:, : self.obs_in, : self.obs_hidden], w[:, self.obs_in:, self.obs_hidden:]
 
     def inputs(self, observation: Tensor, action: Tensor) -> Tensor:
-        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (N, M, obs_in + act_in)`` for :func:`critic_forward`."""
+        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (H N, M, obs_in + act_in)`` for :func:`critic_forward`."""
         if self.centralised:
             joint = torch.cat((observation.flatten(-2), action.flatten(-2)), dim=-1)
-            return joint.reshape(1, -1, self.obs_in + self.act_in).expand(self.n_agents, -1, -1)
-        return to_agent_major(torch.cat((observation, action), dim=-1))
+            return joint.reshape(1, -1, self.obs_in + self.act_in).expand(self.heads * self.n_agents, -1, -1)
+        return tile_heads(to_agent_major(torch.cat((observation, action), dim=-1)), self.heads)
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
+        """``(*batch, N, H)``: head ``h`` of agent ``i`` in ``[..., i, h]``."""
         out = critic_forward(self.flat_params(), self.inputs(observation, action), self.block_mask)
+        if self.heads > 1:  # (H N, M, 1) -> (N, M, H)
+            out = out.view(self.heads, self.n_agents, -1).permute(1, 2, 0)
         return from_agent_major(out, observation.shape[:-2])

@@ -13,6 +13,7 @@ LOSSES = ("l2", "smooth_l1")
 UPDATE_ORDERS = ("critic_first", "simultaneous")
 RANDOM_STARTS = ("through_policy", "direct")
 REPLAYS = ("shared", "per_agent")
+COSTS = ("violations", "failure")
 
 
 def _choice(name: str, value, allowed: Sequence[str]) -> None:
@@ -48,6 +49,18 @@ class DDPGSettings:
             (each agent samples its own transitions, as the original code's one buffer per agent). The update
             treats agents' rows independently, so ``per_agent`` needs independent learners: MADDPG's critic
             reads every agent's part of one joint transition.
+        lagrangian: the Lagrangian learner (``algo=iddpg_lag``/``maddpg_lag``): each agent also learns a cost
+            critic ``Q^c_i`` (stacked with its reward critic, the same architecture and learning rate) and its
+            actor maximises ``Q_i - lambda_i Q^c_i``, with ``lambda_i >= 0`` from
+            :class:`~safe_marl.algorithms.lagrangian.PIDMultiplier` on the finished episodes' costs.
+        cost: the per-agent-step cost: ``violations`` (the env's ``("agents", "cost")``, the number of violated
+            safety signals) or ``failure`` (1 on the step of a hard failure; failures end the episode for every
+            agent, so each agent is charged for it).
+        cost_gamma: the cost critic's discount.
+        cost_limit: ``d``, the episode cost that the multiplier holds each agent to (``>= 0``).
+        lambda_lr: the dual ascent step ``k_i`` (lambda per unit of episode cost above ``d``, per finished
+            episode batch); lambda_init: lambda before any episode; lambda_kp, lambda_kd: PID gains (0: plain
+            projected dual ascent).
     """
 
     centralised: bool = False
@@ -71,10 +84,19 @@ class DDPGSettings:
     init: str = "default"
     random_start: str = "through_policy"
     replay: str = "shared"
+    lagrangian: bool = False
+    cost: str = "violations"
+    cost_gamma: float = 0.99
+    cost_limit: float = 7.5
+    lambda_lr: float = 1e-3
+    lambda_init: float = 0.0
+    lambda_kp: float = 0.0
+    lambda_kd: float = 0.0
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # frozen dataclass
         require_flag("algo.centralised", self.centralised)
+        require_flag("algo.lagrangian", self.lagrangian)
         for name in ("actor_hidden", "critic_hidden"):
             set_(name, require_sizes(f"algo.{name}", getattr(self, name)))
         for name, minimum in (("critic_obs_hidden", 1), ("critic_act_hidden", 1), ("batch_size", 1),
@@ -87,12 +109,14 @@ class DDPGSettings:
         if self.utd_ratio is not None:
             require_positive("algo.utd_ratio", self.utd_ratio)
         for name, allowed in (("loss_function", LOSSES), ("update_order", UPDATE_ORDERS), ("init", INITS),
-                              ("random_start", RANDOM_STARTS), ("replay", REPLAYS)):
+                              ("random_start", RANDOM_STARTS), ("replay", REPLAYS), ("cost", COSTS)):
             _choice(name, getattr(self, name), allowed)
         for name in ("actor_lr", "critic_lr"):
             require_lr(f"algo.{name}", getattr(self, name))
-        for name in ("gamma", "polyak"):
+        for name in ("gamma", "polyak", "cost_gamma"):
             require_real(f"algo.{name}", getattr(self, name), 0.0, 1.0, high_open=True)
+        for name in ("cost_limit", "lambda_lr", "lambda_init", "lambda_kp", "lambda_kd"):
+            require_real(f"algo.{name}", getattr(self, name), 0.0)
         # actions lie in [-1, 1]; a far larger std (unclipped, env.clip_actions=false) overflows the critic's loss
         require_at_most("algo.noise_std", require_real("algo.noise_std", self.noise_std, 0.0), 1.0,
                         "in action units: actions lie in [-1, 1]")

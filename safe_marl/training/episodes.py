@@ -12,10 +12,12 @@ class EpisodeTracker:
     Args:
         num_envs: ``B``; n_agents: ``N``; device: where the running sums live.
         track_extra: also sum a per-agent quantity per episode (e.g. ``mean_d |a_d|``) and return its
-            per-episode mean.
+            per-episode mean (or its sum, with ``extra_mean=False``: an episode's cost).
     """
 
-    def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu", track_extra: bool = False):
+    def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu", track_extra: bool = False,
+                 extra_mean: bool = True):
+        self.extra_mean = extra_mean
         self.returns = torch.zeros(num_envs, n_agents, device=device)
         self.lengths = torch.zeros(num_envs, dtype=torch.long, device=device)
         self.extra = torch.zeros(num_envs, n_agents, device=device) if track_extra else None
@@ -32,7 +34,7 @@ class EpisodeTracker:
 
         Returns:
             the episodes that ended at this step: returns ``(E, N)``, lengths ``(E,)`` and the per-episode mean
-            of ``extra`` ``(E, N)`` (empty without ``track_extra``).
+            (or sum) of ``extra`` ``(E, N)`` (empty without ``track_extra``).
         """
         self.returns += reward
         self.lengths += self._one
@@ -41,7 +43,9 @@ class EpisodeTracker:
         if not (done.any() if any_done is None else any_done):
             return self._none
         returns, lengths = self.returns[done], self.lengths[done]
-        means = self.extra[done] / lengths.unsqueeze(-1) if self.extra is not None else self._none[2]
+        means = self._none[2]
+        if self.extra is not None:
+            means = self.extra[done] / lengths.unsqueeze(-1) if self.extra_mean else self.extra[done]
         self.returns[done] = 0.0
         self.lengths[done] = 0
         if self.extra is not None:
@@ -56,5 +60,5 @@ class EpisodeTracker:
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
         self.returns, self.lengths = state["returns"].clone(), state["lengths"].clone()
-        if self.extra is not None:
-            self.extra = state["extra"].clone()
+        if self.extra is not None:  # a checkpoint from before the extra was tracked: its episodes start at 0
+            self.extra = state["extra"].clone() if "extra" in state else torch.zeros_like(self.returns)

@@ -74,7 +74,7 @@ def actor_of(agents) -> Callable[[Tensor], Tensor]:
     return agents.act if hasattr(agents, "act") else agents.actor.module
 
 
-def updater_of(agents) -> Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]]:
+def updater_of(agents) -> Callable[[dict[str, Tensor]], tuple[Tensor, ...]]:
     """One learner update from a replay sample (:meth:`ReplayBuffer.sample`), returning per-agent losses.
 
     The one place that knows the learner's update API: ``update_tensors`` on plain tensors when the learner has
@@ -82,7 +82,7 @@ def updater_of(agents) -> Callable[[dict[str, Tensor]], tuple[Tensor, Tensor]]:
     """
     if hasattr(agents, "update_tensors"):
         return lambda b: agents.update_tensors(b["observation"], b["action"], b["reward"], b["next_observation"],
-                                               b["terminated"])
+                                               b["terminated"], b.get("cost"))
 
     def update(b: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         m, n = b["observation"].shape[:2]

@@ -72,6 +72,16 @@ def setting_name(preset: str, solver: str | None = None, iterations: int | None 
     return name
 
 
+def algo_name(preset: str, lagrangian: bool | None = None, cost_limit: float | None = None,
+              cost: str | None = None) -> str:
+    """An algo preset's name, plus a Lagrangian learner's cost limit and cost kind (``iddpg_lag-d7.5``,
+    ``maddpg_lag-d1-failure``): runs that differ only in them must not share a name."""
+    if not lagrangian:
+        return preset
+    name = f"{preset}-d{float(cost_limit):g}"
+    return name + (f"-{cost}" if cost not in (None, "violations") else "")
+
+
 def protocol_variant(protocol: dict[str, str]) -> str:
     """A protocol variant's name for folders, run names and wandb: ``text``, ``code``, or the majority protocol
     and the families that differ from it, ``code-reward_text`` (the report writes it ``code, reward=text``).

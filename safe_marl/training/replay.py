@@ -10,6 +10,7 @@ from safe_marl.validation import require_int
 
 REPLAY = ("shared", "per_agent")
 FIELDS = ("observation", "action", "reward", "next_observation", "terminated", "done")
+FLOAT_FIELDS, FLAG_FIELDS = FIELDS[:4], FIELDS[4:]
 _MAX_PENDING = 1024  # steps held before they are written anyway (references only: a bound on what they keep alive)
 
 
@@ -38,21 +39,26 @@ class ReplayBuffer:
         n_agents: ``N``; obs_dim: ``D``; act_dim: action size.
         replay: ``"shared"`` or ``"per_agent"``.
         device: where the tensors live.
+        cost: also store a per-agent ``cost`` ``(*, N, 1)`` float (the Lagrangian learners'), after the
+            float fields of ``FIELDS``.
 
     Shapes: ``observation``/``next_observation`` ``(*, N, D)``, ``action`` ``(*, N, act_dim)``, ``reward``
     ``(*, N, 1)`` float, ``terminated``/``done`` ``(*, N, 1)`` bool.
     """
 
     def __init__(self, capacity: int, n_agents: int, obs_dim: int, act_dim: int = 2, replay: str = "shared",
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", cost: bool = False):
         require_int("algo.buffer_size", capacity)
         if replay not in REPLAY:
             raise ValueError(f"unknown algo.replay {replay!r}; allowed: {', '.join(map(repr, REPLAY))}")
         self.capacity, self.n_agents, self.replay = capacity, n_agents, replay
-        self._widths = [obs_dim, act_dim, 1, obs_dim]  # the float fields, in FIELDS order
+        float_fields = FLOAT_FIELDS + (("cost",) if cost else ())
+        self.fields = float_fields + FLAG_FIELDS  # the order of extend's arguments and of the storages
+        self._floats_in = len(float_fields)
+        self._widths = [obs_dim, act_dim, 1, obs_dim] + ([1] if cost else [])  # the float fields, in order
         self._floats = torch.empty(capacity, n_agents, sum(self._widths), device=device)
         self._flags = torch.empty(capacity, n_agents, 2, dtype=torch.bool, device=device)
-        self._data = dict(zip(FIELDS, self._split(self._floats, self._flags)))
+        self._data = dict(zip(self.fields, self._split(self._floats, self._flags)))
         self.cursor, self.size = 0, 0
         self._agent = torch.arange(n_agents, device=device)
         self._pending: list[tuple[int, tuple[Tensor, ...]]] = []  # (first slot, the six fields) of unwritten steps
@@ -69,12 +75,17 @@ class ReplayBuffer:
         return self._data
 
     def extend(self, observation: Tensor, action: Tensor, reward: Tensor, next_observation: Tensor,
-               terminated: Tensor, done: Tensor, defer: bool = False) -> None:
+               terminated: Tensor, done: Tensor, defer: bool = False, cost: Tensor | None = None) -> None:
         """Append ``B`` transitions (each argument ``(B, N, ...)`` as in the class docstring).
 
         ``defer``: write them with the next read instead of now (see the class docstring).
+        ``cost``: required when the buffer stores it, refused else.
         """
-        values = (observation, action, reward, next_observation, terminated, done)
+        if (cost is not None) != ("cost" in self.fields):
+            raise ValueError("this replay buffer " + ("stores a cost: pass cost=" if cost is None else
+                                                      "stores no cost (build it with cost=True)"))
+        values = (observation, action, reward, next_observation) + ((cost,) if cost is not None else ()) + (
+            terminated, done)
         if observation.shape[0] > self.capacity:  # only the newest ``capacity`` would survive anyway
             skip = observation.shape[0] - self.capacity
             values = tuple(v[-self.capacity:] for v in values)
@@ -95,15 +106,17 @@ class ReplayBuffer:
         start = pending[0][0]
         rows = sum(values[0].shape[0] for _, values in pending)
         if len(pending) > 1 and start + rows <= self.capacity:  # consecutive slots (no wrap): one block
-            pending = [(start, tuple(torch.cat([values[i] for _, values in pending]) for i in range(len(FIELDS))))]
+            pending = [(start, tuple(torch.cat([values[i] for _, values in pending])
+                                     for i in range(len(self.fields))))]
+        f = self._floats_in
         for first, values in pending:  # in order, so a slot written twice keeps the newer step
             end = first + values[0].shape[0]
             if end <= self.capacity:  # each storage's rows are one block, concatenated into in place
-                torch.cat(values[:4], dim=-1, out=self._floats[first:end])
-                torch.cat(values[4:], dim=-1, out=self._flags[first:end])
+                torch.cat(values[:f], dim=-1, out=self._floats[first:end])
+                torch.cat(values[f:], dim=-1, out=self._flags[first:end])
             else:
                 index = torch.arange(first, end, device=self._agent.device) % self.capacity
-                self._floats[index], self._flags[index] = torch.cat(values[:4], dim=-1), torch.cat(values[4:], dim=-1)
+                self._floats[index], self._flags[index] = torch.cat(values[:f], dim=-1), torch.cat(values[f:], dim=-1)
 
     def sample(self, batch_size: int) -> dict[str, Tensor]:
         """A uniform batch (with replacement) of every field, ``(batch_size, N, ...)``."""
@@ -116,10 +129,10 @@ class ReplayBuffer:
         else:
             index = torch.randint(0, self.size, (batch_size, self.n_agents), device=self._agent.device)
             floats, flags = self._floats[index, self._agent], self._flags[index, self._agent]
-        return dict(zip(FIELDS, self._split(floats, flags)))
+        return dict(zip(self.fields, self._split(floats, flags)))
 
     def _split(self, floats: Tensor, flags: Tensor) -> tuple[Tensor, ...]:
-        """The six fields as views of the two storages (or of rows gathered from them), in FIELDS order."""
+        """The fields as views of the two storages (or of rows gathered from them), in ``fields`` order."""
         # split_with_sizes: the views of split() without its Python wrapper (~5 us less per call)
         return (*floats.split_with_sizes(self._widths, dim=-1), *flags.split_with_sizes([1, 1], dim=-1))
 
@@ -136,7 +149,10 @@ class ReplayBuffer:
         self.size = 0 if content is None else content.batch_size[0]
         if self.size > self.capacity:
             raise ValueError(f"replay content of {self.size} transitions exceeds algo.buffer_size={self.capacity}")
-        for k in FIELDS:
+        if content is not None and set(content.keys()) != set(self.fields):
+            raise ValueError(f"replay content holds {sorted(content.keys())}; this run's buffer stores "
+                             f"{sorted(self.fields)} (algo.lagrangian differs?)")
+        for k in self.fields:
             if content is not None:
                 self._data[k][: self.size] = content[k]
         # Without content the buffer starts empty: writing from slot 0 keeps [0, size) the filled slots (a

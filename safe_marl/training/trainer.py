@@ -117,8 +117,11 @@ class Trainer:
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
             num_envs = env.num_envs * workers
         self.eval_path = StepPath(eval_env, act, safety)
-        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device)
-        self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device)
+        self.lagrangian = agents.multiplier is not None
+        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device,
+                                   cost=self.lagrangian)
+        # episode costs (summed per agent): logged for every learner, and the Lagrangian multipliers' input
+        self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device, track_extra=True, extra_mean=False)
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0,
                          "deep_violations": 0, "depth_max": 0.0}
         self.utd_credit = 0.0
@@ -155,10 +158,17 @@ class Trainer:
         # the lean path's step tensors are fresh each step, so their copy can wait for the next sample; a
         # collector's batches may be reused buffers, written at once
         self.buffer.extend(observation, step.action, step.reward, step.next_observation, step.agent_terminated,
-                           step.agent_done, defer=isinstance(self.path, StepPath))
+                           step.agent_done, defer=isinstance(self.path, StepPath),
+                           cost=self._cost(step) if self.lagrangian else None)
+
+    def _cost(self, step: Step) -> torch.Tensor:
+        """The learner's per-agent-step cost ``(B, N, 1)``: violated signals, or 1 on a hard failure."""
+        if self.agents.settings.cost == "failure":
+            return step.agent_terminated.float()
+        return step.cost
 
     # -------------------------------------------------------------------------------------------- metrics
-    def _record(self, step: Step, returns, lengths, losses) -> None:
+    def _record(self, step: Step, returns, lengths, episode_cost, losses) -> None:
         w = self._window  # references only: the reductions run once per record in _flush
         w["cost"].append(step.cost)
         w["signals"].append(step.next_constraint)  # (B, N, K); its deepest signal per agent-step is taken in _flush
@@ -166,6 +176,7 @@ class Trainer:
         if lengths.numel():
             w["returns"].append(returns)
             w["lengths"].append(lengths)
+            w["episode_cost"].append(episode_cost)
         w["losses"] += losses
         if self.safety is not None:
             w["action"].append(step.action)
@@ -191,13 +202,17 @@ class Trainer:
                "time/fps": frames / max(elapsed, 1e-9)}
         if w["lengths"]:
             returns, lengths = torch.cat(w["returns"]), torch.cat(w["lengths"])
+            episode_cost = torch.cat(w["episode_cost"]).mean(0)
             out.update({f"train/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(n)})
+            out.update({f"train/episode_cost/agent_{i}": episode_cost[i].item() for i in range(n)})
             out["train/episode_length"] = lengths.float().mean().item()
-        if w["losses"]:
-            actor = torch.stack([a for a, _ in w["losses"]]).mean(0)
-            critic = torch.stack([c for _, c in w["losses"]]).mean(0)
-            out.update({f"train/actor_loss/agent_{i}": actor[i].item() for i in range(n)})
-            out.update({f"train/critic_loss/agent_{i}": critic[i].item() for i in range(n)})
+        if w["losses"]:  # (updates, values, N): each update's values in the learner's loss_names order
+            means = torch.stack([torch.stack(values) for values in w["losses"]]).mean(0)
+            for name, mean in zip(self.agents.loss_names, means):
+                out.update({f"train/{name}/agent_{i}": mean[i].item() for i in range(n)})
+        if self.lagrangian:
+            lam = self.agents.multiplier.value
+            out.update({f"train/lambda/agent_{i}": lam[i].item() for i in range(n)})
         if w["action"]:
             correction = (torch.cat(w["action"]) - torch.cat(w["proposal"])).norm(dim=-1)
             self.counters["infeasible"] += int(torch.cat(w["infeasible"]).sum())
@@ -242,8 +257,11 @@ class Trainer:
                 frames = step.observation.shape[0]
                 self.counters["frames"] += frames
                 self._store(step)
-                returns, lengths, _ = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
-                                                        any_done=step.ended)
+                cost = self._cost(step) if self.lagrangian else step.cost
+                returns, lengths, episode_cost = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
+                                                                   cost.squeeze(-1), any_done=step.ended)
+                if self.lagrangian and lengths.numel():  # lambda steps on the episodes that just ended
+                    self.agents.update_multipliers(episode_cost)
                 t1 = clock()
                 n_updates, losses = self._n_updates(lengths, frames), []
                 if n_updates:
@@ -253,7 +271,7 @@ class Trainer:
                 if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
                     self.collector.update_policy_weights_()  # workers hold copies: send weights and the start flag
                 t2 = clock()
-                self._record(step, returns, lengths, losses)
+                self._record(step, returns, lengths, episode_cost, losses)
                 self.last_step = step
                 window_frames += frames
                 bar.update(frames)

@@ -1,0 +1,70 @@
+"""The Lagrange multipliers of the Lagrangian learners: one ``lambda_i >= 0`` per agent, by (PID) dual ascent.
+
+The constrained problem of agent ``i`` is ``max J_i  s.t.  J^c_i <= d`` with ``J^c_i`` its expected episode cost
+and ``d`` the cost limit. Its Lagrangian relaxation ``max_pi min_{lambda >= 0} J_i - lambda (J^c_i - d)`` is
+solved by alternating the actor's step on ``Q_i - lambda_i Q^c_i`` with a step of ``lambda`` on the measured
+violation ``e_i = mean episode cost_i - d``.
+
+Projected dual ascent is ``lambda <- max(0, lambda + lr e)``. The PID form (Stooke, Achiam and Abbeel 2020,
+"Responsive Safety in RL by PID Lagrangian Methods") adds a proportional and a derivative term to that
+integral:
+
+    I      <- max(0, I + k_i e)                               (k_i: lambda_lr; I starts at lambda_init)
+    lambda  = max(0, I + k_p e + k_d max(0, J^c - J^c_prev))
+
+With ``k_p = k_d = 0`` it is exactly projected dual ascent (``lambda = I``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class PIDMultiplier:
+    """``lambda_i`` of ``N`` agents, updated from finished episodes' costs.
+
+    Args:
+        n_agents: ``N``.
+        cost_limit: ``d``, per episode (in the learners' cost units: violated signals summed over the episode,
+            or failures).
+        lr: ``k_i``, the dual ascent step (lambda per unit of cost above the limit, per update).
+        init: the integral's start ``I_0`` (lambda before any episode).
+        kp, kd: the PID's proportional and derivative gains (0: projected dual ascent).
+        device: where ``value`` lives.
+    """
+
+    def __init__(self, n_agents: int, cost_limit: float, lr: float, init: float = 0.0, kp: float = 0.0,
+                 kd: float = 0.0, device: torch.device | str = "cpu"):
+        self.cost_limit, self.lr, self.kp, self.kd = float(cost_limit), float(lr), float(kp), float(kd)
+        self.integral = torch.full((n_agents,), float(init), device=device)
+        self.value = self.integral.clone()  # lambda_i, (N,)
+        self.previous_cost: Tensor | None = None  # J^c of the last update, (N,), for the derivative term
+        self.updates = 0
+
+    def update(self, episode_cost: Tensor) -> Tensor:
+        """One step on the mean cost of the episodes that just ended, ``(E, N)`` (``E >= 1``); returns lambda ``(N,)``."""
+        cost = episode_cost.float().mean(0)
+        error = cost - self.cost_limit
+        self.integral = (self.integral + self.lr * error).clamp_(min=0.0)
+        value = self.integral.clone()
+        if self.kp:
+            value += self.kp * error
+        if self.kd and self.previous_cost is not None:
+            value += self.kd * (cost - self.previous_cost).clamp(min=0.0)
+        self.value = value.clamp_(min=0.0)
+        self.previous_cost = cost
+        self.updates += 1
+        return self.value
+
+    def state_dict(self) -> dict:
+        return {"integral": self.integral.clone(), "value": self.value.clone(), "updates": self.updates,
+                "previous_cost": None if self.previous_cost is None else self.previous_cost.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["integral"].shape != self.integral.shape:
+            raise ValueError(f"multiplier state for {state['integral'].shape[0]} agent(s) does not fit "
+                             f"{self.integral.shape[0]}")
+        self.integral, self.value = state["integral"].clone(), state["value"].clone()
+        self.previous_cost = None if state["previous_cost"] is None else state["previous_cost"].clone()
+        self.updates = int(state["updates"])
