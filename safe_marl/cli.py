@@ -217,6 +217,10 @@ def with_recorded_overrides(argv: list[str], conf_dir: str | os.PathLike) -> lis
     if recorded is None:
         return argv  # the training script reports a missing or unreadable checkpoint
     own = recorded_overrides(recorded, Path(conf_dir), where=f"resume={resume[-1]}: run.json")
+    # a group the command line adds again (``+baseline=x``, as a sweep's resumed run repeats its own command)
+    # would appear twice in Hydra's defaults list, which it refuses: the command line's choice wins
+    given = {a.split("=", 1)[0].lstrip("+") for a in argv if "=" in a}
+    own = [o for o in own if not (o.startswith("+") and o.split("=", 1)[0].lstrip("+") in given)]
     return [*own, "hydra.mode=RUN", *argv]
 
 

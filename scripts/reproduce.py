@@ -1,7 +1,8 @@
 """Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
 
-    python scripts/reproduce.py                       # everything: ~300 full-protocol runs, then the four reports
+    python scripts/reproduce.py                       # everything: ~360 full-protocol runs, then the five reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
+    python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
     python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
 
@@ -11,7 +12,8 @@ checkpoint is resumed from it, and a run killed before its first checkpoint star
 less its report package, ``conf``, ``scripts/train.py``) and the ``--set`` overrides: other code, or another
 protocol, gets other folders, and the same code finds its finished runs whatever changed in docs or tests.
 ``--jobs`` runs (default: one per core) go at once, each with one update thread; one progress bar counts them.
-Killing this command kills its runs (they die with it), and a second command on the same root is refused while
+Killing this command kills its runs (they die with it); ``kill -USR1`` stops it cleanly instead (the runs in
+flight finish and get their records, no new one starts). A second command on the same root is refused while
 one runs. Before it starts, it prints the CPU floor of the job: the fewest and most updates the runs can make
 (the thesis schedule's bounds), times each update's matmul FLOPs, over this machine's measured matmul rate times
 its cores; at the end the wall time beside the floor of the updates the runs made. Reports go to ``docs/results``
@@ -79,6 +81,7 @@ REPORTS = (
     Report("report.py", ("converged_two",), "converged", "docs/results/converged/notes.md"),
     Report("report.py", ("joint_two",), "joint_two", None),
     Report("scaling_report.py", ("scaling",), ".", "docs/results/scaling_notes.md"),
+    Report("baselines_report.py", ("baselines_two", "baselines"), ".", "docs/results/baselines_notes.md"),
 )
 
 
@@ -226,16 +229,31 @@ def lock(root: Path):
     return handle
 
 
-def run_all(todo: list[tuple[RunSpec, str]], root: Path, jobs: int, done: int, total: int) -> list[RunSpec]:
-    """Run ``todo`` ``jobs`` at a time under one progress bar; return the runs that failed."""
+class Drain:
+    """SIGUSR1 asks for a clean stop: the runs in flight finish (and get their records), no new one starts."""
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self, signum, frame) -> None:
+        self.requested = True
+        tqdm.write("draining (SIGUSR1): the runs in flight finish, no new run starts; run the same command again "
+                   "to go on")
+
+
+def run_all(todo: list[tuple[RunSpec, str]], root: Path, jobs: int, done: int, total: int,
+            drain: Drain | None = None) -> tuple[list[RunSpec], list[RunSpec]]:
+    """Run ``todo`` ``jobs`` at a time under one progress bar; return the runs that failed and those not started
+    (after a :class:`Drain` request)."""
     failed = []
+    drain = drain or Drain()
     bar = tqdm(total=total, initial=done, unit="run", desc="reproduce", dynamic_ncols=True,
                mininterval=1.0 if sys.stderr.isatty() else 60.0)
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         pending = list(todo)
         running: dict[Future, RunSpec] = {}
-        while pending or running:
-            while pending and len(running) < jobs:
+        while (pending and not drain.requested) or running:
+            while pending and len(running) < jobs and not drain.requested:
                 run, status = pending.pop(0)
                 running[pool.submit(launch, run, root, status)] = run
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
@@ -247,7 +265,7 @@ def run_all(todo: list[tuple[RunSpec, str]], root: Path, jobs: int, done: int, t
                     tqdm.write(f"failed (rc {rc}): {run.key}; log: {root / 'logs' / (run.key + '.log')}")
                 bar.update(1)
     bar.close()
-    return failed
+    return failed, [run for run, _ in pending]
 
 
 def reports(members: dict[str, list[RunSpec]], root: Path, out: Path, committed: bool) -> None:
@@ -325,13 +343,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {states[r.key].status:>8}  {r.key}")
         return 0
     handle = lock(root)
+    drain = Drain()
+    signal.signal(signal.SIGUSR1, drain)
     t0 = time.perf_counter()
-    failed = run_all(todo, root, args.jobs, done, len(runs))
+    failed, left = run_all(todo, root, args.jobs, done, len(runs), drain)
     wall = time.perf_counter() - t0
-    made = {r.key: state(root, r).record or {} for r, _ in todo if r not in failed}
+    made = {r.key: state(root, r).record or {} for r, _ in todo if r not in failed and r not in left}
     floor = sum((m.get("updates") or 0) * model[k][2] for k, m in made.items()) / (rate * n_cores)
     if todo:
-        print(f"wall time {wall:.0f} s for {len(todo) - len(failed)} runs; the floor of the updates they made "
+        print(f"wall time {wall:.0f} s for {len(made)} runs; the floor of the updates they made "
               f"(resumed runs: all their updates) is {floor:.3g} s: {wall / max(floor, 1e-9):.3g}x the floor")
     handle.close()
     if not extra:  # full-protocol counts: the next reproduction's floor estimate
@@ -339,6 +359,10 @@ def main(argv: list[str] | None = None) -> int:
     if failed:
         print(f"error: {len(failed)} run(s) failed; run the same command again to retry them", file=sys.stderr)
         return 1
+    if left:
+        print(f"stopped on request: {len(left)} run(s) not started; run the same command again to go on "
+              "(no report written)")
+        return 0
     if not args.no_reports:
         # a shortened protocol or a subset of the seeds is not what the committed pages report
         out = args.reports_out or (root / "reports" if extra or where else ROOT / "docs" / "results")

@@ -144,3 +144,17 @@ def test_with_recorded_overrides_puts_the_rebuilt_ones_first(finished_run):
     out = with_recorded_overrides(argv, CONF)
     assert out[-3:] == ["hydra.mode=RUN", *argv]
     assert "logger='none'" not in out and "logger=none" in out and "train.epochs=1" in out
+
+
+def test_a_group_the_resuming_command_adds_again_is_taken_once(tmp_path):
+    """reproduce.py resumes a sweep's run with the run's own command (``+baseline=x`` included): the recorded
+    ``+group`` must not come twice, which Hydra refuses ("appears more than once in the final defaults list")."""
+    original = ["+experiment=baselines", "+baseline=iddpg_lag", "agents=2", "seed=0"]
+    config = OmegaConf.to_container(compose_cfg(original), resolve=True)
+    run = tmp_path / "run"
+    (run / "checkpoints" / "epoch_001").mkdir(parents=True)
+    (run / "run.json").write_text(json.dumps({"overrides": original, "config": config}))
+    out = with_recorded_overrides([*original, f"resume={run}"], CONF)
+    assert sum(o.startswith("+baseline=") for o in out) == 1 and sum(o.startswith("+experiment=") for o in out) == 1
+    composed = compose_cfg([o for o in out if not o.startswith("resume=")])
+    assert composed.algo.lagrangian and composed.study == "baselines"
