@@ -131,7 +131,9 @@ def arena_like_duplicates(batch: int, seed: int) -> tuple[torch.Tensor, ...]:
 
 
 def least_violation(g: np.ndarray, c: np.ndarray, lo=(-1.0, -1.0), hi=(1.0, 1.0)) -> float:
-    """``min_{lo <= a <= hi} max_k c_k + g_k^T a`` as an LP in ``(a, t)``."""
+    """``min_{lo <= a <= hi} max_k c_k + g_k^T a`` as an LP in ``(a, t)``; ``-inf`` without rows."""
+    if len(c) == 0:  # nothing can be violated (every row was a zero row that unit_rows dropped)
+        return -np.inf
     a_ub = np.hstack([g, -np.ones((len(c), 1))])
     bounds = [(lo[0], hi[0]), (lo[1], hi[1]), (None, None)]
     res = linprog([0, 0, 1], A_ub=a_ub, b_ub=-c, bounds=bounds, method="highs")
@@ -318,12 +320,26 @@ def test_exact_per_row_bounds(problem, seed):
             continue
         assert bool(ok) == (t_star < 0)
         gu, cu = unit_rows(gk, ck)
-        if t_star < 0 or least_violation(gu, cu, lk, hk) < -1e-6:  # feasible, or only a zero row is violated
+        if not len(cu):  # only zero rows, violated: nothing to act on, the action is mu in its bounds
+            np.testing.assert_allclose(a, np.clip(m, lk, hk), atol=1e-6)
+        elif t_star < 0 or least_violation(gu, cu, lk, hk) < -1e-6:  # feasible, or only a zero row is violated
             x, good = qp_oracle(m, gu, cu, lk, hk)
             if good:
                 np.testing.assert_allclose(a, x, atol=1e-4)
         else:  # the least violation in action distance
             assert abs(float(np.max(cu + gu @ a)) - least_violation(gu, cu, lk, hk)) <= 1e-7
+
+
+def test_rows_that_cannot_be_acted_on_alone_leave_mu_in_its_bounds():
+    """Only zero rows, violated (hypothesis found it): no row to act on, so the action is mu clipped to the bounds
+    and the row is reported infeasible."""
+    mu = torch.tensor([[-1.4173, 0.7605], [0.1144, -0.5108], [0.8653, -0.5904]], dtype=torch.float64)
+    g, c = torch.zeros(3, 1, 2, dtype=torch.float64), torch.tensor([[0.3243], [-0.3453], [-0.1207]], dtype=torch.float64)
+    lo = torch.tensor([[-0.5446, -1.0953]] * 3, dtype=torch.float64)
+    hi = torch.tensor([[0.6884, 0.3772]] * 3, dtype=torch.float64)
+    out = exact_correction(mu, g, c, low=lo, high=hi)
+    torch.testing.assert_close(out.action, torch.maximum(torch.minimum(mu, hi), lo))
+    assert out.feasible.tolist() == [False, True, True]
 
 
 def test_empty_batch():
