@@ -1,0 +1,60 @@
+"""The baselines page (issue 24): Lagrangian learners against the safety layers, from run folders.
+
+    python scripts/baselines_report.py multirun/reproduce/<code>/baselines_two multirun/reproduce/<code>/baselines \
+        <thesis_two's Unsafe run folders> --out docs/results
+
+Writes ``<out>/baselines.md`` and ``<out>/figures/baselines_*.png``. Reads only JSON (``run.json``,
+``metrics.jsonl``, ``timing.json``). Unfinished runs are left out and listed; two runs of one (agents, setting,
+seed) are refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from safe_marl.cli import user_errors_exit
+from safe_marl.report import find_runs
+from safe_marl.report.baselines import setting_label, write_baselines_report
+from safe_marl.report.markdown import read_notes
+from safe_marl.report.runs import check_lengths, finished_runs
+
+DEFAULT_OUT = Path("outputs/report")
+
+
+def check_one_per_cell(runs) -> None:
+    seen, clashes = {}, []
+    for run in runs:
+        key = (run.agents, setting_label(run), run.seed)
+        if key in seen:
+            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, {key[1]}, seed={key[2]})")
+        seen.setdefault(key, run)
+    if clashes:
+        raise ValueError(f"runs share an (agents, setting, seed): {'; '.join(clashes)}; pass one of each only")
+
+
+@user_errors_exit
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="run directories, or folders above them")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"where baselines.md and figures/ go "
+                        f"(default: {DEFAULT_OUT})")
+    parser.add_argument("--notes-file", type=Path, help="a markdown file whose text goes to the page's head")
+    args = parser.parse_args(argv)
+    notes = read_notes(args.notes_file)  # a missing file fails before anything is written
+    runs, left_out = finished_runs(find_runs(args.runs))
+    check_lengths(runs)
+    check_one_per_cell(runs)
+    command = ("python scripts/baselines_report.py " + " ".join(shlex.quote(r) for r in args.runs)
+               + f" --out {args.out}")
+    if args.notes_file is not None:
+        command += f" --notes-file {shlex.quote(str(args.notes_file))}"
+    page = write_baselines_report(args.out / "baselines.md", runs, left_out, command, notes)
+    print(f"{len(runs)} runs -> {page}")
+    return page
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
