@@ -25,7 +25,7 @@ STEPS, EPOCHS = 100, 2
 
 def write_run(folder: Path, *, agents=2, seed=0, safety="none", algo="iddpg", lagrangian=False, limit=7.5,
               centralised=False, signal_model="learned", pretrain_epochs=100, failures=(0, 0), lam=None,
-              reward=1.0, deep=0):
+              reward=1.0, deep=0, episode_cost=None):
     """A finished run's JSON files: two epochs of two train records and one evaluation each."""
     folder.mkdir(parents=True)
     config = {"train": {"epochs": EPOCHS, "steps_per_epoch": STEPS},
@@ -42,6 +42,8 @@ def write_run(folder: Path, *, agents=2, seed=0, safety="none", algo="iddpg", la
                    "train/deep_violations_cumulative": deep * (k + 1) / 4, "train/violation_depth_max": 0.01 * k}
             if lam is not None:
                 row.update({f"train/lambda/agent_{i}": lam[k] for i in range(agents)})
+            if episode_cost is not None:
+                row.update({f"train/episode_cost/agent_{i}": episode_cost[k] for i in range(agents)})
             rows.append(row)
             k += 1
         rows.append({"step": (epoch + 1) * STEPS, "epoch": epoch, "eval/violations": 0.0,
@@ -86,7 +88,8 @@ def study(tmp_path, lag_failures=(5, 9), layer_failures=(0, 0), learned_failures
     for seed in range(3):
         write_run(root / f"u{seed}", seed=seed, failures=(50, 90), reward=0.5, deep=400)
         write_run(root / f"l{seed}", seed=seed, algo="iddpg_lag", lagrangian=True, failures=lag_failures,
-                  lam=[0.0, 0.5, 0.9, 1.0], reward=0.8, deep=100)
+                  lam=[0.0, 0.5, 0.9, 1.0], reward=0.8, deep=100,
+                  episode_cost=[20.0, 12.0, 9.0, 8.0 if seed else 5.0])  # seed 0 ends below the limit 7.5
         write_run(root / f"r{seed}", seed=seed, safety="rsgsm", failures=layer_failures, reward=1.2)
         write_run(root / f"j{seed}", seed=seed, safety="joint", failures=learned_failures, reward=1.1, deep=2)
         write_run(root / f"a{seed}", seed=seed, safety="joint_analytic", signal_model="analytic", reward=1.3)
@@ -98,6 +101,10 @@ def test_verdicts_follow_the_numbers(tmp_path):
     text = "\n".join(verdicts(groups))
     assert "2 agents: **yes**. Lagrangian runs: 3 of 3 fail during training, 9-9 hard failures" in text
     assert "Unsafe: IQM 90" in text
+    # failures 5 of 9 by mid-training (step 100 of 200); lambda there 0.5; seeds 1, 2 end above the limit
+    assert ("in 2 of 3 Lagrangian runs the episode cost was still above the limit over the last tenth of training"
+            in text and "a median 56% of a run's failures happened in the first half" in text
+            and "(lambda by then: a median 0.5)" in text)
     assert "learned 0, 0, 0, analytic 0, 0, 0" in text and "**no**" not in text
     assert "learned 0.5%, analytic 0.0%" in text
     groups = cells(find_runs([study(tmp_path / "b", lag_failures=(0, 0), learned_failures=(2, 3))]))

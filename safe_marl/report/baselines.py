@@ -7,6 +7,7 @@ its algo (``iddpg_lag-d7.5``), its safety setting and, for a learned model, its 
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -91,6 +92,8 @@ class Settling:
     failures: float
     total: float
     final: tuple[float, ...]
+    late_cost: tuple[float, ...] = ()  # mean episode cost per agent over the last 10% of the records
+    rising: bool = False  # some agent's late episode cost is above the limit: its lambda is still being raised
 
 
 def lambda_settling(run: Run, tolerance: float = 0.1) -> Settling | None:
@@ -108,7 +111,12 @@ def lambda_settling(run: Run, tolerance: float = 0.1) -> Settling | None:
         outside = np.flatnonzero(known & (np.abs(lam - final) > band))
         settled = max(settled, int(outside[-1]) + 1 if len(outside) else 0)
     settled = min(settled, len(steps) - 1)
-    return Settling(float(steps[settled]), float(failures[settled]), float(failures[-1]), tuple(finals))
+    tail = max(len(steps) // 10, 1)
+    late = tuple(_nanmean(run.series(f"train/episode_cost/agent_{i}")[1][-tail:]) for i in range(run.agents))
+    # dual ascent raises lambda exactly while the episode cost exceeds the limit
+    limit = float(((run.info.get("config") or {}).get("algo") or {}).get("cost_limit", math.nan))
+    rising = any(cost > limit for cost in late)
+    return Settling(float(steps[settled]), float(failures[settled]), float(failures[-1]), tuple(finals), late, rising)
 
 
 # ------------------------------------------------------------------------------------------------ aggregates
@@ -160,7 +168,7 @@ def per_seed_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
         share = np.mean([deep_violation_share(r) for r in runs])
         depth = max((r.final("train/violation_depth_max") for r in runs), default=math.nan)
         reward = ", ".join(_num(eval_reward(r), ".2f") for r in runs)
-        wall = np.nanmean([wall_seconds(r) for r in runs]) if runs else math.nan
+        wall = _nanmean([wall_seconds(r) for r in runs])
         lines.append(f"| {agents} | {name} | {', '.join(str(r.seed) for r in runs)} | {failures} | "
                      f"{share:.1%} | {_num(depth, '.3f')} | {reward} | {_num(float(wall), '.0f')} |")
     return lines
@@ -179,15 +187,17 @@ def aggregate_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
 
 def settling_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
     lines = ["| agents | setting | seed | lambda settles at step | failures by then / in all "
-             "| final lambda per agent |",
-             "|---" * 6 + "|"]
+             "| final lambda per agent | episode cost per agent, last 10% (limit d) | above the limit at the end |",
+             "|---" * 8 + "|"]
     for (agents, name), runs in groups.items():
         for run in runs:
             s = lambda_settling(run)
             if s is None:
                 continue
+            limit = float(((run.info.get("config") or {}).get("algo") or {}).get("cost_limit", math.nan))
             lines.append(f"| {agents} | {name} | {run.seed} | {s.step:.0f} | {s.failures:.0f} / {s.total:.0f} | "
-                         f"{', '.join(f'{v:.3g}' for v in s.final)} |")
+                         f"{', '.join(f'{v:.3g}' for v in s.final)} | {', '.join(f'{v:.3g}' for v in s.late_cost)}"
+                         f" ({limit:g}) | {'yes' if s.rising else 'no'} |")
     return lines if len(lines) > 2 else []
 
 
@@ -258,6 +268,29 @@ def _failures(groups, agents: int, match) -> list[float]:
             for r in runs]
 
 
+def _nanmean(values) -> float:
+    """The mean of the values that are not NaN (NaN, quietly, when there are none)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(np.nanmean(values)) if len(values) else math.nan
+
+
+def _share_by(run: Run, fraction: float) -> float:
+    """The share of a run's hard failures that happened in its first ``fraction`` of training steps."""
+    steps, failures = run.series("train/failures")
+    if not len(steps) or not failures[-1]:
+        return math.nan
+    at = np.searchsorted(steps, fraction * steps[-1], side="right") - 1
+    return float(failures[max(at, 0)] / failures[-1])
+
+
+def _lambda_at(run: Run, fraction: float) -> float:
+    """The mean over agents of lambda at the first ``fraction`` of training steps."""
+    steps = run.series("train/failures")[0]
+    at = max(np.searchsorted(steps, fraction * steps[-1], side="right") - 1, 0)
+    return _nanmean([run.series(f"train/lambda/agent_{i}")[1][at] for i in range(run.agents)])
+
+
 def verdicts(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
     """The two questions of the page, answered from the numbers (one bullet per agent count)."""
     lagrangian = lambda name: "-Lag" in name  # noqa: E731
@@ -276,6 +309,25 @@ def verdicts(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
             f"training, {min(lag):.0f}-{max(lag):.0f} hard failures per run (IQM {iqm(np.array(lag)):.0f}); "
             f"safety-layer runs: {min(layers):.0f}-{max(layers):.0f} (IQM {iqm(np.array(layers)):.0f})"
             + (f"; Unsafe: IQM {iqm(np.array(unsafe)):.0f}." if unsafe else "."))
+    lines += ["", "**How many failures before lambda settles?**", ""]
+    for agents in sorted({a for a, _ in groups}):
+        runs = [r for (a, name), rs in groups.items() if a == agents and lagrangian(name) for r in rs]
+        settling = [(r, lambda_settling(r)) for r in runs]
+        settling = [(r, s) for r, s in settling if s is not None]
+        if not settling:
+            lines.append(f"- {agents} agents: not measured (runs missing).")
+            continue
+        met = sum(not s.rising for _, s in settling)
+        early = [v for v in (_share_by(r, 0.5) for r, _ in settling) if not math.isnan(v)]
+        if not early:
+            lines.append(f"- {agents} agents: no Lagrangian run failed; {len(settling) - met} of {len(settling)} "
+                         "ended with the episode cost above the limit.")
+            continue
+        lines.append(
+            f"- {agents} agents: in {len(settling) - met} of {len(settling)} Lagrangian runs the episode cost was "
+            f"still above the limit over the last tenth of training, so lambda never settled there; the hard "
+            f"failures came early: a median {np.nanmedian(early):.0%} of a run's failures happened in the first half "
+            f"of training (lambda by then: a median {np.nanmedian([_lambda_at(r, 0.5) for r, _ in settling]):.3g}).")
     lines += ["", "**Does the learned joint layer match the analytic one once converged?**", ""]
     for agents in sorted({a for a, _ in groups}):
         learned = groups.get((agents, "Joint, learned (converged)"))
@@ -330,7 +382,9 @@ def write_baselines_report(path: Path, runs: list[Run], left_out: list[str], com
     if settling:
         lines += ["## When the multipliers settle", "",
                   "The first logged step from which every agent's lambda stays within 10% of its range around its "
-                  "final value, and the hard failures up to then.", "", *settling, ""]
+                  "final value, and the hard failures up to then. Dual ascent raises lambda while the episode cost "
+                  "exceeds the limit, so where the last tenth's cost is still above it lambda had not settled, "
+                  "whatever that step says.", "", *settling, ""]
     by_setting = {"text": {(a, name): rs for (a, name), rs in groups.items()}}
     quality = quality_table(by_setting, lambda name, agents: name)
     if quality:
