@@ -218,14 +218,8 @@ def draw_scatter(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
         ax = axes[agents]
         ax.scatter([eval_reward(r) for r in runs], [r.final("train/failures") for r in runs], label=name,
                    marker=MARKERS[k % len(MARKERS)], color=colours[k % len(colours)], s=42, alpha=0.85)
-    for agents, ax in axes.items():
-        ax.set_yscale("symlog", linthresh=1)
-        ax.set_xlabel("last evaluation's episode reward (mean over agents)")
-        ax.set_ylabel("hard failures during training")
-        ax.set_title(f"{agents} agents")
-        ax.grid(alpha=0.3)
-    axes[min(axes)].legend(fontsize=7)
-    return _save(fig, path)
+    return _finish(fig, axes, "last evaluation's episode reward (mean over agents)", "hard failures during training",
+                   path)
 
 
 def draw_cumulative(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
@@ -244,10 +238,15 @@ def draw_cumulative(groups: dict[tuple[int, str], list[Run]], path: Path) -> Pat
         ax.plot(steps, mean, label=name, color=colours[k % len(colours)], marker=MARKERS[k % len(MARKERS)],
                 markevery=max(n // 8, 1), markersize=4)
         ax.fill_between(steps, low, high, color=colours[k % len(colours)], alpha=0.15)
+    return _finish(fig, axes, "training steps (all envs)", "hard failures so far (mean over seeds)", path)
+
+
+def _finish(fig, axes: dict, xlabel: str, ylabel: str, path: Path) -> Path:
+    """Label every panel (failures on a symlog axis: 0 stays visible), put the legend on the first, and save."""
     for agents, ax in axes.items():
         ax.set_yscale("symlog", linthresh=1)
-        ax.set_xlabel("training steps (all envs)")
-        ax.set_ylabel("hard failures so far (mean over seeds)")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
         ax.set_title(f"{agents} agents")
         ax.grid(alpha=0.3)
     axes[min(axes)].legend(fontsize=7)
