@@ -15,7 +15,6 @@ from safe_marl.training import read_metrics
 from safe_marl.training.evaluation import evaluate
 from safe_marl.training.loop import StepPath, actor_of, first_episode_cuts
 from safe_marl.training.replay import ReplayBuffer
-from safe_marl.training.trainer import observation_position_index
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
@@ -234,7 +233,7 @@ def test_observation_position_index_picks_positions():
     env = ReachEnv(3, 2, seed=0)
     obs = env.reset()["agents", "observation"]
     pos = env.positions
-    index = observation_position_index(env)
+    index = env.observation_position_index
     assert index.tolist() == [0, 1, 4, 5, 8, 9]
     torch.testing.assert_close(obs[:, 0, index[:2]], pos[:, 0])
     torch.testing.assert_close(obs[:, 0, index[2:]].view(2, 2, 2), pos[:, 1:])
@@ -243,7 +242,7 @@ def test_observation_position_index_picks_positions():
 def test_store_post_step_positions(tmp_path):
     _, trainer, _ = tiny_run(tmp_path, "train.store_post_step_positions=true", "train.epochs=1")
     data, n = trainer.buffer.data, len(trainer.buffer)
-    index = observation_position_index(trainer.env)
+    index = trainer.env.observation_position_index
     stored, nxt = data["observation"][:n], data["next_observation"][:n]
     torch.testing.assert_close(stored[..., index], nxt[..., index], rtol=0, atol=0)  # s = s' in its positions
     rest = torch.ones(stored.shape[-1], dtype=torch.bool)

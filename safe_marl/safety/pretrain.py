@@ -18,6 +18,7 @@ from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
+from safe_marl.stepping import StepPath
 from safe_marl.validation import require_flag, require_int, require_lr, require_seed
 
 BATCH_UNITS = ("env_step", "agent_step")
@@ -117,8 +118,6 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
         ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``,
         env-major (each env's steps in time order; one env: plain time order).
     """
-    from safe_marl.training.loop import StepPath  # imported here: safe_marl.training imports this package
-
     path = StepPath(env, _no_policy)
     # TorchRL's collector runs its policy once when it is built (to learn its output keys), which draws one
     # action; so does this, so that the data equal the collector's, and every earlier run's

@@ -41,15 +41,6 @@ def torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def observation_position_index(env: ReachEnv) -> torch.Tensor:
-    """Dims of the observation that hold positions: the own ``x`` and each rival's ``x`` ``(2 N,)``."""
-    index = getattr(env, "observation_position_index", None)
-    if index is not None:
-        return torch.as_tensor(index, dtype=torch.long)
-    # the layout of geometry.observe: (x_i, v_i, (x_r, v_r) per rival, noisy x_T)
-    return torch.tensor([0, 1] + [d for j in range(env.n_agents - 1) for d in (4 + 4 * j, 5 + 4 * j)])
-
-
 class Trainer:
     """Runs ``settings.epochs`` epochs of the protocol for an agent group behind an optional safety layer.
 
@@ -93,11 +84,7 @@ class Trainer:
             raise ValueError(f"unknown collector {collector!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
         if not isinstance(update_threads, UpdateThreads):
             update_threads = UpdateThreads(update_threads, adaptive=False)
-        hp = agents.settings
-        replay = getattr(hp, "replay", "shared")
-        if replay == "per_agent" and hp.centralised:
-            raise ValueError("algo.replay='per_agent' samples each agent's transitions independently, which a "
-                             "centralised (MADDPG) critic cannot use; allowed with algo=maddpg: 'shared'")
+        hp = agents.settings  # DDPGSettings has refused replay='per_agent' with a centralised critic
         self.env, self.eval_env, self.agents, self.safety = env, eval_env, agents, safety
         self.settings, self.run_dir, self.sink, self.seed = settings, Path(run_dir), sink, seed
         self.progress, self.update_threads = progress, update_threads
@@ -105,7 +92,7 @@ class Trainer:
         self._update = updater_of(agents)
         if collector == "sync":
             self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger,
-                                 direct_start=getattr(hp, "random_start", "through_policy") == "direct")
+                                 direct_start=hp.random_start == "direct")
             num_envs = env.num_envs
         else:
             make = env.factory()
@@ -118,7 +105,7 @@ class Trainer:
             num_envs = env.num_envs * workers
         self.eval_path = StepPath(eval_env, act, safety)
         self.lagrangian = agents.multiplier is not None
-        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, replay, env.device,
+        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, hp.replay, env.device,
                                    cost=self.lagrangian)
         # episode costs (summed per agent): logged for every learner, and the Lagrangian multipliers' input
         self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device, track_extra=True, extra_mean=False)
@@ -127,7 +114,7 @@ class Trainer:
         self.utd_credit = 0.0
         self.times = PhaseTimes()
         self.schedule: Counter[int] = Counter()  # iterations by the number of updates they ran
-        self._positions = observation_position_index(env).to(env.device) if settings.store_post_step_positions else None
+        self._positions = env.observation_position_index if settings.store_post_step_positions else None
         self._window: dict[str, list] = defaultdict(list)
         self.last_step: Step | None = None  # the latest step of the env batch, for inspection
 
