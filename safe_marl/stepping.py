@@ -163,7 +163,7 @@ class StepPath:
     def step(self, random: bool = False, explore: bool = True) -> Step:
         """One step of every env: uniform actions if ``random`` else the policy, plus noise if ``explore``."""
         # Inference mode: ~20% cheaper per op than no_grad at these sizes; every input is data, never a weight.
-        # Entered here rather than as a decorator, whose wrapper costs ~17 us a call against ~4 us for the block.
+        # Entered here rather than as a decorator, whose wrapper costs several times the block (bench_micro.py).
         with torch.inference_mode():
             return self._step(random, explore)
 

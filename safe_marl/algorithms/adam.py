@@ -1,9 +1,9 @@
 """One fused Adam step without ``Optimizer.step``'s per-call Python (hooks, grouping, state checks).
 
 ``torch.optim.Adam(fused=True).step()`` ends in two kernels: ``_foreach_add_`` on the step counters and
-``_fused_adam_``. Around them it spends ~0.15 ms per call here (profiler hooks, ``_init_group``, grouping by
-device and dtype), about four times the kernel on the learner's flat buffers, and the learner calls it twice per
-update. :func:`adam_step` calls the two kernels directly on the optimiser's own state, so the optimiser stays the
+``_fused_adam_``. Around them it spends several times the kernels' own time on the learner's flat buffers
+(profiler hooks, ``_init_group``, grouping by device and dtype; ``python scripts/bench_micro.py``), and the
+learner calls it twice per update. :func:`adam_step` calls the two kernels directly on the optimiser's own state, so the optimiser stays the
 one source of truth (its ``state_dict``, ``load_state_dict`` and ``param_groups`` keep working) and the result
 is bitwise ``optimiser.step()``'s (``tests/test_adam.py`` holds the two equal). Anything the direct call does
 not cover (no state yet, AMSGrad, ``maximize``, ``differentiable``, decoupled weight decay, several groups, tensor

@@ -68,7 +68,7 @@ class DDPGAgents:
         self._online = [actor.share_buffer_(), critic.share_buffer_()]
         self._targets = [self.actor_target.share_buffer_(), self.critic_target.share_buffer_()]
         self._actor_params, self._critic_params = actor.flat_params(), critic.flat_params()
-        # the targets' tensors and the critic's constants, read once: walking the modules costs ~30 us an update
+        # the targets' tensors and the critic's constants, read once: walking the modules on every update costs
         self._target_params = (self.actor_target.flat_params(), self.critic_target.flat_params())
         self._block_mask, self._obs_in = critic.block_mask, critic.obs_in
         self._grads = [torch.zeros_like(flat) for flat in self._online]
@@ -102,7 +102,8 @@ class DDPGAgents:
 
         The actor's forward on the parameter list kept at construction (the same tensors), without the module's
         per-call attribute lookups, and without a ``no_grad`` context where gradients are off already (the step
-        path runs in inference mode): entering one costs ~10 us here, a fifth of the forward at one env.
+        path runs in inference mode): entering one is a sizeable share of the forward at one env
+        (``python scripts/bench_micro.py``).
         """
         if torch.is_grad_enabled():
             with torch.no_grad():

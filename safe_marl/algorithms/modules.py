@@ -18,7 +18,7 @@ class KeyModule(TensorDictModuleBase):
     """``tensordict[out_key] = module(*tensordict[in_keys])``, like ``TensorDictModule`` minus its output cast.
 
     ``TensorDictModule`` passes every output through ``TensorDict.from_any``, which looks for pandas on disk at
-    each call (~0.15 ms here).
+    each call (``python scripts/bench_micro.py`` times the two).
     """
 
     def __init__(self, module: torch.nn.Module, in_keys: list, out_key):

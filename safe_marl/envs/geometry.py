@@ -92,7 +92,7 @@ class ArenaGeometry:
         fused[data_rows, 2 * width:] = torch.cat((select(obs_cols), select(state_cols)), 1)
         self._fused_map = fused.to(device)
         self._widths = (width, width, len(obs_cols), len(state_cols))
-        # A Python number in an op is wrapped into a new tensor on every call (~5 us at these sizes); a 0-dim
+        # A Python number in an op is wrapped into a new tensor on every call (scripts/bench_micro.py); a 0-dim
         # float32 tensor is the same operand (the kernels read either as one float32 scalar), made once.
         self._one, self._ten, self._zero = (torch.tensor(v, device=device) for v in (1.0, 10.0, 0.0))
         self._ones_column: dict[int, Tensor] = {}  # (B, 1) ones per batch size, the constant column of measure
@@ -119,8 +119,8 @@ class ArenaGeometry:
         low, high, obs, state = (flat @ self._fused_map).split_with_sizes(self._widths, dim=1)
         columns = torch.minimum(low, high)  # (B, N K + 4N)
         positive = torch.sign(columns).clamp_min_(0.0)
-        # (B, N + 1) counts of 0/1 terms, exact in any order; from 256 rows the transposed product is faster (at
-        # 4096 rows 50 against 151 us: the skinny (B, N K + 4N) @ (N K + 4N, N + 1) product is slow in MKL)
+        # (B, N + 1) counts of 0/1 terms, exact in any order; from 256 rows the transposed product is faster (the
+        # skinny (B, N K + 4N) @ (N K + 4N, N + 1) product is slow in MKL: scripts/bench_micro.py)
         counts = positive @ self._count_map if b < 256 else (self._count_map_t @ positive.t()).t()
         return (columns[:, : n * k].view(b, n, k), counts[:, :n].unsqueeze(-1), counts[:, n] > self._zero,
                 obs.view(b, n, -1), state.view(b, n, 4))
@@ -156,8 +156,7 @@ def sample_spawn(num_envs: int, params: ArenaParams, generator: torch.Generator,
 
     ``rows`` ``(R,)`` long: only these envs' spawns are returned. The uniforms are still drawn for all
     ``num_envs`` envs (the generator advances as without ``rows``, and each env's spawn is the same), but the sorts
-    and the arithmetic run on the ``R`` rows only: for all of 4096 envs they cost ~6x the draws (1.1 against
-    0.17 ms).
+    and the arithmetic run on the ``R`` rows only: for thousands of envs they cost several times the draws.
 
     Returns:
         ``(num_envs, N, 2)``, or ``(R, N, 2)`` with ``rows``.

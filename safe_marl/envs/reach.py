@@ -289,8 +289,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
 
         For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
-        into what they carry. At 4096 envs a reset of every row, merged by ``torch.where``, took 2.3x the step
-        (3.5 against 1.5 ms), mostly sorting spawns that were thrown away.
+        into what they carry. At thousands of envs a reset of every row, merged by ``torch.where``, took twice the
+        step, mostly sorting spawns that were thrown away (``python scripts/bench_env.py``).
 
         Returns:
             the reset envs' indices ``(R,)`` and their ``("agents", ...)`` ``observation``, ``state`` and
@@ -357,7 +357,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         s.pos, s.vel = pos, vel
         s.steps = s.steps + self._one_step
 
-        if s.respawn_free:  # on the state object: a Module attribute write costs ~15 us through __setattr__
+        if s.respawn_free:  # on the state object: a Module attribute write goes through __setattr__
             s.respawn_free -= 1
         else:
             self._respawn(s)

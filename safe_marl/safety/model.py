@@ -241,7 +241,7 @@ class ConstraintModel(LinearSignalModel):
         if self.kind == "rasm":
             return state
         n = self.n_agents  # one index_select: the same copy as cat((state, state[..., rivals, :].flatten(-2)), -1)
-        # the buffer read off ``_buffers``: Module.__getattr__ costs ~2 us per lookup here, a tenth of this call
+        # the buffer read off ``_buffers``: Module.__getattr__ is a slow lookup next to this small call
         rows = self._buffers["input_rows"]
         return state.index_select(-2, rows).view(*state.shape[:-2], n, n * state.shape[-1])
 

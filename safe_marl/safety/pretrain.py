@@ -110,8 +110,8 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs reset as a collector resets them.
     The data equal those of :func:`collector_transitions`, TorchRL's collector with that policy
     (``tests/test_safety_model.py`` holds the two equal), at about a quarter of its per-step cost
-    (``python scripts/bench_train.py --step-path``: 0.30 against 1.31 ms at 20 envs, which the code protocol's
-    pre-training steps 300 times per epoch: DESIGN §6 row 11).
+    (``python scripts/bench_train.py --step-path``; the code protocol's pre-training steps 300 times per epoch:
+    DESIGN §6 row 11).
 
     Returns:
         TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and

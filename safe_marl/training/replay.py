@@ -20,8 +20,8 @@ class ReplayBuffer:
     The float fields lie side by side in one tensor ``(capacity, N, 2 D + act_dim + 1)`` and the two flags in one
     bool tensor ``(capacity, N, 2)``, allocated up front (the pages are touched only as they fill); ``data`` holds
     each field as a view of them. A write is one concatenation into each storage and a sample one gather per
-    storage: a sampled transition is one run of memory instead of six (a 256-row sample takes 46-60 us here, six
-    gathers 85-165 us; a one-env write 20 us, six copies 34 us).
+    storage: a sampled transition is one run of memory instead of six (``python scripts/bench_micro.py`` times
+    one gather against six, and one write against six copies).
 
     ``extend(..., defer=True)`` keeps references to its tensors (and moves the cursor and size at once), and the
     next read (:meth:`sample`, :attr:`data`, :meth:`content`) writes every pending step with one concatenation
@@ -133,7 +133,7 @@ class ReplayBuffer:
 
     def _split(self, floats: Tensor, flags: Tensor) -> tuple[Tensor, ...]:
         """The fields as views of the two storages (or of rows gathered from them), in ``fields`` order."""
-        # split_with_sizes: the views of split() without its Python wrapper (~5 us less per call)
+        # split_with_sizes: the views of split() without its Python wrapper (scripts/bench_micro.py)
         return (*floats.split_with_sizes(self._widths, dim=-1), *flags.split_with_sizes([1, 1], dim=-1))
 
     # --------------------------------------------------------------------------------------------- checkpoints
