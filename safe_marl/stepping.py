@@ -1,4 +1,5 @@
-"""The lean step path of training, evaluation and pre-training: policy, noise, safety layer, env step, reset, on plain tensors.
+"""The lean step path of training, evaluation and pre-training: policy, noise, safety layer, env step, reset, on
+plain tensors.
 
 Per iteration the batch of ``B`` envs takes one step:
 
