@@ -13,8 +13,9 @@ from safe_marl.envs import ReachEnv
 from safe_marl.envs.geometry import ArenaGeometry
 from safe_marl.envs.params import ArenaParams
 from safe_marl.safety import AnalyticSignalModel, ConstraintModel, JointSafetyLayer, joint_projection
-from safe_marl.safety.joint import (_REG, HARD_WEIGHT, SOFT_WEIGHT, _dual_active_set, _held_multipliers,
-                                   joint_projection_batch_last)
+from safe_marl.safety._joint_active_set import _REG, _held_multipliers
+from safe_marl.safety._joint_dual import _dual_active_set
+from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection_batch_last
 
 osqp = pytest.importorskip("osqp")
 sparse = pytest.importorskip("scipy.sparse")

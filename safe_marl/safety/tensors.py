@@ -1,0 +1,27 @@
+"""Small tensor helpers shared by the safety solvers (:mod:`~safe_marl.safety.projection`,
+:mod:`~safe_marl.safety.joint`)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import torch
+from torch import Tensor
+
+
+def scalar_like(value: float, like: Tensor) -> Tensor | float:
+    """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
+
+    A Python number in an op is wrapped into a new tensor on every call (about 2 us here, as much as the op itself
+    on small tensors). The kernels read either as the same float32 or float64 scalar, so results are bitwise the
+    same; other dtypes get the number (their kernels may compute in float32).
+    """
+    if like.dtype not in (torch.float32, torch.float64):
+        return value
+    return _scalar_tensor(value, like.dtype, like.device)
+
+
+@lru_cache(maxsize=None)
+def _scalar_tensor(value: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    with torch.inference_mode(False):  # a plain tensor, usable in and out of inference mode
+        return torch.tensor(value, dtype=dtype, device=device)
