@@ -34,6 +34,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
+from safe_marl.compat import unchecked_tensordict
+
 AGENTS = "agents"
 _NEVER = 2**62
 _CARRIED = ("observation", "state", "constraint")  # what a step starts from
@@ -86,7 +88,7 @@ class StepPath:
     """Steps a :class:`~safe_marl.envs.ReachEnv` batch under a policy, noise and an optional safety layer.
 
     Args:
-        env: the env (its ``_step``/``_reset`` are driven directly; ``_step_tensors``, plain tensors in and out,
+        env: the env (its ``_step``/``_reset`` are driven directly; ``step_tensors``, plain tensors in and out,
             in place of ``_step`` where the env has it, as :class:`~safe_marl.envs.ReachEnv` does).
         act: the deterministic policy ``(B, N, D) -> (B, N, 2)`` (see :func:`actor_of`).
         safety: the safety layer, or ``None``.
@@ -104,12 +106,12 @@ class StepPath:
         self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
         B, N = env.num_envs, env.n_agents
         self._shape = (B, N, 2)
-        self._agents_in = TensorDict._new_unsafe({}, batch_size=torch.Size((B, N)), device=env.device)
-        self._step_in = TensorDict._new_unsafe({AGENTS: self._agents_in}, batch_size=env.batch_size, device=env.device)
-        self._reset_in = TensorDict._new_unsafe({}, batch_size=env.batch_size, device=env.device)
+        self._agents_in = unchecked_tensordict({}, torch.Size((B, N)), env.device)
+        self._step_in = unchecked_tensordict({AGENTS: self._agents_in}, env.batch_size, env.device)
+        self._reset_in = unchecked_tensordict({}, env.batch_size, env.device)
         # the env's step on plain tensors where it has one (ReachEnv), else its TensorDict ``_step``
-        self._env_step = getattr(env, "_step_tensors", None) or self._step_through_tensordict
-        self._env_reset_rows = getattr(env, "_reset_rows", None) or self._reset_through_tensordict
+        self._env_step = getattr(env, "step_tensors", None) or self._step_through_tensordict
+        self._env_reset_rows = getattr(env, "reset_rows", None) or self._reset_through_tensordict
         # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
         self._two, self._one = (torch.tensor(v, device=env.device) for v in (2.0, 1.0))
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
@@ -208,7 +210,7 @@ class StepPath:
         return step
 
     def _reset_through_tensordict(self, done: Tensor) -> tuple[Tensor, dict]:
-        """An env's ``_reset_rows`` from its ``_reset``, for envs without one."""
+        """An env's ``reset_rows`` from its ``_reset``, for envs without one."""
         self._reset_in.set("_reset", done)
         agents = self.env._reset(self._reset_in).get(AGENTS)
         rows = done.view(-1).nonzero().squeeze(-1)

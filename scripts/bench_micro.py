@@ -78,8 +78,8 @@ def pairs(calls: int) -> list[tuple[str, str, Callable, Callable, int]]:
                 lambda: plain(td), lambda: lean(td), calls // 4))
     out.append(("algorithms/ddpg.py", "the actor module's forward vs DDPGAgents.act at one env, in no_grad",
                 lambda: _in_no_grad(actor, obs), lambda: _in_no_grad(agents.act, obs), calls // 4))
-    grads = [torch.randn_like(p) for p in agents._online]
-    for p, g in zip(agents._online, grads):
+    grads = [torch.randn_like(p) for p in agents.flat_buffers[0]]
+    for p, g in zip(agents.flat_buffers[0], grads):
         p.grad = g
     agents.critic_optimiser.step()  # Adam's state exists from here on: adam_step's direct path applies
     out.append(("algorithms/adam.py", "Adam(fused=True).step() vs adam_step (the critic's flat buffer)",
@@ -113,7 +113,7 @@ def pairs(calls: int) -> list[tuple[str, str, Callable, Callable, int]]:
     reset_in = TensorDict({"_reset": done}, batch_size=[4096])
     out.append(("envs/reach.py", "resetting every one of 4096 envs (then merging) vs the done rows only",
                 lambda: big._reset(TensorDict({"_reset": torch.ones(4096, 1, dtype=torch.bool)}, batch_size=[4096])),
-                lambda: big._reset_rows(reset_in["_reset"]), max(calls // 50, 5)))
+                lambda: big.reset_rows(reset_in["_reset"]), max(calls // 50, 5)))
     return out
 
 

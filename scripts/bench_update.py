@@ -67,8 +67,8 @@ def fused_cell(n_agents: int, algo: str, order: str, adam: str, updates: int, re
     settings = DDPGSettings(centralised=algo == "maddpg", update_order=order, batch_size=batch)
     agents = DDPGAgents(env, settings)
     if adam == "foreach":
-        agents.actor_optimiser = torch.optim.Adam([agents._online[0]], lr=settings.actor_lr, foreach=True)
-        agents.critic_optimiser = torch.optim.Adam([agents._online[1]], lr=settings.critic_lr, foreach=True)
+        agents.actor_optimiser = torch.optim.Adam([agents.flat_buffers[0][0]], lr=settings.actor_lr, foreach=True)
+        agents.critic_optimiser = torch.optim.Adam([agents.flat_buffers[0][1]], lr=settings.critic_lr, foreach=True)
     data = make_batch(env, batch)
     return timed(lambda: agents.update_tensors(*data), updates, repeats)
 
@@ -92,7 +92,7 @@ def autograd_cell(n_agents: int, updates: int, repeats: int) -> dict:
         critic_opt.step()
         actor_loss(actor, [p.detach() for p in critic], obs, action, False).sum().backward()
         actor_opt.step()
-        polyak_update(agents._targets, agents._online, 0.995)
+        polyak_update(agents.flat_buffers[1], agents.flat_buffers[0], 0.995)
 
     return timed(step, updates, repeats)
 

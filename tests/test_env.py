@@ -227,7 +227,7 @@ def test_skipped_respawn_checks_change_nothing(respawn):
         action = torch.rand(4, 2, 2, generator=gen) * 0.2 - 0.1
         skipped += env._s.respawn_free > 0
         looking._s.respawn_free = 0  # look every step
-        a, b = env._step_tensors(action), looking._step_tensors(action)
+        a, b = env.step_tensors(action), looking.step_tensors(action)
         assert all(torch.equal(a[0][k], b[0][k]) for k in a[0]) and torch.equal(env.target, looking.target), t
         done = a[1].squeeze(-1) | (torch.rand(4, generator=gen) < 0.05)  # and some partial resets of our own
         if done.any():
@@ -283,7 +283,7 @@ def test_resets_of_some_envs_are_full_size_resets_kept_where_masked(backend, n_a
     gen = torch.Generator().manual_seed(3)
     for trial in range(6):
         for _ in range(3):
-            env._step_tensors(torch.rand(B, n_agents, 2, generator=gen) * 0.2 - 0.1)
+            env.step_tensors(torch.rand(B, n_agents, 2, generator=gen) * 0.2 - 0.1)
         mask = torch.rand(B, generator=gen) < (0.5 if trial else 0.0)  # the first trial resets nothing
         before, rng = env.arena_state(), torch.Generator().manual_seed(0)
         rng.set_state(before["rng"])
@@ -297,7 +297,7 @@ def test_resets_of_some_envs_are_full_size_resets_kept_where_masked(backend, n_a
                 "target": torch.where(m3, target, before["target"]), "steps": before["steps"].masked_fill(mask, 0),
                 "seen": torch.where(m3, target + env.params.target_noise_std * noise, before["seen"])}
         if trial % 2:  # the fast paths' rows
-            rows, fresh = env._reset_rows(mask.unsqueeze(-1))
+            rows, fresh = env.reset_rows(mask.unsqueeze(-1))
             assert rows.tolist() == mask.nonzero().squeeze(-1).tolist()
         else:
             out = env._reset(TensorDict({"_reset": mask.unsqueeze(-1)}, batch_size=[B]))

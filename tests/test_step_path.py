@@ -66,7 +66,7 @@ def test_lean_path_equals_torchrl_rollout(safety):
 
 
 def test_tensordict_fallbacks_step_and_reset_as_the_env_s_tensor_methods():
-    """For envs without ``_step_tensors``/``_reset_rows`` the path goes through ``_step``/``_reset``: same steps."""
+    """For envs without ``step_tensors``/``reset_rows`` the path goes through ``_step``/``_reset``: same steps."""
     env, agents, layer = _setup(num_envs=4, max_steps=12)
     runs = []
     for fallback in (False, True):

@@ -84,6 +84,12 @@ class DDPGAgents:
         self.noise = AdditiveGaussianModule(spec=spec, sigma_init=s.noise_std, sigma_end=s.noise_std,
                                             annealing_num_steps=1, action_key=ACTION, safe=True, device=env.device)
 
+    @property
+    def flat_buffers(self) -> tuple[list[Tensor], list[Tensor]]:
+        """``([actor, critic], [actor target, critic target])``: each network's parameters as one flat tensor
+        (the online ones are what the optimisers step; the polyak step lerps the targets toward them)."""
+        return self._online, self._targets
+
     # ------------------------------------------------------------------------------------------------ acting
     def policy(self, safety_layer: TensorDictModuleBase | None = None) -> TensorDictSequential:
         """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy.

@@ -9,7 +9,7 @@ wrong output still fails loudly), then:
 
 - ``step``: ``tensordict["next"] = self._step(tensordict)``;
 - ``step_and_maybe_reset``: that step, TorchRL's ``step_mdp``, and where an env is done the env's
-  ``_reset_rows(done)``: it resets the envs where the root ``done`` ``(B, 1)`` is set, as ``_reset`` with that
+  ``reset_rows(done)``: it resets the envs where the root ``done`` ``(B, 1)`` is set, as ``_reset`` with that
   ``"_reset"`` mask would, and returns their indices ``(R,)`` and a dict of the reset's entries other than the
   done flags, under their nested keys, ``(R, ...)``. Those rows are written into the carried TensorDict and its
   done flags cleared there.
@@ -60,7 +60,7 @@ class FastStepMixin:
     def _fast_merge_reset(self, carried: TensorDictBase, done: torch.Tensor) -> None:
         # Only the reset envs' rows are computed and written: every flag goes false there, and the reset's
         # other entries replace theirs. Out of place, since ``carried`` shares its tensors with the step's "next".
-        rows, fresh = self._reset_rows(done)
+        rows, fresh = self.reset_rows(done)
         for key, value in fresh.items():
             carried.set(key, carried.get(key).index_put((rows,), value))
         for key in self.done_keys:  # TorchRL caches the list

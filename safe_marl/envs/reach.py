@@ -15,6 +15,7 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from safe_marl.compat import unchecked_tensordict
 from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.fast_step import FastStepMixin
@@ -285,7 +286,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
         return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
 
-    def _reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
 
         For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
@@ -333,9 +334,9 @@ class ReachEnv(FastStepMixin, EnvBase):
         return rows
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._pack(*self._step_tensors(tensordict.get(ACTION, None)))
+        return self._pack(*self.step_tensors(tensordict.get(ACTION, None)))
 
-    def _step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+    def step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
         """:meth:`_step` on plain tensors: ``action`` ``(B, N, 2)`` -> (agent entries, done, terminated, truncated).
 
         The agent entries are the ``("agents", ...)`` keys of :meth:`_step`'s output, the flags its root
@@ -439,12 +440,9 @@ class ReachEnv(FastStepMixin, EnvBase):
     def _pack(self, agents: dict[str, Tensor], done: Tensor, terminated: Tensor, truncated: Tensor) -> TensorDictBase:
         # Per-agent flags become copies, not expanded views: TorchRL writes into them in place on resets.
         agents["done"], agents["terminated"] = agents["done"].clone(), agents["terminated"].clone()
-        agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((self.num_envs, self.n_agents)),
-                                           device=self.device)
-        return TensorDict._new_unsafe(
-            {"agents": agents_td, "done": done, "terminated": terminated, "truncated": truncated},
-            batch_size=self.batch_size, device=self.device,
-        )
+        agents_td = unchecked_tensordict(agents, torch.Size((self.num_envs, self.n_agents)), self.device)
+        return unchecked_tensordict({"agents": agents_td, "done": done, "terminated": terminated,
+                                     "truncated": truncated}, self.batch_size, self.device)
 
     # ----------------------------------------------------------------------------------------- rendering
     def render(self, env_index: int = 0) -> np.ndarray:

@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from safe_marl.envs.geometry import rival_index
+from safe_marl.compat import buffer, child, own_parameters
 
 MODELS = ("rasm", "rsgsm", "rgsm")
 INPUTS = ("state", "positions")  # what z holds of each agent: (x, v), or x alone (the original code, DESIGN §6 row 10)
@@ -114,7 +115,7 @@ class HeadBank(nn.Module):
         the common hand-made polyak step) bumps none.
         """
         grad = torch.is_grad_enabled()
-        params = (*self.weights._parameters.values(), *self.biases._parameters.values())
+        params = (*own_parameters(self.weights), *own_parameters(self.biases))
         if not grad:
             cached = self.__dict__.get("_cached")
             if cached is not None and _unchanged(params, *cached[:3]):
@@ -241,13 +242,12 @@ class ConstraintModel(LinearSignalModel):
         if self.kind == "rasm":
             return state
         n = self.n_agents  # one index_select: the same copy as cat((state, state[..., rivals, :].flatten(-2)), -1)
-        # the buffer read off ``_buffers``: Module.__getattr__ is a slow lookup next to this small call
-        rows = self._buffers["input_rows"]
+        rows = buffer(self, "input_rows")  # skips Module.__getattr__, a slow lookup next to this small call
         return state.index_select(-2, rows).view(*state.shape[:-2], n, n * state.shape[-1])
 
     def _heads(self, z: Tensor) -> Tensor:
         batch, n = z.shape[:-2], z.shape[-2]
-        heads = self._modules["heads"]
+        heads = child(self, "heads")
         if self.shared:  # every agent's rows in one group: (1, M N, in) -> (1, M N, K, d)
             return heads.flat(z.reshape(1, -1, z.shape[-1])).view(*batch, n, self.n_signals, -1)
         rows = z.reshape(-1, n, z.shape[-1])  # (M, N, in)
