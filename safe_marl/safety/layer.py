@@ -7,6 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from safe_marl.compat import child
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.projection import _closed_form, _exact
 from safe_marl.validation import all_finite
@@ -86,7 +87,7 @@ class SafetyLayer(TensorDictModuleBase):
         """
         if check:
             check_inputs(mu, state, constraint)
-        model = self._modules["model"]  # Module.__getattr__ costs ~2 us a lookup here
+        model = child(self, "model")  # skips Module.__getattr__'s lookups (scripts/bench_micro.py)
         if torch.is_grad_enabled():
             with torch.no_grad():  # the layer acts on the actions; the model is fitted by pre-training only
                 g, g_rival = model(state)

@@ -12,8 +12,8 @@ from torch import Tensor
 def scalar_like(value: float, like: Tensor) -> Tensor | float:
     """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
 
-    A Python number in an op is wrapped into a new tensor on every call (about 2 us here, as much as the op itself
-    on small tensors). The kernels read either as the same float32 or float64 scalar, so results are bitwise the
+    A Python number in an op is wrapped into a new tensor on every call, as much as the op itself on small tensors
+    (``python scripts/bench_micro.py``). The kernels read either as the same float32 or float64 scalar, so results are bitwise the
     same; other dtypes get the number (their kernels may compute in float32).
     """
     if like.dtype not in (torch.float32, torch.float64):
