@@ -35,6 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from safe_marl.compat import unchecked_tensordict
+from safe_marl.exploration import gaussian_exploration, uniform_actions
 
 AGENTS = "agents"
 _NEVER = 2**62
@@ -113,7 +114,7 @@ class StepPath:
         self._env_step = getattr(env, "step_tensors", None) or self._step_through_tensordict
         self._env_reset_rows = getattr(env, "reset_rows", None) or self._reset_through_tensordict
         # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
-        self._two, self._one = (torch.tensor(v, device=env.device) for v in (2.0, 1.0))
+        self._two, self._minus_one = (torch.tensor(v, device=env.device) for v in (2.0, -1.0))
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
         self.observation = self.state = self.constraint = None
         self._t = torch.zeros(B, dtype=torch.long, device=env.device)
@@ -172,16 +173,15 @@ class StepPath:
 
     def _step(self, random: bool, explore: bool) -> Step:
         obs = self.observation
-        if random:
-            mu = torch.rand(self._shape, device=obs.device).mul_(self._two).sub_(self._one)  # U(-1, 1) as UniformStart
+        if random:  # U(-1, 1), as UniformStart draws it
+            mu = uniform_actions(self._shape, self._minus_one, self._two, obs.device)
         else:
             mu = self.act(obs)
         direct = random and self.direct_start
         if explore and self.noise_std > 0 and not direct:
             if self._noise_of != self.noise_std:  # noise_std was changed since
                 self._noise, self._noise_of = torch.tensor(float(self.noise_std), device=obs.device), self.noise_std
-            mu = torch.clamp(torch.randn(self._shape, device=obs.device).mul_(self._noise).add_(mu), self.low,
-                             self.high)
+            mu = gaussian_exploration(mu, self._noise, self.low, self.high)
         action, infeasible = mu, None
         if self.safety is not None:
             if direct:

@@ -8,12 +8,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
-from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step
 from safe_marl.algorithms.lagrangian import PIDMultiplier
-from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
+from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, GaussianNoise, KeyModule, UniformStart
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
@@ -81,8 +80,7 @@ class DDPGAgents:
         self.critic_optimiser = torch.optim.Adam([self._online[1]], lr=s.critic_lr, fused=True)
         self.start = UniformStart(self.actor)
         spec = env.full_action_spec_unbatched[ACTION]
-        self.noise = AdditiveGaussianModule(spec=spec, sigma_init=s.noise_std, sigma_end=s.noise_std,
-                                            annealing_num_steps=1, action_key=ACTION, safe=True, device=env.device)
+        self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
 
     @property
     def flat_buffers(self) -> tuple[list[Tensor], list[Tensor]]:

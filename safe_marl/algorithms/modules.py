@@ -8,6 +8,9 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from safe_marl.exploration import gaussian_exploration, uniform_actions
 
 AGENTS = "agents"
 ACTION = (AGENTS, "action")
@@ -29,9 +32,31 @@ class KeyModule(TensorDictModuleBase):
         return tensordict.set(self.out_keys[0], self.module(*(tensordict.get(k) for k in self.in_keys)))
 
 
-def uniform_actions(reference: Tensor, low: float, high: float) -> Tensor:
+def _uniform_like(reference: Tensor, low: float, high: float) -> Tensor:
     """Uniform actions in ``[low, high]``, ``(*batch, N, 2)`` for a reference ``(*batch, N, f)``."""
-    return low + (high - low) * torch.rand((*reference.shape[:-1], 2), device=reference.device)
+    return uniform_actions((*reference.shape[:-1], 2), low, high - low, reference.device)
+
+
+class GaussianNoise(TensorDictModuleBase):
+    """``action <- clip(action + std N(0, 1), low, high)`` (:func:`~safe_marl.exploration.gaussian_exploration`),
+    off under ``DETERMINISTIC`` exploration, as TorchRL's ``AdditiveGaussianModule`` with a constant sigma.
+
+    Args:
+        std: the noise's standard deviation; low, high: the action bounds ``(2,)``.
+    """
+
+    def __init__(self, std: float, low: Tensor, high: Tensor, action_key=(AGENTS, "action")):
+        super().__init__()
+        self.in_keys = self.out_keys = [action_key]
+        self.register_buffer("std", torch.tensor(float(std), device=low.device))
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            key = self.out_keys[0]
+            tensordict.set(key, gaussian_exploration(tensordict.get(key), self.std, self.low, self.high))
+        return tensordict
 
 
 class UniformStart(TensorDictModuleBase):
@@ -52,7 +77,7 @@ class UniformStart(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self.random:
             return self.actor(tensordict)
-        action = uniform_actions(tensordict.get(self.in_keys[0]), self.low, self.high)
+        action = _uniform_like(tensordict.get(self.in_keys[0]), self.low, self.high)
         return tensordict.set(self.out_keys[0], action)
 
 
@@ -83,7 +108,7 @@ class DirectStart(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self.random:
             return tensordict
-        action = uniform_actions(tensordict.get(self.in_keys[0]), self.low, self.high)
+        action = _uniform_like(tensordict.get(self.in_keys[0]), self.low, self.high)
         tensordict.set(ACTION, action)
         if self.proposed:
             tensordict.set(PROPOSED, action)
