@@ -2,8 +2,9 @@
 defaults:
   - env: reach
   - safety: none
-  - algo: iddpg
   - collector: sync
+  - loss: fused        # fused (the fast hand-fused update) | torchrl (TorchRL's DDPGLoss/TD3Loss, buffer, collector)
+  - algo: iddpg
   - logger: wandb
   - _self_
   - protocol: text     # text (the thesis as written) | code (as its original code ran it); see docs/design.md §6
@@ -38,9 +39,9 @@ train:                 # the protocol (safe_marl.training.TrainSettings); the le
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null},${oc.select:loss.kind,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   sweep:
     dir: multirun/${study}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null},${oc.select:loss.kind,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   job:
     chdir: false

@@ -4,6 +4,11 @@ Each function calls a private API that is measurably cheaper than the public one
 (``python scripts/bench_micro.py``) and falls back to the public one when a release removes it;
 ``tests/test_compat.py`` holds every private call to the public one's result, so a release that changes a
 private API's meaning fails that test loudly instead of a run silently.
+
+One is not about speed: TorchRL's ``Collector`` keeps the step that its next iteration starts from (the carried
+observation and flags) in ``_carrier``, which its ``state_dict`` leaves out ("runtime environment state is not
+generally serializable"); an exact checkpoint of ``collector=torchrl`` reads and writes it here
+(``tests/test_torchrl_stack.py`` holds the resumed run to the unbroken one).
 """
 
 from __future__ import annotations
@@ -42,3 +47,20 @@ def own_parameters(module: nn.Module) -> list[Tensor]:
     if isinstance(params, dict):
         return [p for p in params.values() if p is not None]
     return list(module.parameters(recurse=False))
+
+
+def collector_carrier(collector) -> TensorDict:
+    """A copy of what a TorchRL ``Collector``'s next iteration starts from (``_carrier``, ``(*env batch)``)."""
+    carrier = getattr(collector, "_carrier", None)
+    if not isinstance(carrier, TensorDict):
+        raise RuntimeError(f"this TorchRL version's {type(collector).__name__} keeps no _carrier TensorDict: "
+                           "collector=torchrl cannot checkpoint exactly; use collector=sync")
+    return carrier.clone()
+
+
+def load_collector_carrier(collector, carrier: TensorDict) -> None:
+    """Write a saved :func:`collector_carrier` back into the collector, in place."""
+    live = getattr(collector, "_carrier", None)
+    if not isinstance(live, TensorDict) or live.batch_size != carrier.batch_size:
+        raise ValueError(f"checkpoint carrier {tuple(carrier.batch_size)} does not fit this collector's env batch")
+    live.update(carrier, inplace=True)

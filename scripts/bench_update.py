@@ -5,9 +5,9 @@
 
 Rows: iddpg and maddpg, update_order critic_first and simultaneous, N = 2, 4, 8 agents, with the fused update
 (hand-written backward, Adam fused=True: the default) and, for N = 2, Adam foreach=True beside it. The
-reference rows, on the same machine and batch: ``torchrl_ddpgloss`` is the former implementation (TorchRL's
-DDPGLoss + SoftUpdate + foreach Adam; iddpg, simultaneous, which is what DDPGLoss computes) and
-``autograd_fused`` the same stacked losses through autograd. Each cell: median and min over repeats of wall ms
+reference rows, on the same machine and batch: ``loss_torchrl`` is the ``loss=torchrl`` learner (TorchRL's
+DDPGLoss + SoftUpdate + torch Adam, iddpg; and TD3Loss for td3, two critics per agent, the actor every second
+update) and ``autograd_fused`` the same stacked losses through autograd. Each cell: median and min over repeats of wall ms
 per update, and the process's CPU ms (less sensitive to a shared machine). Target: <= 3 ms for two agents.
 
 The last rows run the default update on two threads (``update_threads``, what a single run uses on this
@@ -27,11 +27,9 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
-from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
-
-from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms import DDPGAgents, DDPGSettings, TD3Agents, TD3Settings, TorchRLAgents
 from safe_marl.algorithms.flops import matmul_rate, update_flops
+from safe_marl.algorithms.torchrl_learner import as_batch
 from safe_marl.algorithms.update import actor_loss, critic_loss, polyak_update, td_target
 from safe_marl.envs import ReachEnv
 from safe_marl.training.trainer import torch_threads
@@ -97,32 +95,13 @@ def autograd_cell(n_agents: int, updates: int, repeats: int) -> dict:
     return timed(step, updates, repeats)
 
 
-def ddpgloss_cell(n_agents: int, updates: int, repeats: int) -> dict:
-    """The former update: DDPGLoss on the group's nested keys, one backward of the summed losses."""
+def torchrl_cell(n_agents: int, algo: str, updates: int, repeats: int) -> dict:
+    """``loss=torchrl``'s update (:class:`TorchRLAgents`: DDPGLoss, SoftUpdate, torch Adam; or TD3Loss)."""
     env = ReachEnv(n_agents=n_agents, num_envs=1, seed=0)
-    agents = DDPGAgents(env, DDPGSettings(batch_size=BATCH))
-    loss = DDPGLoss(agents.actor, agents.critic, loss_function="smooth_l1", delay_actor=True, delay_value=True,
-                    reduction="none")
-    loss.set_keys(reward=("agents", "reward"), done=("agents", "done"), terminated=("agents", "terminated"),
-                  state_action_value=("agents", "state_action_value"))
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
-    updater = SoftUpdate(loss, eps=0.995)
-    actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=1e-3, foreach=True)
-    critic_opt = torch.optim.Adam(loss.value_network_params.flatten_keys().values(), lr=1e-3, foreach=True)
-    obs, action, reward, next_obs, terminated = make_batch(env, BATCH)
-    td = TensorDict({"agents": {"observation": obs, "action": action}, "next": {"agents": {
-        "observation": next_obs, "reward": reward, "terminated": terminated, "done": terminated}}}, batch_size=[BATCH])
-
-    def step():
-        out = loss(td)
-        actor_opt.zero_grad(set_to_none=True)
-        critic_opt.zero_grad(set_to_none=True)
-        (out["loss_actor"].sum() + out["loss_value"].sum()).backward()
-        actor_opt.step()
-        critic_opt.step()
-        updater.step()
-
-    return timed(step, updates, repeats)
+    agents = (TD3Agents(env, TD3Settings(batch_size=BATCH)) if algo == "td3"
+              else TorchRLAgents(env, DDPGSettings(batch_size=BATCH, centralised=algo == "maddpg")))
+    batch = as_batch(*make_batch(env, BATCH))
+    return timed(lambda: agents.learn(batch), updates, repeats)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -140,7 +119,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{impl:<28}{algo:<8}{order:<14}{n:>3}{threads:>4}{cell['ms_median']:>9.2f}{cell['ms_min']:>9.2f}"
               f"{cell['cpu_ms_median']:>9.2f}", flush=True)
 
-    record("torchrl_ddpgloss", "iddpg", "simultaneous", 2, ddpgloss_cell(2, updates, repeats))
+    for algo in ("iddpg", "td3"):
+        record("loss_torchrl", algo, "critic_first", 2, torchrl_cell(2, algo, updates, repeats))
     record("autograd_fused", "iddpg", "critic_first", 2, autograd_cell(2, updates, repeats))
     for n in (2, 4, 8):
         for algo in ("iddpg", "maddpg"):
@@ -168,13 +148,13 @@ def main(argv: list[str] | None = None) -> dict:
     summary = {"target_ms": TARGET_MS, "default_ms_median": default["ms_median"],
                "two_threads_ms_median": two["ms_median"],
                "meets_target": min(default["ms_median"], two["ms_median"]) <= TARGET_MS,
-               "speedup_vs_ddpgloss": reference["ms_median"] / default["ms_median"],
+               "speedup_vs_torchrl": reference["ms_median"] / default["ms_median"],
                "update_matmul_mflop": flops / 1e6, "matmul_gflops": {str(t): r / 1e9 for t, r in rates.items()},
                "matmul_floor_ms": {str(t): f for t, f in floors.items()}, "calls_floor_ms": calls_ms,
                "floor_two_threads_ms": calls_ms + floors[2]}
     print(f"two agents, iddpg, critic_first: {default['ms_median']:.2f} ms per update on 1 thread, "
-          f"{two['ms_median']:.2f} ms on 2 (target <= {TARGET_MS} ms); {summary['speedup_vs_ddpgloss']:.1f}x the "
-          f"DDPGLoss update on this machine")
+          f"{two['ms_median']:.2f} ms on 2 (target <= {TARGET_MS} ms); {summary['speedup_vs_torchrl']:.1f}x the "
+          f"loss=torchrl update (DDPGLoss) on this machine")
     print(f"matmul floor: {flops / 1e6:.0f} MFLOP per update at {rates[1] / 1e9:.1f} GFLOP/s (1 thread) = "
           f"{floors[1]:.2f} ms, at {rates[2] / 1e9:.1f} GFLOP/s (2 threads) = {floors[2]:.2f} ms")
     print(f"calls floor: the same update at batch 1 (its calls, next to no arithmetic) takes {calls_ms:.2f} ms; "

@@ -24,7 +24,7 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms import DDPGSettings, build_learner, check_learner
 from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
 from safe_marl.envs import ReachEnv
 from safe_marl.overrides import check_overrides
@@ -101,6 +101,7 @@ def choices(cfg: DictConfig) -> dict[str, str]:
         return dict(HydraConfig.get().runtime.choices)
     # composed without a Hydra run (tests, notebooks): name the groups after the settings
     algo = ("maddpg" if cfg.algo.centralised else "iddpg") + ("_lag" if cfg.algo.get("lagrangian") else "")
+    algo = "td3" if "policy_delay" in cfg.algo else algo
     return {"env": "reach", "safety": cfg.safety.model, "algo": algo}
 
 
@@ -111,7 +112,8 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
     ``wandb_id`` is the resumed run's, so a resumed run continues its wandb run, or a new one.
     """
     chosen = choices(cfg)
-    algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"))
+    algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"),
+                     cfg.get("loss", {}).get("kind"))
     solver, iterations = cfg.safety.get("solver"), cfg.safety.get("iterations")
     signal_model = cfg.safety.get("signal_model")
     setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
@@ -223,6 +225,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     env = instantiate(cfg.env, device=device)
     eval_env = instantiate(cfg.env, device=device, num_envs=train.eval_envs, seed=cfg.seed + 1)
     algo = instantiate(cfg.algo)
+    check_learner(algo, cfg.loss.kind)
     build_safety = instantiate(cfg.safety)  # validates the pre-training settings
     # a layer without pre-training validates model, solver, iterations, hidden (and loads safety.checkpoint)
     safety, _ = build_safety(env, checkpoint=None if checkpoint else cfg.safety.get("checkpoint"),
@@ -251,7 +254,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
         history = None
     else:  # the checkpoint carries the safety model and the metrics so far
         safety, pretrain_log, history = plan.safety, None, plan.checkpoint.metrics_file
-    agents = DDPGAgents(plan.env, plan.algo)
+    agents = build_learner(plan.env, plan.algo, cfg.loss.kind)
     logger = make_run_logger(cfg.logger.kind, run_dir, plan.info, cfg.logger.project, plan.wandb_mode, name=name)
     sink = MetricsSink(run_dir, logger, history=history)
     trainer = Trainer(plan.env, plan.eval_env, agents, safety, plan.settings, run_dir, sink, seed=cfg.seed,

@@ -13,9 +13,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms import DDPGAgents, DDPGSettings, check_learner
 from safe_marl.envs import ReachEnv
-from safe_marl.training import LOGGERS, MetricsSink, Trainer, TrainSettings, make_logger, read_metrics
+from safe_marl.training import COLLECTORS, LOGGERS, MetricsSink, Trainer, TrainSettings, make_logger, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -49,7 +49,7 @@ def tiny_run(tmp_path, *overrides):
 
 
 GROUPS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml"))
-          for group in ("env", "safety", "algo", "collector", "logger")}
+          for group in ("env", "safety", "algo", "loss", "collector", "logger")}
 
 
 @pytest.mark.parametrize("group, option", [(g, o) for g, opts in GROUPS.items() for o in opts])
@@ -63,7 +63,10 @@ def test_every_config_option_composes_and_instantiates(group, option, tmp_path, 
         logger = make_logger(cfg.logger.kind, tmp_path, "x", cfg.logger.project, "g", cfg.logger.mode)
         assert (logger is None) == (option == "none")
     elif group == "collector":
-        assert cfg.collector.kind in ("sync", "multisync") and cfg.collector.workers >= 1
+        assert cfg.collector.kind in COLLECTORS and cfg.collector.workers >= 1
+    elif group == "loss":
+        assert cfg.loss.kind == option and cfg.collector.kind == ("torchrl" if option == "torchrl" else "sync")
+        check_learner(instantiate(cfg.algo), cfg.loss.kind)
     elif group == "safety":
         assert callable(instantiate(cfg.safety))
     else:

@@ -12,7 +12,7 @@ from torch import Tensor
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step
 from safe_marl.algorithms.lagrangian import PIDMultiplier
-from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, GaussianNoise, KeyModule, UniformStart
+from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
@@ -41,6 +41,8 @@ class DDPGAgents:
         env: the env (for the specs).
         settings: hyperparameters.
     """
+
+    stack = "fused"  # replay: safe_marl.training.replay.ReplayBuffer
 
     def __init__(self, env: ReachEnv, settings: DDPGSettings):
         self.settings, self.n_agents = settings, env.n_agents
@@ -90,16 +92,9 @@ class DDPGAgents:
 
     # ------------------------------------------------------------------------------------------------ acting
     def policy(self, safety_layer: TensorDictModuleBase | None = None) -> TensorDictSequential:
-        """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy.
-
-        The noise is off under ``DETERMINISTIC`` exploration. With ``random_start=direct`` a last module replaces
-        the action by a uniform draw while ``start.random`` is set (no noise, no layer).
-        """
-        modules = [self.start, self.noise] + ([safety_layer] if safety_layer is not None else [])
-        if self.settings.random_start == "direct":
-            layer_keys = safety_layer.out_keys if safety_layer is not None else ()
-            modules.append(DirectStart(self.start.random, layer_keys, low=self.start.low, high=self.start.high))
-        return TensorDictSequential(*modules)
+        """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy
+        (:func:`~safe_marl.algorithms.modules.exploration_policy`)."""
+        return exploration_policy(self.start, self.noise, safety_layer, self.settings.random_start)
 
     def act(self, observation: Tensor) -> Tensor:
         """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient.
@@ -123,6 +118,11 @@ class DDPGAgents:
         return self.update_tensors(batch.get(OBSERVATION), batch.get(ACTION), batch.get(("next", AGENTS, "reward")),
                                    batch.get(("next", AGENTS, "observation")),
                                    batch.get(("next", AGENTS, "terminated")), cost)
+
+    def learn(self, sample: dict[str, Tensor]) -> tuple[Tensor, ...]:
+        """:meth:`update_tensors` on a sample of :class:`~safe_marl.training.replay.ReplayBuffer` (its fields)."""
+        return self.update_tensors(sample["observation"], sample["action"], sample["reward"],
+                                   sample["next_observation"], sample["terminated"], sample.get("cost"))
 
     def update_multipliers(self, episode_cost: Tensor) -> Tensor:
         """One step of every agent's ``lambda`` on the episodes that just ended, ``(E, N)``; returns ``(N,)``."""

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
 from torchrl.envs.utils import ExplorationType, exploration_type
 
@@ -115,3 +115,17 @@ class DirectStart(TensorDictModuleBase):
         for key in self.zero_keys:
             tensordict.set(key, torch.zeros_like(tensordict.get(key)))
         return tensordict
+
+
+def exploration_policy(start: UniformStart, noise: GaussianNoise, safety_layer: TensorDictModuleBase | None,
+                       random_start: str) -> TensorDictSequential:
+    """``start/actor -> noise -> safety layer [-> direct start]``: a learner's collector policy.
+
+    The noise is off under ``DETERMINISTIC`` exploration. With ``random_start="direct"`` a last module replaces
+    the action by a uniform draw while ``start.random`` is set (no noise, no layer).
+    """
+    modules = [start, noise] + ([safety_layer] if safety_layer is not None else [])
+    if random_start == "direct":
+        layer_keys = safety_layer.out_keys if safety_layer is not None else ()
+        modules.append(DirectStart(start.random, layer_keys, low=start.low, high=start.high))
+    return TensorDictSequential(*modules)

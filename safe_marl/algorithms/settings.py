@@ -123,3 +123,26 @@ class DDPGSettings:
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")
+
+
+@dataclass(frozen=True)
+class TD3Settings(DDPGSettings):
+    """TD3's settings (``algo=td3``; Fujimoto et al. 2018, their defaults): DDPG's, plus
+
+    Args:
+        policy_noise: std of the target policy smoothing noise on the target action (action units).
+        noise_clip: that noise is clipped to ``[-noise_clip, noise_clip]``.
+        policy_delay: the actor and the targets step every ``policy_delay`` critic updates.
+    """
+
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.lagrangian:
+            raise ValueError("algo=td3 has no Lagrangian variant (algo.lagrangian must be false)")
+        for name in ("policy_noise", "noise_clip"):
+            require_real(f"algo.{name}", getattr(self, name), 0.0)
+        require_int("algo.policy_delay", self.policy_delay, 1)

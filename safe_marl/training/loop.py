@@ -21,11 +21,10 @@ def actor_of(agents) -> Callable[[Tensor], Tensor]:
     return agents.act
 
 
-def updater_of(agents) -> Callable[[dict[str, Tensor]], tuple[Tensor, ...]]:
-    """One learner update from a replay sample (:meth:`ReplayBuffer.sample`), returning the per-agent values of
-    the learner's ``loss_names``: the one place that knows the learner's update API."""
-    return lambda b: agents.update_tensors(b["observation"], b["action"], b["reward"], b["next_observation"],
-                                           b["terminated"], b.get("cost"))
+def updater_of(agents) -> Callable[[object], tuple[Tensor, ...]]:
+    """One learner update from a sample of its replay (the fused learner's :meth:`ReplayBuffer.sample` dict, the
+    TorchRL one's TensorDict), returning the per-agent values of the learner's ``loss_names``."""
+    return agents.learn
 
 
 class CollectorSteps:

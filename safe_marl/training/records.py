@@ -72,14 +72,20 @@ def setting_name(preset: str, solver: str | None = None, iterations: int | None 
     return name
 
 
+TORCHRL_ONLY = ("td3",)  # algo presets that run on loss=torchrl only
+
+
 def algo_name(preset: str, lagrangian: bool | None = None, cost_limit: float | None = None,
-              cost: str | None = None) -> str:
+              cost: str | None = None, loss: str | None = None) -> str:
     """An algo preset's name, plus a Lagrangian learner's cost limit and cost kind (``iddpg_lag-d7.5``,
-    ``maddpg_lag-d1-failure``): runs that differ only in them must not share a name."""
-    if not lagrangian:
-        return preset
-    name = f"{preset}-d{float(cost_limit):g}"
-    return name + (f"-{cost}" if cost not in (None, "violations") else "")
+    ``maddpg_lag-d1-failure``) and ``-torchrl`` for a DDPG learner on TorchRL's losses (``iddpg-torchrl``; TD3
+    has no other path): runs that differ only in them must not share a name."""
+    name = preset
+    if lagrangian:
+        name = f"{preset}-d{float(cost_limit):g}" + (f"-{cost}" if cost not in (None, "violations") else "")
+    if loss not in (None, "fused") and preset not in TORCHRL_ONLY:
+        name += f"-{loss}"
+    return name
 
 
 def protocol_variant(protocol: dict[str, str]) -> str:

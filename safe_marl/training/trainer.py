@@ -11,9 +11,10 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import torch
-from torchrl.collectors import MultiSyncCollector
+from torchrl.collectors import Collector, MultiSyncCollector
 
-from safe_marl.algorithms.ddpg import DDPGAgents
+from safe_marl.algorithms import DDPGAgents, TorchRLAgents
+from safe_marl.compat import collector_carrier, load_collector_carrier
 from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
@@ -26,8 +27,9 @@ from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
 from safe_marl.training.threads import UpdateThreads
 from safe_marl.training.timing import PhaseTimes
+from safe_marl.training.torchrl_replay import TorchRLReplay
 
-COLLECTORS = ("sync", "multisync")
+COLLECTORS = ("sync", "torchrl", "multisync")
 
 
 @contextmanager
@@ -44,20 +46,25 @@ def torch_threads(n: int) -> Iterator[None]:
 class Trainer:
     """Runs ``settings.epochs`` epochs of the protocol for an agent group behind an optional safety layer.
 
-    ``collector="sync"`` steps the env batch in this process on the lean path of :mod:`safe_marl.training.loop`
-    (exact resume, staggered starts); ``"multisync"`` steps ``workers`` copies of it in worker processes through
+    ``collector="sync"`` steps the env batch in this process on the lean path of :mod:`safe_marl.stepping`
+    (exact resume, staggered starts); ``"torchrl"`` through TorchRL's ``Collector`` in this process (exact
+    resume; no staggered start); ``"multisync"`` steps ``workers`` copies of it in worker processes through
     TorchRL's ``MultiSyncCollector`` (no exact checkpoint; the start is not staggered).
+
+    The learner's ``stack`` picks the replay: ``"fused"`` (:class:`~safe_marl.algorithms.DDPGAgents`) the
+    preallocated :class:`ReplayBuffer`, ``"torchrl"`` (:class:`~safe_marl.algorithms.TorchRLAgents`) TorchRL's
+    own buffer (:class:`~safe_marl.training.torchrl_replay.TorchRLReplay`).
 
     Args:
         env: the training env (batched over ``num_envs``).
         eval_env: the evaluation env (same arena).
-        agents: actors, critics, losses and optimisers.
+        agents: actors, critics, losses and optimisers (either learner).
         safety: the safety layer, or ``None`` (the "Unsafe" policy).
         settings: epochs, steps and the update schedule.
         run_dir: where metrics, checkpoints and ``timing.json`` (seconds per phase) go.
         sink: the metrics writer.
         seed: base seed (evaluation ``e`` reseeds the eval env with ``seed + 10_000 + e``).
-        collector: ``"sync"`` or ``"multisync"``.
+        collector: ``"sync"``, ``"torchrl"`` or ``"multisync"``.
         workers: processes of the multisync collector.
         progress: show a tqdm bar.
         update_threads: torch CPU threads for the learner's updates (their batched matmuls are the one part
@@ -69,7 +76,7 @@ class Trainer:
         self,
         env: ReachEnv,
         eval_env: ReachEnv,
-        agents: DDPGAgents,
+        agents: DDPGAgents | TorchRLAgents,
         safety: SafetyLayer | None,
         settings: TrainSettings,
         run_dir: str | Path,
@@ -93,6 +100,14 @@ class Trainer:
         if collector == "sync":
             self.path = StepPath(env, act, safety, hp.noise_std, stagger=settings.stagger,
                                  direct_start=hp.random_start == "direct")
+            self.collector = None
+            num_envs = env.num_envs
+        elif collector == "torchrl":
+            self.policy = agents.policy(safety)
+            with torch.random.fork_rng(devices=[]):  # building it runs the policy once: the run's draws stay as they are
+                self.collector = Collector(env, self.policy, frames_per_batch=env.num_envs, total_frames=-1,
+                                           auto_register_policy_transforms=False)
+            self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
             num_envs = env.num_envs
         else:
             make = env.factory()
@@ -105,8 +120,11 @@ class Trainer:
             num_envs = env.num_envs * workers
         self.eval_path = StepPath(eval_env, act, safety)
         self.lagrangian = agents.multiplier is not None
-        self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, hp.replay, env.device,
-                                   cost=self.lagrangian)
+        if agents.stack == "torchrl":
+            self.buffer = TorchRLReplay(hp.buffer_size, env.n_agents, env.device)
+        else:
+            self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, hp.replay, env.device,
+                                       cost=self.lagrangian)
         # episode costs (summed per agent): logged for every learner, and the Lagrangian multipliers' input
         self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device, track_extra=True, extra_mean=False)
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0,
@@ -194,7 +212,8 @@ class Trainer:
             out.update({f"train/episode_cost/agent_{i}": episode_cost[i].item() for i in range(n)})
             out["train/episode_length"] = lengths.float().mean().item()
         if w["losses"]:  # (updates, values, N): each update's values in the learner's loss_names order
-            means = torch.stack([torch.stack(values) for values in w["losses"]]).mean(0)
+            # nanmean: TD3's actor loss is NaN on the updates that do not step the actor
+            means = torch.stack([torch.stack(values) for values in w["losses"]]).nanmean(0)
             for name, mean in zip(self.agents.loss_names, means):
                 out.update({f"train/{name}/agent_{i}": mean[i].item() for i in range(n)})
         if self.lagrangian:
@@ -225,7 +244,8 @@ class Trainer:
         run_start, started_at, iterations = time.perf_counter(), time.time(), 0
         updates_before = self.counters["updates"]
         s, hp, times = self.settings, self.agents.settings, self.times
-        remote = isinstance(self.path, CollectorSteps)
+        remote = isinstance(self.path, CollectorSteps)  # the collector reset its envs when it was built
+        workers = isinstance(self.collector, MultiSyncCollector) if remote else False
         if resume is not None:
             self._load(resume)
         elif not remote:
@@ -255,7 +275,7 @@ class Trainer:
                     losses = [self.update_threads.run(self._sampled_update) for _ in range(n_updates)]
                 self.counters["updates"] += len(losses)
                 self.schedule[len(losses)] += 1
-                if remote and (losses or self.counters["frames"] <= hp.start_steps + frames):
+                if workers and (losses or self.counters["frames"] <= hp.start_steps + frames):
                     self.collector.update_policy_weights_()  # workers hold copies: send weights and the start flag
                 t2 = clock()
                 self._record(step, returns, lengths, episode_cost, losses)
@@ -312,10 +332,15 @@ class Trainer:
             state["safety_config"] = self.safety.model.config()
         return state
 
+    def _exact(self) -> bool:
+        """Whether this collection can checkpoint exactly (multisync: its workers own the in-flight steps)."""
+        return isinstance(self.path, StepPath) or isinstance(self.collector, Collector)
+
     def _save(self) -> None:
-        if not isinstance(self.path, StepPath):
-            return  # multisync: workers own the in-flight steps; no exact checkpoint
-        carrier, content = self.path.carrier(), self.buffer.content()
+        if not self._exact():
+            return
+        content = self.buffer.content()
+        carrier = self.path.carrier() if isinstance(self.path, StepPath) else collector_carrier(self.collector)
         self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
                         carrier, self.sink.path, settings_file=self.run_dir / SETTINGS_FILE)
@@ -331,8 +356,9 @@ class Trainer:
                 f"safety model {(state['safety_config'] or {}).get('kind', 'none')!r}; this run has "
                 f"{self.env.n_agents} agent(s) with {(config or {}).get('kind', 'none')!r}"
             )
-        if not isinstance(self.path, StepPath):
-            raise ValueError("resume needs collector=sync (the multisync workers' in-flight steps are not saved)")
+        if not self._exact():
+            raise ValueError("resume needs collector=sync or torchrl (the multisync workers' in-flight steps are "
+                             "not saved)")
         if content is None and state.get("buffer_len", 0) > 0:
             warnings.warn(f"checkpoint {str(checkpoint.directory)!r} has no replay buffer (only the newest checkpoint "
                           "keeps it): training goes on with an empty buffer, not as an exact continuation",
@@ -344,7 +370,10 @@ class Trainer:
         self.tracker.load_state_dict(state["tracker"])
         self.env.load_arena_state(state["env"])
         self.buffer.restore(content, state.get("replay_cursor", 0 if content is None else content.batch_size[0]))
-        self.path.load_carrier(carrier)
+        if isinstance(self.path, StepPath):
+            self.path.load_carrier(carrier)
+        else:
+            load_collector_carrier(self.collector, carrier)
         torch.set_rng_state(state["rng"])
         if self.sink.path.stat().st_size == 0:  # a sink that already holds the history (scripts/train.py) keeps it
             self.sink.restore(checkpoint.metrics_file)
