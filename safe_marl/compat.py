@@ -53,7 +53,7 @@ def collector_carrier(collector) -> TensorDict:
     """A copy of what a TorchRL ``Collector``'s next iteration starts from (``_carrier``, ``(*env batch)``)."""
     carrier = getattr(collector, "_carrier", None)
     if not isinstance(carrier, TensorDict):
-        raise RuntimeError(f"this TorchRL version's {type(collector).__name__} keeps no _carrier TensorDict: "
+        raise TypeError(f"this TorchRL version's {type(collector).__name__} keeps no _carrier TensorDict: "
                            "collector=torchrl cannot checkpoint exactly; use collector=sync")
     return carrier.clone()
 

@@ -27,6 +27,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from safe_marl.algorithms import DDPGAgents, DDPGSettings, TD3Agents, TD3Settings, TorchRLAgents
 from safe_marl.algorithms.flops import matmul_rate, update_flops
 from safe_marl.algorithms.torchrl_learner import as_batch

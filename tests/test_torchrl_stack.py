@@ -9,8 +9,15 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from safe_marl.algorithms import (DDPGAgents, DDPGSettings, TD3Agents, TD3Settings, TorchRLAgents, build_learner,
-                                  check_learner)
+from safe_marl.algorithms import (
+    DDPGAgents,
+    DDPGSettings,
+    TD3Agents,
+    TD3Settings,
+    TorchRLAgents,
+    build_learner,
+    check_learner,
+)
 from safe_marl.algorithms.torchrl_learner import as_batch
 from safe_marl.envs import ReachEnv
 from safe_marl.training import read_metrics
@@ -140,7 +147,7 @@ def test_torchrl_replay_checkpoints_as_the_fused_one_and_restores_its_cursor():
     content = buffer.content()
     assert buffer.cursor == fused.cursor == 20 and len(buffer) == 50
     assert set(content.keys()) == set(fused.content().keys())
-    for key in content.keys():
+    for key in content.keys():  # noqa: SIM118 - iterating a TensorDict walks its batch, not its keys
         assert torch.equal(content[key], fused.content()[key]), key
     restored = TorchRLReplay(50, 2)
     restored.restore(content, buffer.cursor)
@@ -148,7 +155,7 @@ def test_torchrl_replay_checkpoints_as_the_fused_one_and_restores_its_cursor():
     more = transitions(env, 5, torch.Generator().manual_seed(5))
     for b in (buffer, restored):
         b.extend(*more, more[-1])
-    for key in content.keys():
+    for key in content.keys():  # noqa: SIM118 - iterating a TensorDict walks its batch, not its keys
         assert torch.equal(buffer.content()[key], restored.content()[key]), key
 
 
@@ -162,7 +169,7 @@ TINY = ["train.epochs=2", "train.steps_per_epoch=300", "train.eval_steps=60", "t
 def tiny_run(run_dir, *overrides):
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[*TINY, *overrides])
-    final, trainer = train_script.train(cfg, run_dir, "test_run")
+    _, trainer = train_script.train(cfg, run_dir, "test_run")
     return trainer, read_metrics(run_dir)
 
 

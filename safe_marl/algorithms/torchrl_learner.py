@@ -17,6 +17,9 @@ learners (``algo=iddpg``) are the same maths on both paths (``tests/test_torchrl
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
@@ -30,8 +33,8 @@ from safe_marl.envs import ReachEnv
 
 OBSERVATION = (AGENTS, "observation")
 VALUE = (AGENTS, "state_action_value")
-LOSS_KEYS = {"reward": (AGENTS, "reward"), "done": (AGENTS, "done"), "terminated": (AGENTS, "terminated"),
-             "state_action_value": VALUE}
+LOSS_KEYS: Mapping[str, object] = MappingProxyType({"reward": (AGENTS, "reward"), "done": (AGENTS, "done"), "terminated": (AGENTS, "terminated"),
+             "state_action_value": VALUE})
 
 
 class TorchRLAgents:
@@ -157,7 +160,7 @@ class TD3Agents(TorchRLAgents):
     targets stepped every ``policy_delay`` updates. The critic loss is the sum of the twins' losses."""
 
     _critic_name = "qvalue"
-    _keys = {**LOSS_KEYS, "action": ACTION}  # the replayed action, which the target smoothing noise is shaped like
+    _keys = MappingProxyType({**LOSS_KEYS, "action": ACTION})  # the replayed action, which the target smoothing noise is shaped like
 
     def __init__(self, env: ReachEnv, settings: TD3Settings):
         if not isinstance(settings, TD3Settings):

@@ -5,14 +5,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import numbers
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compat import unchecked_tensordict
@@ -20,45 +18,15 @@ from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.fast_step import FastStepMixin
 from safe_marl.envs.params import ARENA, ArenaParams
+from safe_marl.envs.specs import ArenaState as _ArenaState
+from safe_marl.envs.specs import reach_specs
+from safe_marl.envs.specs import render_size as _render_size
 from safe_marl.validation import all_finite, require_int
 
 BACKENDS = ("pybullet", "torch")
 RENDER_MODES = (None, "rgb_array", "human")
 ARENA_FIELDS = frozenset(f.name for f in dataclasses.fields(ArenaParams)) - {"n_agents"}
 ACTION = ("agents", "action")
-
-
-def _render_size(value: Sequence[int]) -> tuple[int, int]:
-    """``(height, width)``, two integers >= 1."""
-    try:
-        height, width = value
-        ok = all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1 for v in (height, width))
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"render_size must be (height, width), two integers >= 1, got {value!r}")
-    return int(height), int(width)
-
-
-class _ArenaState:
-    """Mutable per-env state, kept off the ``nn.Module`` so that updating it each step costs no ``__setattr__``.
-
-    ``pos``, ``vel`` (last clipped action), ``target`` (true, repeated per agent) and ``seen`` (noisy target as
-    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode (these are ``FIELDS``, what
-    a checkpoint keeps). ``respawn_free`` counts the steps to come on which no env can respawn its target (a lower
-    bound, 0 = look): the step clocks all advance by one, so it is known from the clocks; a reset may bring a
-    respawn nearer ("window" respawns on an episode's first step), so every reset and load sets it to 0.
-    """
-
-    FIELDS = ("pos", "vel", "target", "seen", "steps")
-    __slots__ = (*FIELDS, "respawn_free")
-
-    def __init__(self, num_envs: int, n_agents: int, device: torch.device):
-        self.pos, self.vel, self.target, self.seen = (
-            torch.zeros(num_envs, n_agents, 2, device=device) for _ in range(4)
-        )
-        self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
-        self.respawn_free = 0
 
 
 class ReachEnv(FastStepMixin, EnvBase):
@@ -168,32 +136,9 @@ class ReachEnv(FastStepMixin, EnvBase):
 
     # ----------------------------------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
-        B, N, K, dev = self.num_envs, self.params.n_agents, self.params.n_signals, self.device
-        agents = lambda **specs: Composite(**specs, shape=(B, N), device=dev)  # noqa: E731
-        flag = lambda *shape: Categorical(2, shape=shape, dtype=torch.bool, device=dev)  # noqa: E731
-        self.observation_spec = Composite(
-            agents=agents(
-                observation=Unbounded((B, N, self.params.obs_dim), device=dev),
-                state=Unbounded((B, N, 4), device=dev),
-                constraint=Unbounded((B, N, K), device=dev),
-            ),
-            shape=(B,), device=dev,
-        )
-        # Unclipped actions: the env takes any finite float32 action, which is what Unbounded's space declares.
-        if self.params.clip_actions:
-            action = Bounded(-1.0, 1.0, (B, N, 2), device=dev)
-        else:
-            action = Unbounded((B, N, 2), device=dev)
-        self.action_spec = Composite(agents=agents(action=action), shape=(B,), device=dev)
-        self.reward_spec = Composite(
-            agents=agents(reward=Unbounded((B, N, 1), device=dev), cost=Unbounded((B, N, 1), device=dev)),
-            shape=(B,), device=dev,
-        )
-        self.done_spec = Composite(
-            done=flag(B, 1), terminated=flag(B, 1), truncated=flag(B, 1),
-            agents=agents(done=flag(B, N, 1), terminated=flag(B, N, 1)),
-            shape=(B,), device=dev,
-        )
+        specs = reach_specs(self.params, self.num_envs, self.device)
+        self.observation_spec, self.action_spec = specs["observation"], specs["action"]
+        self.reward_spec, self.done_spec = specs["reward"], specs["done"]
 
     # ------------------------------------------------------------------------------------------- inspection
     @property
