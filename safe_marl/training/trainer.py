@@ -156,15 +156,15 @@ class Trainer:
     def _sampled_update(self):
         return self._update(self.buffer.sample(self.agents.settings.batch_size))
 
-    def _store(self, step: Step) -> None:
+    def _store(self, step: Step, cost: torch.Tensor | None) -> None:
+        """Write the step's transitions (with the learner's ``cost`` ``(B, N, 1)`` where it learns one)."""
         observation = step.observation
         if self._positions is not None:  # DESIGN §6 row 8: the original code's stored "observation"
             observation = observation.index_copy(-1, self._positions, step.next_observation[..., self._positions])
         # the lean path's step tensors are fresh each step, so their copy can wait for the next sample; a
         # collector's batches may be reused buffers, written at once
         self.buffer.extend(observation, step.action, step.reward, step.next_observation, step.agent_terminated,
-                           step.agent_done, defer=isinstance(self.path, StepPath),
-                           cost=self._cost(step) if self.lagrangian else None)
+                           step.agent_done, defer=isinstance(self.path, StepPath), cost=cost)
 
     def _cost(self, step: Step) -> torch.Tensor:
         """The learner's per-agent-step cost ``(B, N, 1)``: violated signals, or 1 on a hard failure."""
@@ -263,8 +263,9 @@ class Trainer:
                 step = self.path.step(random=self.counters["frames"] < hp.start_steps, explore=True)
                 frames = step.observation.shape[0]
                 self.counters["frames"] += frames
-                self._store(step)
-                cost = self._cost(step) if self.lagrangian else step.cost
+                cost = self._cost(step) if self.lagrangian else None  # computed once: replay and episode sums
+                self._store(step, cost)
+                cost = step.cost if cost is None else cost
                 returns, lengths, episode_cost = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
                                                                    cost.squeeze(-1), any_done=step.ended)
                 if self.lagrangian and lengths.numel():  # lambda steps on the episodes that just ended
