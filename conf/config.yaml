@@ -5,6 +5,7 @@ defaults:
   - algo: iddpg
   - collector: sync
   - logger: wandb
+  - /schema/train@train   # the protocol: safe_marl.training.TrainSettings's defaults; the learner's schedule is in algo
   - _self_
   - protocol: text     # text (the thesis as written) | code (as its original code ran it); see docs/design.md §6
   - override hydra/job_logging: stdout   # no <job>.log file in the run directory
@@ -19,18 +20,6 @@ update_threads: auto   # torch CPU threads for the learner's updates (batched ma
 study: default         # names a group of runs (the wandb group and output folder): study=my_sweep
 resume: null           # a checkpoint directory (or a run directory) to continue from
 progress: true         # tqdm progress bars
-
-train:                 # the protocol (safe_marl.training.TrainSettings); the learner's schedule is in algo
-  epochs: 10
-  steps_per_epoch: 6000   # env steps per epoch, summed over the env batch
-  eval_steps: 1500        # noise-free evaluation steps after each epoch, split over eval_envs
-  eval_envs: 5
-  checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
-  log_every: 1000         # frames between two train-metric records
-  keep_checkpoints: 2     # newest checkpoints kept; only the newest keeps the replay buffer
-  stagger: true           # cut the batched envs' first episodes at evenly spaced lengths (false: lockstep start)
-  store_post_step_positions: false  # true: the thesis code's stored observation, positions after the step (DESIGN §6 row 8)
-  eval_after_last: true   # false: the thesis code's protocol, no evaluation after the last epoch (row 15)
 
 # Run folders are <time>__<setting>__<algo>[__<protocol>]__<seed>; the setting is the safety preset plus the
 # solver/iterations where they differ from the preset (rgsm-exact-it3), the protocol variant is left out for plain

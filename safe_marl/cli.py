@@ -14,6 +14,7 @@ from typing import TypeVar
 
 from omegaconf import OmegaConf
 
+from safe_marl.structured_configs import register_configs
 from safe_marl.training.records import algo_name, protocol_suffix, setting_name
 
 T = TypeVar("T")
@@ -124,6 +125,7 @@ def _compose(conf_dir: str, groups: tuple[str, ...]):
     """The config ``conf_dir`` composes with these group choices (read only: shared between calls)."""
     from hydra import compose, initialize_config_dir
 
+    register_configs()  # conf/ starts from the library's schemas
     with initialize_config_dir(config_dir=conf_dir, version_base="1.3"):
         return compose(config_name="config", overrides=list(groups))
 

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from safe_marl.structured_configs import register_configs
+
 # Hydra's wording for a key that the config does not have
 _CANNOT_OVERRIDE = re.compile(r"Could not override '([^']+)'")
 # Hydra flags that are not overrides (--help, --cfg, -cp ...) stay Hydra's to handle
@@ -81,6 +83,7 @@ def compose_overrides(overrides: list[str], conf_dir: str | os.PathLike, config_
     from omegaconf.errors import OmegaConfBaseException
 
     conf_dir = Path(conf_dir).absolute()
+    register_configs()  # conf/ starts from the library's schemas (the values a file does not set come from them)
     try:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except OverrideParseException as exc:

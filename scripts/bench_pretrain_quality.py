@@ -24,6 +24,7 @@ from hydra.utils import instantiate
 
 from safe_marl.envs import ReachEnv
 from safe_marl.safety import PretrainSettings, build_safety_layer
+from safe_marl.structured_configs import register_configs
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 FIELDS = ("sign_accuracy", "cosine", "relative_error", "mse", "exact_mse", "best_mse", "zero_mse",
@@ -32,6 +33,7 @@ FIELDS = ("sign_accuracy", "cosine", "relative_error", "mse", "exact_mse", "best
 
 def settings_from(preset: str, seed: int, overrides: list[str]) -> PretrainSettings:
     """``conf/safety/pretrain/<preset>.yaml`` as the training script composes it, with ``key=value`` overrides."""
+    register_configs()
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose("config", [f"seed={seed}", "safety=rsgsm", f"safety/pretrain={preset}",
                                  *(f"safety.pretrain.{item}" for item in overrides)])

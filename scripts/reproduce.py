@@ -120,6 +120,9 @@ def floor_model(runs: list[RunSpec]) -> dict[str, tuple[int, int, float]]:
 
     from safe_marl.algorithms import DDPGAgents
     from safe_marl.algorithms.flops import update_flops
+    from safe_marl.structured_configs import register_configs
+
+    register_configs()
 
     shapes: dict[tuple, tuple] = {}
     out = {}

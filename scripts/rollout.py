@@ -11,6 +11,7 @@ from omegaconf import DictConfig
 
 from safe_marl.cli import user_errors_exit
 from safe_marl.envs.summary import summarise_rollout
+from safe_marl.structured_configs import register_configs
 
 
 @hydra.main(config_path="../conf", config_name="rollout", version_base="1.3")
@@ -28,4 +29,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    register_configs()  # before Hydra composes conf/, which starts from the library's schemas
     main()

@@ -29,6 +29,7 @@ from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit
 from safe_marl.envs import ReachEnv
 from safe_marl.overrides import check_overrides
 from safe_marl.safety import PretrainSettings
+from safe_marl.structured_configs import register_configs
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
 from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE, Checkpoint, checkpoint_dirs,
                                           read_checkpoint)
@@ -291,6 +292,7 @@ def main(cfg: DictConfig) -> dict:
 
 
 if __name__ == "__main__":
+    register_configs()  # before Hydra composes conf/, which starts from the library's schemas
     check_output_dirs(sys.argv[1:])
     # a crafted run.json is refused in one line here, before Hydra sees any of it
     sys.argv[1:] = user_errors_exit(with_recorded_overrides)(sys.argv[1:], Path(__file__).parents[1] / "conf")

@@ -1,4 +1,4 @@
-"""Test-wide settings: no network, one thread, quiet loggers, and Hypothesis examples fixed per test (the same
+"""Test-wide settings: conf/'s schemas registered, no network, one thread, quiet loggers, and Hypothesis examples fixed per test (the same
 cases on every run and every xdist worker; ``HYPOTHESIS_PROFILE=explore`` draws fresh ones)."""
 
 import os
@@ -6,6 +6,8 @@ import os
 import pytest
 import torch
 from hypothesis import settings
+
+import safe_marl.structured_configs  # noqa: F401 - registers conf/'s schemas before any test composes conf/
 
 settings.register_profile("suite", derandomize=True, database=None)
 settings.register_profile("explore", derandomize=False, database=None)

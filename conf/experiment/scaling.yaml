@@ -12,14 +12,12 @@
 #     python scripts/train.py -m +experiment=scaling safety=rasm,rsgsm,rgsm safety.signal_model=analytic \
 #         hydra/launcher=joblib hydra.launcher.n_jobs=2 hydra.sweep.dir=multirun/scaling_analytic
 defaults:
-  - override /env: reach   # backend: torch, the batched pure-torch arena (conf/env/reach.yaml)
+  - override /env: reach   # env.backend: torch (ReachEnv's default), the batched pure-torch arena
   - override /logger: none
   - _self_
 
 study: scaling
 progress: false
-env:
-  backend: torch
 hydra:
   mode: MULTIRUN
   sweeper:

@@ -3,5 +3,4 @@ defaults:
   - /safety_layer@_here_
   - _self_
 
-model: rgsm
-iterations: 1
+model: rgsm               # iterations: 1 round, build_safety_layer's default (rgsm3 sets 3)

@@ -1,11 +1,10 @@
 # @package _global_
 # Rows 12-15: random start steps executed directly (no noise, no layer); one env stepped one step at a time; each
-# agent samples its own replay batch; critic step first, then the actor on the updated critic; evaluations after
-# epochs 1-9 only, each one env from a reset.
+# agent samples its own replay batch; critic step first, then the actor on the updated critic (algo.update_order's
+# default, critic_first, so it is not set here); evaluations after epochs 1-9 only, each one env from a reset.
 algo:
   random_start: direct
   replay: per_agent
-  update_order: critic_first
 env:
   num_envs: 1
 train:
