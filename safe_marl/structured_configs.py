@@ -42,7 +42,7 @@ from safe_marl.safety import PretrainSettings, build_safety_layer
 from safe_marl.training import TrainSettings
 
 GROUP = "schema"
-_REQUIRED = object()
+REQUIRED = object()  # a setting with no config default: every preset sets it
 
 
 @dataclass(frozen=True)
@@ -51,6 +51,7 @@ class Schema:
 
     Args:
         name: the config's name in the ``schema`` group.
+        at: where conf/ composes it (``algo``, ``safety.pretrain``).
         source: the settings dataclass, or the function or class whose keyword arguments are the settings.
         build: Hydra's build keys of the composed node (``_target_`` is derived from ``source``), e.g.
             ``{"_convert_": "all"}``; ``None``: no ``_target_`` either (the caller builds it, as ``train``).
@@ -60,6 +61,7 @@ class Schema:
     """
 
     name: str
+    at: str
     source: Callable
     build: dict | None = None
     arguments: tuple[str, ...] = ()
@@ -73,14 +75,14 @@ class Schema:
 
 
 SCHEMAS = (
-    Schema("ddpg", DDPGSettings, build={"_convert_": "all"}),
-    Schema("train", TrainSettings),
-    Schema("pretrain", PretrainSettings, build={}),
+    Schema("ddpg", "algo", DDPGSettings, build={"_convert_": "all"}),
+    Schema("train", "train", TrainSettings),
+    Schema("pretrain", "safety.pretrain", PretrainSettings, build={}),
     # env and progress come from the training script when it builds the layer, never from conf/; every preset
     # names its model (conf/safety/<preset>.yaml), so the config has no default one
-    Schema("safety", build_safety_layer, build={"_partial_": True, "_convert_": "all"},
+    Schema("safety", "safety", build_safety_layer, build={"_partial_": True, "_convert_": "all"},
            arguments=("env", "progress"), required=("model",)),
-    Schema("reach", ReachEnv, build={"_convert_": "all"}, extra=ArenaParams),
+    Schema("reach", "env", ReachEnv, build={"_convert_": "all"}, extra=ArenaParams),
 )
 
 
@@ -117,15 +119,15 @@ def omegaconf_type(hint) -> Any:
 
 def library_defaults(schema: Schema) -> dict[str, tuple[Any, Any]]:
     """``{name: (type hint, default)}`` of every setting ``schema.source`` takes, in its order; a setting with no
-    library default (or a required one) has the default ``_REQUIRED``."""
+    library default (or a required one) has the default ``REQUIRED``."""
     if dataclasses.is_dataclass(schema.source):
         hints = typing.get_type_hints(schema.source)
-        fields = {f.name: (hints[f.name], f.default if f.default is not dataclasses.MISSING else _REQUIRED)
+        fields = {f.name: (hints[f.name], f.default if f.default is not dataclasses.MISSING else REQUIRED)
                   for f in dataclasses.fields(schema.source)}
     else:
         function = schema.source.__init__ if inspect.isclass(schema.source) else schema.source
         hints = typing.get_type_hints(function)
-        fields = {name: (hints.get(name, Any), _REQUIRED if p.default is inspect.Parameter.empty else p.default)
+        fields = {name: (hints.get(name, Any), REQUIRED if p.default is inspect.Parameter.empty else p.default)
                   for name, p in inspect.signature(function).parameters.items()
                   if name != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)}
     if schema.extra is not None:
@@ -133,7 +135,7 @@ def library_defaults(schema: Schema) -> dict[str, tuple[Any, Any]]:
         fields.update({f.name: (hints[f.name], f.default) for f in dataclasses.fields(schema.extra)
                        if f.name not in fields})
     for name in schema.required:
-        fields[name] = (fields[name][0], _REQUIRED)
+        fields[name] = (fields[name][0], REQUIRED)
     return {name: value for name, value in fields.items() if name not in schema.arguments}
 
 
@@ -151,7 +153,7 @@ def make_schema(schema: Schema) -> type:
         fields.append(("_target_", str, dataclasses.field(default=public_path(schema.source))))
         fields += [(key, type(value), dataclasses.field(default=value)) for key, value in schema.build.items()]
     for name, (hint, default) in library_defaults(schema).items():
-        if default is _REQUIRED:
+        if default is REQUIRED:
             fields.append((name, omegaconf_type(hint), dataclasses.field(default="???")))
         elif isinstance(default, (list, tuple)):
             fields.append((name, omegaconf_type(hint),

@@ -28,12 +28,16 @@ class DDPGSettings:
     Args:
         centralised: MADDPG (each critic sees every agent's observation and action) instead of independent DDPG.
         actor_hidden: actor MLP sizes (ReLU, tanh output).
-        critic_obs_hidden, critic_act_hidden, critic_hidden: critic branch widths and the sizes after them.
+        critic_obs_hidden: width of the critic's observation branch.
+        critic_act_hidden: width of the critic's action branch.
+        critic_hidden: critic MLP sizes after concatenating the two branches, then one output.
         actor_lr, critic_lr: Adam learning rates, in ``(0, 1]``.
-        gamma: discount; polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
+        gamma: discount.
+        polyak: target-network averaging factor (``theta' <- polyak theta' + (1-polyak) theta``).
         loss_function: critic loss, ``smooth_l1`` (the original code) or ``l2`` (the DDPG paper).
         noise_std: std of the additive Gaussian exploration noise, in ``[0, 1]``.
-        batch_size: replay batch size; buffer_size: replay capacity (transitions).
+        batch_size: replay batch size.
+        buffer_size: replay capacity (transitions).
         start_steps: first env steps taken with uniform random actions.
         update_after: updates start once the buffer holds this many transitions.
         updates_per_episode: thesis schedule: after each finished episode, ``min(length, this)`` updates.
@@ -57,10 +61,12 @@ class DDPGSettings:
             safety signals) or ``failure`` (1 on the step of a hard failure; failures end the episode for every
             agent, so each agent is charged for it).
         cost_gamma: the cost critic's discount.
-        cost_limit: ``d``, the episode cost that the multiplier holds each agent to (``>= 0``).
+        cost_limit: ``d``, the episode cost that the multiplier holds each agent to (``>= 0``; the default is 2.5%
+            of a 300-step episode, Safety Gym's 25 per 1000 steps).
         lambda_lr: the dual ascent step ``k_i`` (lambda per unit of episode cost above ``d``, per finished
-            episode batch); lambda_init: lambda before any episode; lambda_kp, lambda_kd: PID gains (0: plain
-            projected dual ascent).
+            episode batch).
+        lambda_init: lambda before any episode.
+        lambda_kp, lambda_kd: PID-Lagrangian gains (Stooke et al. 2020; 0 and 0: plain projected dual ascent).
     """
 
     centralised: bool = False

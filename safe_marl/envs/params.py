@@ -58,7 +58,8 @@ class ArenaParams:
         reward: row 1. ``"absolute"`` (``r_t = max(1 - 10 d_t^2, 0)``) or ``"delta"`` (``r_t - r_{t-1}``, the
             same clipped formula at the positions after and before the step, both against the target the agents
             saw when they acted).
-        terminate_on: hard failures that end the episode, any of ``boundary``, ``collision``, ``constraint``.
+        terminate_on: hard failures that end the episode, any of ``boundary`` (a centre leaves ``[0, 1]^2``),
+            ``collision`` (two cubes overlap) and ``constraint`` (a signal above 0).
         clip_actions: row 2. ``True``: ``v = clip(a, -1, 1)``; ``False``: ``v = a``, any finite action (the
             action spec is then ``Unbounded``, the finite float32 range).
         spawn: row 4. ``"separated"``: uniform in the safe box with every constraint satisfied; ``"uniform"``:

@@ -89,7 +89,8 @@ class ReachEnv(FastStepMixin, EnvBase):
     Args:
         n_agents: agents per env, ``1 <= N <= 8`` with the default boxes.
         num_envs: envs batched in this instance.
-        backend: ``"torch"`` (pure torch, any device) or ``"pybullet"`` (PyBullet bodies, CPU).
+        backend: ``"torch"`` (pure torch, batched, any device) or ``"pybullet"`` (PyBullet bodies, CPU, the
+            simulator of record); both give the same trajectories.
         device: device of every tensor.
         seed: seed of the env's generator; ``None`` draws one from torch's global RNG.
         render_mode: ``None`` or ``"rgb_array"`` (headless) or ``"human"`` (PyBullet GUI).

@@ -54,17 +54,19 @@ def build_safety_layer(
         env: the env the layer will act in (its arena parameters define the data env).
         model: ``"none"``, ``"rasm"``, ``"rsgsm"``, ``"rgsm"`` or ``"joint"`` (one projection of all agents'
             actions over ``rgsm``'s terms: :class:`~safe_marl.safety.joint_layer.JointSafetyLayer`).
-        solver: ``"closed_form"`` or ``"exact"`` (ignored by ``joint``).
-        iterations: rival-gnostic rounds (``rgsm``).
+        solver: ``"closed_form"`` (thesis eq. 2.8-2.9, one active constraint) or ``"exact"`` (a QP over every
+            constraint and the action bounds); ignored by ``joint``.
+        iterations: simultaneous correction rounds ``n`` of RGSM^n (``rgsm`` only).
         shared: one set of heads for all agents.
         hidden: hidden sizes of each per-signal MLP.
         checkpoint: a file written by :func:`~safe_marl.safety.pretrain.save_constraint_model`.
-        finetune: keep pre-training a loaded checkpoint.
+        finetune: keep pre-training a loaded checkpoint on the ``pretrain`` schedule.
         pretrain: the pre-training schedule (thesis defaults when ``None``).
-        save_to: where to write the trained model.
+        save_to: where to write the trained model (the training script sets one in the run directory).
         progress: show progress bars.
         inputs: the model's input per agent, ``"state"`` ``(x, v)`` or ``"positions"`` ``x`` (DESIGN §6 row 10).
-        init: the constraint model's initialisation, ``"default"`` or ``"thesis_code"`` (DESIGN §6 row 9).
+        init: the constraint model's initialisation, ``"default"`` or ``"thesis_code"`` (hidden weights
+            ``U(0, 1)``, as the original code: DESIGN §6 row 9).
         label: the name on the pre-training progress bar (default: ``model``).
         signal_model: ``"learned"`` (pre-trained MLPs) or ``"analytic"`` (the arena's exact linearisation,
             :class:`~safe_marl.safety.analytic.AnalyticSignalModel`: nothing is pre-trained, loaded or saved).

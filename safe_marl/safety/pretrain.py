@@ -50,9 +50,9 @@ class PretrainSettings:
         batch_unit: ``"env_step"`` (a batch row holds all N agents' transitions) or ``"agent_step"`` (one
             agent's transition, as the original code's buffer held; a batch is then ``batch_size / N`` env steps).
         optimiser: ``"joint"`` (one Adam on the mean of the per-signal losses) or ``"per_signal"`` (one Adam per
-            signal on its own loss, as the code did; the heads share no parameters and Adam is elementwise, so
-            it is run as one Adam on the *sum* of the losses, which is the same thing. It differs from
-            ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7).
+            signal on its own loss, as the code did). The heads share no parameters and Adam is elementwise, so
+            ``per_signal`` runs as one Adam on the *sum* of the losses, which is the same thing; it differs from
+            ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7.
         post_step_positions: the model's input state holds the *next* state's positions (the original code's
             stored-observation bug, DESIGN §6 row 8), in the training pass and in the per-epoch eval loss.
     """
