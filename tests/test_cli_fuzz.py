@@ -76,7 +76,8 @@ def _schema():
 
 
 def _strings():
-    """Every string value that a config file holds (most are some other setting's valid choice)."""
+    """Every string value that a config file or a setting's default holds (most are some other setting's valid
+    choice)."""
     found = set()
 
     def walk(value):
@@ -91,6 +92,7 @@ def _strings():
 
     for path in CONF.rglob("*.yaml"):
         walk(yaml.safe_load(path.read_text()))
+    walk([default for _, default in SCHEMA])  # the library's defaults, which conf/ no longer restates
     return sorted(found)
 
 

@@ -1,14 +1,12 @@
-"""Every config composes and instantiates; config defaults equal the library defaults."""
+"""Every config composes and instantiates (that its defaults are the library's: tests/test_defaults_home.py)."""
 
-import dataclasses
-import inspect
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from safe_marl.envs import ArenaParams, ReachEnv
+from safe_marl.envs import ReachEnv
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -27,25 +25,7 @@ def test_every_env_option_instantiates(option, agents):
     env.close()
 
 
-# Deliberate differences: training batches 20 envs by default, the library's constructor makes one.
-CONFIG_DEFAULTS = {"num_envs": 20}
-
-
-def test_reach_yaml_defaults_match_the_library():
-    cfg = compose_cfg()
-    # ReachEnv's own arguments, then the arena's, whose defaults live in ArenaParams (ReachEnv takes them as **arena)
-    defaults = {n: p.default for n, p in inspect.signature(ReachEnv.__init__).parameters.items() if n != "arena"}
-    defaults.update({f.name: f.default for f in dataclasses.fields(ArenaParams) if f.name != "n_agents"})
-    assert set(defaults) - {"self"} <= set(cfg.env), "every env parameter has a line in conf/env/reach.yaml"
-    for name, value in cfg.env.items():
-        if name.startswith("_") or name in ("n_agents", "seed"):
-            continue
-        if name in CONFIG_DEFAULTS:
-            assert value == CONFIG_DEFAULTS[name], name
-            continue
-        default = defaults[name]
-        default = list(default) if isinstance(default, tuple) else default
-        assert value == default, name
+# The config's defaults are the library's (and only presets differ): tests/test_defaults_home.py.
 
 
 SAFETY = sorted(p.stem for p in (CONF / "safety").glob("*.yaml"))
