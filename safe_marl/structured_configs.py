@@ -1,8 +1,8 @@
 """The settings classes as Hydra structured configs: the one home of every default that conf/ composes.
 
 Each schema is generated from its library class or function: the same fields, their types as OmegaConf holds
-them (``Sequence[int]`` -> ``List[int]``, ``float | None`` -> ``Optional[float]``) and the library's defaults, so
-nothing is written twice. They are stored in the config group ``schema`` (never a choice on the command line);
+them (``Sequence[int]`` and ``tuple[float, float]`` become ``list``, ``str | os.PathLike`` ``str``) and the
+library's defaults, so nothing is written twice. They are stored in the config group ``schema`` (never a choice on the command line);
 ``conf/<group>/*.yaml`` start from one (``defaults: [/schema/ddpg@_here_, _self_]``) and hold only the values a
 preset changes:
 
@@ -31,8 +31,9 @@ import inspect
 import sys
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, List, Optional, Union
+from typing import Any, Union
 
 from hydra.core.config_store import ConfigStore
 
@@ -97,7 +98,7 @@ def public_path(obj) -> str:
 
 
 def omegaconf_type(hint) -> Any:
-    """A type annotation as OmegaConf can hold it: sequences become ``List``, unions ``Optional`` or ``str``.
+    """A type annotation as OmegaConf can hold it: sequences become ``list``, unions ``X | None`` or ``str``.
 
     A union of several types other than ``None`` is a path or a device (``str | os.PathLike``,
     ``str | torch.device``), which a config writes as a string; anything else OmegaConf cannot hold is ``Any``.
@@ -110,10 +111,10 @@ def omegaconf_type(hint) -> Any:
     if origin in (Union, types.UnionType):
         present = [a for a in args if a is not type(None)]
         inner = omegaconf_type(present[0]) if len(present) == 1 else (str if str in present else Any)
-        return Optional[inner] if len(present) < len(args) else inner
+        return inner | None if len(present) < len(args) else inner
     if origin in (list, tuple, collections.abc.Sequence):
         items = {a for a in args if a is not Ellipsis}
-        return List[omegaconf_type(items.pop())] if len(items) == 1 else List[Any]
+        return list[omegaconf_type(items.pop())] if len(items) == 1 else list[Any]
     return Any
 
 
@@ -155,9 +156,9 @@ def make_schema(schema: Schema) -> type:
     for name, (hint, default) in library_defaults(schema).items():
         if default is REQUIRED:
             fields.append((name, omegaconf_type(hint), dataclasses.field(default="???")))
-        elif isinstance(default, (list, tuple)):
-            fields.append((name, omegaconf_type(hint),
-                           dataclasses.field(default_factory=lambda v=config_default(default): list(v))))
+        elif isinstance(default, (list, tuple)):  # a mutable default: a fresh list for every instance
+            value = config_default(default)
+            fields.append((name, omegaconf_type(hint), dataclasses.field(default_factory=lambda v=value: list(v))))
         else:
             fields.append((name, omegaconf_type(hint), dataclasses.field(default=default)))
     cls = dataclasses.make_dataclass(schema.node, fields)

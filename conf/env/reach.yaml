@@ -1,6 +1,6 @@
 # The reach arena of the thesis (DESIGN.md §1); every value is the thesis text's (protocol=text). The defaults are
-# safe_marl.envs.ReachEnv's arguments and safe_marl.envs.ArenaParams's fields (conf's schema/reach, generated from
-# them; their docstrings document each one, README.md lists them): only what training sets differently is here.
+# safe_marl.envs.ReachEnv's arguments and safe_marl.envs.ArenaParams's fields, registered as schema/reach by
+# safe_marl/structured_configs.py (their docstrings document each one); here only what training sets otherwise.
 defaults:
   - /schema/reach@_here_
   - _self_
