@@ -10,6 +10,7 @@ preset changes:
 schema        library                                                  composed at
 ============  =======================================================  ===================================
 ``ddpg``      :class:`~safe_marl.algorithms.DDPGSettings`              ``algo`` (conf/algo/iddpg.yaml)
+``td3``       :class:`~safe_marl.algorithms.TD3Settings`               ``algo`` (conf/algo/td3.yaml)
 ``train``     :class:`~safe_marl.training.TrainSettings`               ``train`` (conf/config.yaml)
 ``pretrain``  :class:`~safe_marl.safety.PretrainSettings`              ``safety.pretrain``
 ``safety``    :func:`~safe_marl.safety.build_safety_layer`'s keywords  ``safety`` (conf/safety_layer.yaml)
@@ -24,7 +25,6 @@ and a joblib or submitit worker receives the store with the task.
 
 from __future__ import annotations
 
-import collections.abc
 import dataclasses
 import importlib
 import inspect
@@ -33,11 +33,11 @@ import types
 import typing
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
-from safe_marl.algorithms import DDPGSettings
+from safe_marl.algorithms import DDPGSettings, TD3Settings
 from safe_marl.envs import ArenaParams, ReachEnv
 from safe_marl.safety import PretrainSettings, build_safety_layer
 from safe_marl.training import TrainSettings
@@ -77,6 +77,7 @@ class Schema:
 
 SCHEMAS = (
     Schema("ddpg", "algo", DDPGSettings, build={"_convert_": "all"}),
+    Schema("td3", "algo", TD3Settings, build={"_convert_": "all"}),
     Schema("train", "train", TrainSettings),
     Schema("pretrain", "safety.pretrain", PretrainSettings, build={}),
     # env and progress come from the training script when it builds the layer, never from conf/; every preset
@@ -98,23 +99,20 @@ def public_path(obj) -> str:
 
 
 def omegaconf_type(hint) -> Any:
-    """A type annotation as OmegaConf can hold it: sequences become ``list``, unions ``X | None`` or ``str``.
+    """The type a schema field holds: a nested schema for a settings dataclass (the safety layer's ``pretrain``),
+    else ``Any``.
 
-    A union of several types other than ``None`` is a path or a device (``str | os.PathLike``,
-    ``str | torch.device``), which a config writes as a string; anything else OmegaConf cannot hold is ``Any``.
+    The schemas fix the keys and the defaults, not the types: OmegaConf's conversions would take values that the
+    library refuses (``algo.centralised=yes`` as true, ``'5'`` as 5) and refuse others with messages that name no
+    allowed values, so every value reaches the library's own checks as written (``safe_marl.validation``: one
+    line that names the bad value and the allowed ones).
     """
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint in (bool, int, float, str):
-        return hint
     if dataclasses.is_dataclass(hint) and hint in _BY_SOURCE:
         return _BY_SOURCE[hint]
-    if origin in (Union, types.UnionType):
-        present = [a for a in args if a is not type(None)]
-        inner = omegaconf_type(present[0]) if len(present) == 1 else (str if str in present else Any)
-        return inner | None if len(present) < len(args) else inner
-    if origin in (list, tuple, collections.abc.Sequence):
-        items = {a for a in args if a is not Ellipsis}
-        return list[omegaconf_type(items.pop())] if len(items) == 1 else list[Any]
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):  # PretrainSettings | None
+        present = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(present) == 1 and dataclasses.is_dataclass(present[0]) and present[0] in _BY_SOURCE:
+            return _BY_SOURCE[present[0]] | None
     return Any
 
 

@@ -73,22 +73,37 @@ def literal(value) -> str:
     return json.dumps(config_default(value))
 
 
-def tables() -> str:
-    """The Markdown of every schema's table."""
-    register_configs()
+def _parent(schema):
+    """The schema at the same place whose class ``schema``'s extends (td3's is ddpg's), or ``None``."""
+    return next((other for other in SCHEMAS if other is not schema and other.at == schema.at
+                 and inspect.isclass(schema.source) and inspect.isclass(other.source)
+                 and issubclass(schema.source, other.source)), None)
+
+
+def _composed(overrides: list[str]) -> dict:
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        composed = OmegaConf.to_container(compose(config_name="config", overrides=COMMAND), resolve=False)
+        return OmegaConf.to_container(compose(config_name="config", overrides=overrides), resolve=False)
+
+
+def tables() -> str:
+    """The Markdown of every schema's table (a subclass's lists only the settings it adds)."""
+    register_configs()
+    base = _composed(COMMAND)
     parts = []
-    for schema in sorted(SCHEMAS, key=lambda s: s.at):
+    for schema in sorted(SCHEMAS, key=lambda s: (s.at, _parent(s) is not None)):
+        parent = _parent(schema)
         docs = {}
         for source in (schema.extra, schema.source):  # the source's own entries win
             if source is not None:
                 docs.update(documented(source))
-        node = composed
+        node = _composed([*COMMAND, f"{schema.at}={schema.name}"]) if parent else base
         for key in schema.at.split("."):
             node = node[key]
+        inherited = library_defaults(parent) if parent else {}
         rows = ["| setting | default | |", "|---|---|---|"]
         for name, (_, default) in library_defaults(schema).items():
+            if name in inherited:
+                continue
             if name not in docs:
                 raise ValueError(f"{schema.source.__qualname__}'s docstring documents no {name!r} under Args:")
             value = f"`{literal(default)}`" if default is not REQUIRED else "each preset's"
@@ -97,7 +112,8 @@ def tables() -> str:
             elif default is not REQUIRED and node[name] != config_default(default):  # what conf/ sets
                 value += f" (training: `{literal(node[name])}`)"
             rows.append(f"| `{schema.at}.{name}` | {value} | {sentence(docs[name])} |")
-        parts.append(f"`{schema.at}` ({_source_name(schema)}):\n\n" + "\n".join(rows))
+        where = f"`{schema.at}`" + (f" with `{schema.at}={schema.name}`, beside the settings above" if parent else "")
+        parts.append(f"{where} ({_source_name(schema)}):\n\n" + "\n".join(rows))
     return "\n\n".join(parts)
 
 

@@ -19,7 +19,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import get_object
 from omegaconf import OmegaConf
 
-from safe_marl.algorithms import DDPGSettings
+from safe_marl.algorithms import DDPGSettings, TD3Settings
 from safe_marl.envs import ArenaParams, ReachEnv
 from safe_marl.safety import PretrainSettings, build_safety_layer
 from safe_marl.structured_configs import GROUP, SCHEMAS
@@ -47,6 +47,9 @@ LIBRARY = {
     "safety": _arguments(build_safety_layer, "env", "progress"),  # the two the training script passes
     "env": {**_fields(ArenaParams), **_arguments(ReachEnv.__init__)},  # ReachEnv takes the arena as **arena
 }
+# Settings that only a subclass's schema adds, composed at the same place by its preset (algo=td3).
+EXTRA = {"td3": {k: v for k, v in _fields(TD3Settings).items() if k not in LIBRARY["algo"]}}
+EXTRA_AT = {"td3": "algo"}
 # Settings the config gives no default: each preset names its own (a preset without one fails to compose).
 REQUIRED = {"safety.model"}
 # Settings that hold another schema's node (its own entry above).
@@ -65,7 +68,8 @@ def _same(a, b) -> bool:
 
 def config_defaults() -> dict[str, object]:
     """``{"algo.gamma": 0.99, ...}``: every setting that has a config default, and that default."""
-    return {f"{at}.{name}": _plain(default) for at, defaults in LIBRARY.items() for name, default in defaults.items()
+    places = [*LIBRARY.items(), *((EXTRA_AT[name], extra) for name, extra in EXTRA.items())]
+    return {f"{at}.{name}": _plain(default) for at, defaults in places for name, default in defaults.items()
             if f"{at}.{name}" not in REQUIRED | NODES}
 
 
@@ -77,7 +81,7 @@ DEFAULTS = config_defaults()
 def test_each_schema_is_its_library_object_s_settings_and_defaults(schema):
     stored = OmegaConf.to_container(ConfigStore.instance().load(f"{GROUP}/{schema.name}.yaml").node)
     settings = {k: v for k, v in stored.items() if not k.startswith("_")}
-    assert set(settings) == set(LIBRARY[schema.at])
+    assert set(settings) == set(LIBRARY[schema.at]) | set(EXTRA.get(schema.name, {}))
     for name, value in settings.items():
         key = f"{schema.at}.{name}"
         want = "???" if key in REQUIRED else None if key in NODES else DEFAULTS[key]
