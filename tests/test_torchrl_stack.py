@@ -163,7 +163,7 @@ def test_torchrl_replay_checkpoints_as_the_fused_one_and_restores_its_cursor():
 TINY = ["train.epochs=2", "train.steps_per_epoch=300", "train.eval_steps=60", "train.eval_envs=2",
         "algo.start_steps=40", "algo.update_after=60", "algo.batch_size=32", "algo.buffer_size=2000",
         "train.log_every=100", "env.num_envs=4", "env.max_steps=25", "logger=none", "progress=false",
-        "train.stagger=false"]
+        "train.stagger=false", "safety.pretrain.steps_per_epoch=200", "safety.pretrain.eval_steps=50"]
 
 
 def tiny_run(run_dir, *overrides):
@@ -201,7 +201,7 @@ def test_torchrl_stack_gives_the_fused_runs_records(tmp_path):
 
 @pytest.mark.parametrize("algo", ["iddpg", "td3"])
 def test_torchrl_stack_resumes_exactly(algo, tmp_path):
-    over = [f"algo={algo}", "loss=torchrl", "train.epochs=3"]
+    over = [f"algo={algo}", "loss=torchrl", "train.epochs=3"]  # no safety layer: no pre-training keys
     trainer, full = tiny_run(tmp_path / "full", *over)
     assert trainer.agents.updates > 0
     tiny_run(tmp_path / "part", *over[:-1], "train.epochs=1")
