@@ -204,6 +204,9 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     if cfg.collector.kind not in COLLECTORS:
         raise ValueError(f"unknown collector {cfg.collector.kind!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
     require_int("collector.workers", cfg.collector.workers)
+    if cfg.collector.kind != "sync" and train.stagger and cfg.env.get("num_envs", 1) > 1:
+        print(f"warning: train.stagger=true is ignored by collector={cfg.collector.kind} (TorchRL's collectors start "
+              "every env together); train.stagger=false says so", file=sys.stderr)
     wandb_mode = check_logger(cfg.logger.kind, cfg.logger.mode)
     resume = Path(cfg.resume) if cfg.resume is not None else None
     if resume is not None and unstarted(resume):
