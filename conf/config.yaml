@@ -2,9 +2,11 @@
 defaults:
   - env: reach
   - safety: none
-  - algo: iddpg
   - collector: sync
+  - loss: fused        # fused (the fast hand-fused update) | torchrl (TorchRL's DDPGLoss/TD3Loss, buffer, collector)
+  - algo: iddpg
   - logger: wandb
+  - /schema/train@train   # the protocol: safe_marl.training.TrainSettings's defaults; the learner's schedule is in algo
   - _self_
   - protocol: text     # text (the thesis as written) | code (as its original code ran it); see docs/design.md §6
   - override hydra/job_logging: stdout   # no <job>.log file in the run directory
@@ -20,27 +22,15 @@ study: default         # names a group of runs (the wandb group and output folde
 resume: null           # a checkpoint directory (or a run directory) to continue from
 progress: true         # tqdm progress bars
 
-train:                 # the protocol (safe_marl.training.TrainSettings); the learner's schedule is in algo
-  epochs: 10
-  steps_per_epoch: 6000   # env steps per epoch, summed over the env batch
-  eval_steps: 1500        # noise-free evaluation steps after each epoch, split over eval_envs
-  eval_envs: 5
-  checkpoint_every: 1     # epochs between checkpoints (the last epoch always writes one)
-  log_every: 1000         # frames between two train-metric records
-  keep_checkpoints: 2     # newest checkpoints kept; only the newest keeps the replay buffer
-  stagger: true           # cut the batched envs' first episodes at evenly spaced lengths (false: lockstep start)
-  store_post_step_positions: false  # true: the thesis code's stored observation, positions after the step (DESIGN §6 row 8)
-  eval_after_last: true   # false: the thesis code's protocol, no evaluation after the last epoch (row 15)
-
 # Run folders are <time>__<setting>__<algo>[__<protocol>]__<seed>; the setting is the safety preset plus the
 # solver/iterations where they differ from the preset (rgsm-exact-it3), the protocol variant is left out for plain
 # text (code, code-reward_text); sweep folders start with the zero-padded job number.
 hydra:
   output_subdir: null  # no .hydra/: run.json records the settings, written only once they are all validated
   run:
-    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    dir: outputs/${study}/${now:%Y-%m-%d_%H-%M-%S}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null},${oc.select:loss.kind,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   sweep:
     dir: multirun/${study}/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
+    subdir: ${safe_marl.zpad:${hydra.job.num}}__${safe_marl.setting:${hydra:runtime.choices.safety},${oc.select:safety.solver,null},${oc.select:safety.iterations,null},${oc.select:safety.signal_model,null}}__${safe_marl.algo:${hydra:runtime.choices.algo},${oc.select:algo.lagrangian,false},${oc.select:algo.cost_limit,null},${oc.select:algo.cost,null},${oc.select:loss.kind,null}}${safe_marl.protocol:${hydra:runtime.choices}}__${seed}
   job:
     chdir: false

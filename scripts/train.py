@@ -24,11 +24,12 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from safe_marl.algorithms import DDPGAgents, DDPGSettings
+from safe_marl.algorithms import DDPGSettings, build_learner, check_learner
 from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
 from safe_marl.envs import ReachEnv
 from safe_marl.overrides import check_overrides
 from safe_marl.safety import PretrainSettings
+from safe_marl.structured_configs import register_configs
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
 from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE, Checkpoint, checkpoint_dirs,
                                           read_checkpoint)
@@ -101,6 +102,7 @@ def choices(cfg: DictConfig) -> dict[str, str]:
         return dict(HydraConfig.get().runtime.choices)
     # composed without a Hydra run (tests, notebooks): name the groups after the settings
     algo = ("maddpg" if cfg.algo.centralised else "iddpg") + ("_lag" if cfg.algo.get("lagrangian") else "")
+    algo = "td3" if "policy_delay" in cfg.algo else algo
     return {"env": "reach", "safety": cfg.safety.model, "algo": algo}
 
 
@@ -111,7 +113,8 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
     ``wandb_id`` is the resumed run's, so a resumed run continues its wandb run, or a new one.
     """
     chosen = choices(cfg)
-    algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"))
+    algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"),
+                     cfg.get("loss", {}).get("kind"))
     solver, iterations = cfg.safety.get("solver"), cfg.safety.get("iterations")
     signal_model = cfg.safety.get("signal_model")
     setting = (setting_name(chosen["safety"], solver, iterations, signal_model) if cfg.safety.model != "none"
@@ -201,6 +204,9 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     if cfg.collector.kind not in COLLECTORS:
         raise ValueError(f"unknown collector {cfg.collector.kind!r}; allowed: {', '.join(map(repr, COLLECTORS))}")
     require_int("collector.workers", cfg.collector.workers)
+    if cfg.collector.kind != "sync" and train.stagger and cfg.env.get("num_envs", 1) > 1:
+        print(f"warning: train.stagger=true is ignored by collector={cfg.collector.kind} (TorchRL's collectors start "
+              "every env together); train.stagger=false says so", file=sys.stderr)
     wandb_mode = check_logger(cfg.logger.kind, cfg.logger.mode)
     resume = Path(cfg.resume) if cfg.resume is not None else None
     if resume is not None and unstarted(resume):
@@ -223,6 +229,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     env = instantiate(cfg.env, device=device)
     eval_env = instantiate(cfg.env, device=device, num_envs=train.eval_envs, seed=cfg.seed + 1)
     algo = instantiate(cfg.algo)
+    check_learner(algo, cfg.loss.kind)
     build_safety = instantiate(cfg.safety)  # validates the pre-training settings
     # a layer without pre-training validates model, solver, iterations, hidden (and loads safety.checkpoint)
     safety, _ = build_safety(env, checkpoint=None if checkpoint else cfg.safety.get("checkpoint"),
@@ -251,7 +258,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
         history = None
     else:  # the checkpoint carries the safety model and the metrics so far
         safety, pretrain_log, history = plan.safety, None, plan.checkpoint.metrics_file
-    agents = DDPGAgents(plan.env, plan.algo)
+    agents = build_learner(plan.env, plan.algo, cfg.loss.kind)
     logger = make_run_logger(cfg.logger.kind, run_dir, plan.info, cfg.logger.project, plan.wandb_mode, name=name)
     sink = MetricsSink(run_dir, logger, history=history)
     trainer = Trainer(plan.env, plan.eval_env, agents, safety, plan.settings, run_dir, sink, seed=cfg.seed,
@@ -291,6 +298,7 @@ def main(cfg: DictConfig) -> dict:
 
 
 if __name__ == "__main__":
+    register_configs()  # before Hydra composes conf/, which starts from the library's schemas
     check_output_dirs(sys.argv[1:])
     # a crafted run.json is refused in one line here, before Hydra sees any of it
     sys.argv[1:] = user_errors_exit(with_recorded_overrides)(sys.argv[1:], Path(__file__).parents[1] / "conf")

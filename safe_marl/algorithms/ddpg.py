@@ -8,12 +8,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
-from torchrl.modules import AdditiveGaussianModule
 
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step
 from safe_marl.algorithms.lagrangian import PIDMultiplier
-from safe_marl.algorithms.modules import ACTION, AGENTS, DirectStart, KeyModule, UniformStart
+from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
@@ -43,6 +42,8 @@ class DDPGAgents:
         settings: hyperparameters.
     """
 
+    stack = "fused"  # replay: safe_marl.training.replay.ReplayBuffer
+
     def __init__(self, env: ReachEnv, settings: DDPGSettings):
         self.settings, self.n_agents = settings, env.n_agents
         obs_dim = env.full_observation_spec_unbatched[OBSERVATION].shape[-1]
@@ -68,7 +69,7 @@ class DDPGAgents:
         self._online = [actor.share_buffer_(), critic.share_buffer_()]
         self._targets = [self.actor_target.share_buffer_(), self.critic_target.share_buffer_()]
         self._actor_params, self._critic_params = actor.flat_params(), critic.flat_params()
-        # the targets' tensors and the critic's constants, read once: walking the modules costs ~30 us an update
+        # the targets' tensors and the critic's constants, read once: walking the modules on every update costs
         self._target_params = (self.actor_target.flat_params(), self.critic_target.flat_params())
         self._block_mask, self._obs_in = critic.block_mask, critic.obs_in
         self._grads = [torch.zeros_like(flat) for flat in self._online]
@@ -81,28 +82,27 @@ class DDPGAgents:
         self.critic_optimiser = torch.optim.Adam([self._online[1]], lr=s.critic_lr, fused=True)
         self.start = UniformStart(self.actor)
         spec = env.full_action_spec_unbatched[ACTION]
-        self.noise = AdditiveGaussianModule(spec=spec, sigma_init=s.noise_std, sigma_end=s.noise_std,
-                                            annealing_num_steps=1, action_key=ACTION, safe=True, device=env.device)
+        self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
+
+    @property
+    def flat_buffers(self) -> tuple[list[Tensor], list[Tensor]]:
+        """``([actor, critic], [actor target, critic target])``: each network's parameters as one flat tensor
+        (the online ones are what the optimisers step; the polyak step lerps the targets toward them)."""
+        return self._online, self._targets
 
     # ------------------------------------------------------------------------------------------------ acting
     def policy(self, safety_layer: TensorDictModuleBase | None = None) -> TensorDictSequential:
-        """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy.
-
-        The noise is off under ``DETERMINISTIC`` exploration. With ``random_start=direct`` a last module replaces
-        the action by a uniform draw while ``start.random`` is set (no noise, no layer).
-        """
-        modules = [self.start, self.noise] + ([safety_layer] if safety_layer is not None else [])
-        if self.settings.random_start == "direct":
-            layer_keys = safety_layer.out_keys if safety_layer is not None else ()
-            modules.append(DirectStart(self.start.random, layer_keys, low=self.start.low, high=self.start.high))
-        return TensorDictSequential(*modules)
+        """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy
+        (:func:`~safe_marl.algorithms.modules.exploration_policy`)."""
+        return exploration_policy(self.start, self.noise, safety_layer, self.settings.random_start)
 
     def act(self, observation: Tensor) -> Tensor:
         """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient.
 
         The actor's forward on the parameter list kept at construction (the same tensors), without the module's
         per-call attribute lookups, and without a ``no_grad`` context where gradients are off already (the step
-        path runs in inference mode): entering one costs ~10 us here, a fifth of the forward at one env.
+        path runs in inference mode): entering one is a sizeable share of the forward at one env
+        (``python scripts/bench_micro.py``).
         """
         if torch.is_grad_enabled():
             with torch.no_grad():
@@ -118,6 +118,11 @@ class DDPGAgents:
         return self.update_tensors(batch.get(OBSERVATION), batch.get(ACTION), batch.get(("next", AGENTS, "reward")),
                                    batch.get(("next", AGENTS, "observation")),
                                    batch.get(("next", AGENTS, "terminated")), cost)
+
+    def learn(self, sample: dict[str, Tensor]) -> tuple[Tensor, ...]:
+        """:meth:`update_tensors` on a sample of :class:`~safe_marl.training.replay.ReplayBuffer` (its fields)."""
+        return self.update_tensors(sample["observation"], sample["action"], sample["reward"],
+                                   sample["next_observation"], sample["terminated"], sample.get("cost"))
 
     def update_multipliers(self, episode_cost: Tensor) -> Tensor:
         """One step of every agent's ``lambda`` on the episodes that just ended, ``(E, N)``; returns ``(N,)``."""

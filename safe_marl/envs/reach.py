@@ -5,59 +5,28 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import numbers
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from safe_marl.compat import unchecked_tensordict
 from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.fast_step import FastStepMixin
 from safe_marl.envs.params import ARENA, ArenaParams
+from safe_marl.envs.specs import ArenaState as _ArenaState
+from safe_marl.envs.specs import reach_specs
+from safe_marl.envs.specs import render_size as _render_size
 from safe_marl.validation import all_finite, require_int
 
 BACKENDS = ("pybullet", "torch")
 RENDER_MODES = (None, "rgb_array", "human")
 ARENA_FIELDS = frozenset(f.name for f in dataclasses.fields(ArenaParams)) - {"n_agents"}
 ACTION = ("agents", "action")
-
-
-def _render_size(value: Sequence[int]) -> tuple[int, int]:
-    """``(height, width)``, two integers >= 1."""
-    try:
-        height, width = value
-        ok = all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 1 for v in (height, width))
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"render_size must be (height, width), two integers >= 1, got {value!r}")
-    return int(height), int(width)
-
-
-class _ArenaState:
-    """Mutable per-env state, kept off the ``nn.Module`` so that updating it each step costs no ``__setattr__``.
-
-    ``pos``, ``vel`` (last clipped action), ``target`` (true, repeated per agent) and ``seen`` (noisy target as
-    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode (these are ``FIELDS``, what
-    a checkpoint keeps). ``respawn_free`` counts the steps to come on which no env can respawn its target (a lower
-    bound, 0 = look): the step clocks all advance by one, so it is known from the clocks; a reset may bring a
-    respawn nearer ("window" respawns on an episode's first step), so every reset and load sets it to 0.
-    """
-
-    FIELDS = ("pos", "vel", "target", "seen", "steps")
-    __slots__ = (*FIELDS, "respawn_free")
-
-    def __init__(self, num_envs: int, n_agents: int, device: torch.device):
-        self.pos, self.vel, self.target, self.seen = (
-            torch.zeros(num_envs, n_agents, 2, device=device) for _ in range(4)
-        )
-        self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
-        self.respawn_free = 0
 
 
 class ReachEnv(FastStepMixin, EnvBase):
@@ -88,7 +57,8 @@ class ReachEnv(FastStepMixin, EnvBase):
     Args:
         n_agents: agents per env, ``1 <= N <= 8`` with the default boxes.
         num_envs: envs batched in this instance.
-        backend: ``"torch"`` (pure torch, any device) or ``"pybullet"`` (PyBullet bodies, CPU).
+        backend: ``"torch"`` (pure torch, batched, any device) or ``"pybullet"`` (PyBullet bodies, CPU, the
+            simulator of record); both give the same trajectories.
         device: device of every tensor.
         seed: seed of the env's generator; ``None`` draws one from torch's global RNG.
         render_mode: ``None`` or ``"rgb_array"`` (headless) or ``"human"`` (PyBullet GUI).
@@ -167,32 +137,9 @@ class ReachEnv(FastStepMixin, EnvBase):
 
     # ----------------------------------------------------------------------------------------------- specs
     def _make_specs(self) -> None:
-        B, N, K, dev = self.num_envs, self.params.n_agents, self.params.n_signals, self.device
-        agents = lambda **specs: Composite(**specs, shape=(B, N), device=dev)  # noqa: E731
-        flag = lambda *shape: Categorical(2, shape=shape, dtype=torch.bool, device=dev)  # noqa: E731
-        self.observation_spec = Composite(
-            agents=agents(
-                observation=Unbounded((B, N, self.params.obs_dim), device=dev),
-                state=Unbounded((B, N, 4), device=dev),
-                constraint=Unbounded((B, N, K), device=dev),
-            ),
-            shape=(B,), device=dev,
-        )
-        # Unclipped actions: the env takes any finite float32 action, which is what Unbounded's space declares.
-        if self.params.clip_actions:
-            action = Bounded(-1.0, 1.0, (B, N, 2), device=dev)
-        else:
-            action = Unbounded((B, N, 2), device=dev)
-        self.action_spec = Composite(agents=agents(action=action), shape=(B,), device=dev)
-        self.reward_spec = Composite(
-            agents=agents(reward=Unbounded((B, N, 1), device=dev), cost=Unbounded((B, N, 1), device=dev)),
-            shape=(B,), device=dev,
-        )
-        self.done_spec = Composite(
-            done=flag(B, 1), terminated=flag(B, 1), truncated=flag(B, 1),
-            agents=agents(done=flag(B, N, 1), terminated=flag(B, N, 1)),
-            shape=(B,), device=dev,
-        )
+        specs = reach_specs(self.params, self.num_envs, self.device)
+        self.observation_spec, self.action_spec = specs["observation"], specs["action"]
+        self.reward_spec, self.done_spec = specs["reward"], specs["done"]
 
     # ------------------------------------------------------------------------------------------- inspection
     @property
@@ -285,12 +232,12 @@ class ReachEnv(FastStepMixin, EnvBase):
         constraint, _, _, observation, state = self._geometry.measure(s.pos, s.vel, s.seen)
         return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
 
-    def _reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
 
         For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
-        into what they carry. At 4096 envs a reset of every row, merged by ``torch.where``, took 2.3x the step
-        (3.5 against 1.5 ms), mostly sorting spawns that were thrown away.
+        into what they carry. At thousands of envs a reset of every row, merged by ``torch.where``, took twice the
+        step, mostly sorting spawns that were thrown away (``python scripts/bench_env.py``).
 
         Returns:
             the reset envs' indices ``(R,)`` and their ``("agents", ...)`` ``observation``, ``state`` and
@@ -333,9 +280,9 @@ class ReachEnv(FastStepMixin, EnvBase):
         return rows
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._pack(*self._step_tensors(tensordict.get(ACTION, None)))
+        return self._pack(*self.step_tensors(tensordict.get(ACTION, None)))
 
-    def _step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+    def step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
         """:meth:`_step` on plain tensors: ``action`` ``(B, N, 2)`` -> (agent entries, done, terminated, truncated).
 
         The agent entries are the ``("agents", ...)`` keys of :meth:`_step`'s output, the flags its root
@@ -357,7 +304,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         s.pos, s.vel = pos, vel
         s.steps = s.steps + self._one_step
 
-        if s.respawn_free:  # on the state object: a Module attribute write costs ~15 us through __setattr__
+        if s.respawn_free:  # on the state object: a Module attribute write goes through __setattr__
             s.respawn_free -= 1
         else:
             self._respawn(s)
@@ -439,12 +386,9 @@ class ReachEnv(FastStepMixin, EnvBase):
     def _pack(self, agents: dict[str, Tensor], done: Tensor, terminated: Tensor, truncated: Tensor) -> TensorDictBase:
         # Per-agent flags become copies, not expanded views: TorchRL writes into them in place on resets.
         agents["done"], agents["terminated"] = agents["done"].clone(), agents["terminated"].clone()
-        agents_td = TensorDict._new_unsafe(agents, batch_size=torch.Size((self.num_envs, self.n_agents)),
-                                           device=self.device)
-        return TensorDict._new_unsafe(
-            {"agents": agents_td, "done": done, "terminated": terminated, "truncated": truncated},
-            batch_size=self.batch_size, device=self.device,
-        )
+        agents_td = unchecked_tensordict(agents, torch.Size((self.num_envs, self.n_agents)), self.device)
+        return unchecked_tensordict({"agents": agents_td, "done": done, "terminated": terminated,
+                                     "truncated": truncated}, self.batch_size, self.device)
 
     # ----------------------------------------------------------------------------------------- rendering
     def render(self, env_index: int = 0) -> np.ndarray:

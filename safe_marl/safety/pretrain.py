@@ -18,6 +18,7 @@ from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
+from safe_marl.stepping import StepPath
 from safe_marl.validation import require_flag, require_int, require_lr, require_seed
 
 BATCH_UNITS = ("env_step", "agent_step")
@@ -49,9 +50,9 @@ class PretrainSettings:
         batch_unit: ``"env_step"`` (a batch row holds all N agents' transitions) or ``"agent_step"`` (one
             agent's transition, as the original code's buffer held; a batch is then ``batch_size / N`` env steps).
         optimiser: ``"joint"`` (one Adam on the mean of the per-signal losses) or ``"per_signal"`` (one Adam per
-            signal on its own loss, as the code did; the heads share no parameters and Adam is elementwise, so
-            it is run as one Adam on the *sum* of the losses, which is the same thing. It differs from
-            ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7).
+            signal on its own loss, as the code did). The heads share no parameters and Adam is elementwise, so
+            ``per_signal`` runs as one Adam on the *sum* of the losses, which is the same thing; it differs from
+            ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7.
         post_step_positions: the model's input state holds the *next* state's positions (the original code's
             stored-observation bug, DESIGN §6 row 8), in the training pass and in the per-epoch eval loss.
     """
@@ -109,16 +110,14 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs reset as a collector resets them.
     The data equal those of :func:`collector_transitions`, TorchRL's collector with that policy
     (``tests/test_safety_model.py`` holds the two equal), at about a quarter of its per-step cost
-    (``python scripts/bench_train.py --step-path``: 0.30 against 1.31 ms at 20 envs, which the code protocol's
-    pre-training steps 300 times per epoch: DESIGN §6 row 11).
+    (``python scripts/bench_train.py --step-path``; the code protocol's pre-training steps 300 times per epoch:
+    DESIGN §6 row 11).
 
     Returns:
         TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and
         ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``,
         env-major (each env's steps in time order; one env: plain time order).
     """
-    from safe_marl.training.loop import StepPath  # imported here: safe_marl.training imports this package
-
     path = StepPath(env, _no_policy)
     # TorchRL's collector runs its policy once when it is built (to learn its output keys), which draws one
     # action; so does this, so that the data equal the collector's, and every earlier run's
