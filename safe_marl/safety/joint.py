@@ -72,12 +72,11 @@ from torch import Tensor
 from safe_marl.safety._joint_active_set import _cols, _guess, _rows_at
 from safe_marl.safety._joint_dual import _dual_active_set
 from safe_marl.safety._joint_soft import _soft_newton
-from safe_marl.safety.tensors import scalar_like
+from safe_marl.safety.tensors import NULL_ROW, scalar_like
 from safe_marl.validation import all_finite
 
 HARD_WEIGHT = 1e8
 SOFT_WEIGHT = 1e4
-_NULL = 1e-9  # a row whose value changes over the box by at most this fraction of |c_k| cannot be acted on
 
 
 class JointProjection(NamedTuple):
@@ -253,10 +252,10 @@ def _unsettled(mu: Tensor, g: Tensor, c: Tensor, lo: Tensor, hi: Tensor, rows: T
     mu_t, c_t, g_t = last(mu), last(c), last(g)  # (n, P'), (m, P'), (m, n, P')
     norm = g_t.square().sum(1).sqrt_()  # (m, P')
     lo_t, hi_t = _cols(lo, rows), _cols(hi, rows)  # (n, 1) or (n, P')
-    # a row can be acted on unless its value changes over the box by at most _NULL |c_k|; each row is judged
+    # a row can be acted on unless its value changes over the box by at most NULL_ROW |c_k|; each row is judged
     # on its own (not against the other rows), so scaling one row changes nothing
     reach = torch.maximum(lo_t.abs(), hi_t.abs()).square().sum(0).sqrt_()  # (1,) or (P'): max |a| in the box
-    live = norm * reach > c_t.abs().mul_(scalar_like(_NULL, norm))
+    live = norm * reach > c_t.abs().mul_(scalar_like(NULL_ROW, norm))
     inv = torch.where(live, norm.reciprocal(), scalar_like(0.0, norm))
     gn, cn = g_t * inv.unsqueeze(1), torch.where(live, c_t * inv, scalar_like(-1.0, norm))
     return _Unsettled(mu_t, gn, cn, lo_t, hi_t, inv, ((~live) & (c_t > 0)).any(0))

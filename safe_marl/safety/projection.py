@@ -19,10 +19,9 @@ from torch import Tensor
 
 from safe_marl.safety._exact_families import _enumerate, _settle, _take
 from safe_marl.safety._least_violation import _lp_dual
-from safe_marl.safety.tensors import scalar_like  # also importable from here, where it used to live
+from safe_marl.safety.tensors import NULL_ROW, scalar_like  # scalar_like: also importable from here, where it used to live
 from safe_marl.validation import all_finite
 
-_NULL = 1e-9  # a row whose value changes over the box by at most this fraction of |c_k| cannot be acted on
 
 
 class ExactProjection(NamedTuple):
@@ -220,7 +219,7 @@ def exact_correction(
 def _unit_rows(g: Tensor, c: Tensor, reach: float | Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Rows ``g (n, K, 2)``, ``c (n, K)`` divided by ``|g_k|``: row values become signed action distances.
 
-    A row whose value changes over the box by at most ``_NULL |c_k|`` (``|g_k| max|a| <= _NULL |c_k|``, e.g.
+    A row whose value changes over the box by at most ``NULL_ROW |c_k|`` (``|g_k| max|a| <= NULL_ROW |c_k|``, e.g.
     ``g_k = 0``) cannot be acted on: it becomes ``0^T a - 1 <= 0`` (never active), and if it is violated
     (``c_k > 0``) its problem is infeasible whatever the action.
 
@@ -228,7 +227,7 @@ def _unit_rows(g: Tensor, c: Tensor, reach: float | Tensor) -> tuple[Tensor, Ten
     Returns ``(g_unit (n, K, 2), c_unit (n, K), 1 / |g_k|`` (0 where left out) ``(n, K), violated (n,))``.
     """
     norm = torch.addcmul(g[..., 0] * g[..., 0], g[..., 1], g[..., 1]).sqrt_()  # float64: 0 only below ~1e-154
-    live = norm * reach > _NULL * c.abs()
+    live = norm * reach > NULL_ROW * c.abs()
     inv = torch.where(live, norm.reciprocal(), 0.0)
     return g * inv.unsqueeze(-1), torch.where(live, c * inv, -1.0), inv, ((c > 0) & ~live).any(-1)
 

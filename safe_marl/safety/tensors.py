@@ -8,6 +8,9 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
+NULL_ROW = 1e-9  # a constraint row whose value changes over the action box by at most this fraction of |c_k| cannot
+# be acted on (both solvers judge it so: projection.py per agent, joint.py over the joint action)
+
 
 def scalar_like(value: float, like: Tensor) -> Tensor | float:
     """``value`` as a 0-dim tensor of ``like``'s dtype and device, made once.
