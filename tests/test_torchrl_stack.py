@@ -219,3 +219,14 @@ def test_td3_trains_behind_every_safety_layer(safety, tmp_path):
     assert all(torch.isfinite(torch.tensor(last[f"train/{k}/agent_{i}"])) for k in ("actor_loss", "critic_loss")
                for i in range(3))
     assert any(r.get("safety/correction_rate", 0) > 0 for r in records)  # the layer acted on TD3's actions
+
+
+def test_a_run_recorded_before_the_loss_choice_resumes_as_the_fused_one():
+    """Runs recorded before ``loss`` existed trained on the fused update: resuming them with it is no mismatch,
+    with ``loss=torchrl`` it is."""
+    from safe_marl.training.records import resume_mismatches
+
+    recorded = {"algo": {"gamma": 0.99}, "collector": {"kind": "sync"}}
+    assert resume_mismatches(recorded, {**recorded, "loss": {"kind": "fused"}}) == []
+    assert resume_mismatches(recorded, {**recorded, "loss": {"kind": "torchrl"}}) == [
+        "loss.kind=fused (now torchrl)"]

@@ -15,6 +15,9 @@ from pathlib import Path
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
                      "threads", "update_threads", "progress", "logger", "study", "resume")
+# Settings added after runs were recorded, with the value those runs had: a run recorded before a setting existed
+# ran with its default (loss.kind: every run before loss=torchrl trained on the fused update).
+ADDED_LATER = {"loss.kind": "fused"}
 # The families of DESIGN §6 rows that conf/protocol switches between text and code; run.json records each choice.
 FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner")
 # Keys that say how Hydra builds an object, not what it is.
@@ -45,6 +48,7 @@ def flatten(settings: dict, prefix: str = "") -> dict[str, object]:
 def resume_mismatches(recorded: dict, current: dict, may_change: tuple[str, ...] = RESUME_MAY_CHANGE) -> list[str]:
     """``"key=old (now new)"`` for every setting that differs between a checkpoint's run and this one."""
     old, new = flatten(recorded), flatten(current)
+    old = {**{k: v for k, v in ADDED_LATER.items() if k not in old}, **old}
     free = lambda key: any(key == p or key.startswith(p + ".") for p in may_change)  # noqa: E731
     unset = "<unset>"
     return [f"{k}={old.get(k, unset)} (now {new.get(k, unset)})" for k in sorted(set(old) | set(new))
