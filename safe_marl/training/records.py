@@ -48,7 +48,7 @@ def flatten(settings: dict, prefix: str = "") -> dict[str, object]:
 def resume_mismatches(recorded: dict, current: dict, may_change: tuple[str, ...] = RESUME_MAY_CHANGE) -> list[str]:
     """``"key=old (now new)"`` for every setting that differs between a checkpoint's run and this one."""
     old, new = flatten(recorded), flatten(current)
-    old = {**{k: v for k, v in ADDED_LATER.items() if k not in old}, **old}
+    old, new = ({**ADDED_LATER, **settings} for settings in (old, new))  # absent: the value before it existed
     free = lambda key: any(key == p or key.startswith(p + ".") for p in may_change)  # noqa: E731
     unset = "<unset>"
     return [f"{k}={old.get(k, unset)} (now {new.get(k, unset)})" for k in sorted(set(old) | set(new))
