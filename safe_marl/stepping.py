@@ -122,6 +122,8 @@ class StepPath:
         self._cut = torch.full((B,), _NEVER, dtype=torch.long, device=env.device)
         self._staggering = False
 
+    exact = True  # carrier() holds everything the next step needs (exact checkpoints)
+
     # ------------------------------------------------------------------------------------------------ state
     def reset(self) -> None:
         """Reset every env (through the public, validating :meth:`reset`) and start the staggered first episodes."""

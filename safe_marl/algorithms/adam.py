@@ -34,3 +34,16 @@ def adam_step(optimiser: torch.optim.Adam) -> None:
     _KERNEL(params, [p.grad for p in params], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
             [], steps, amsgrad=False, lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
             eps=group["eps"], maximize=False, grad_scale=None, found_inf=None)
+
+
+def load_own_state(optimiser: torch.optim.Optimizer, state: dict) -> None:
+    """``optimiser.load_state_dict(state)`` with copies of its tensors.
+
+    torch's ``Optimizer.load_state_dict`` keeps the very tensors it is given when their dtype and device already
+    match: loading another learner's live ``state_dict()`` would share its Adam moments and step counts.
+    """
+    optimiser.load_state_dict(state)
+    for param_state in optimiser.state.values():
+        for name, value in param_state.items():
+            if isinstance(value, torch.Tensor):
+                param_state[name] = value.clone()

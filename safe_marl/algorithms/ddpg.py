@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
 
 from safe_marl.algorithms import backprop
-from safe_marl.algorithms.adam import adam_step
+from safe_marl.algorithms.adam import adam_step, load_own_state
 from safe_marl.algorithms.lagrangian import PIDMultiplier
 from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
@@ -225,14 +225,8 @@ class DDPGAgents:
         self.critic_target.load_state_dict(state["critic_target"])
         if self.multiplier is not None:
             self.multiplier.load_state_dict(state["multiplier"])
-        # torch's Optimizer.load_state_dict keeps the very tensors it is given when their dtype and device already
-        # match: loading another learner's live state_dict() would share its Adam moments and step counts
-        for optimiser, key in ((self.actor_optimiser, "actor_optimiser"), (self.critic_optimiser, "critic_optimiser")):
-            optimiser.load_state_dict(state[key])
-            for param_state in optimiser.state.values():
-                for name, value in param_state.items():
-                    if isinstance(value, Tensor):
-                        param_state[name] = value.clone()
+        load_own_state(self.actor_optimiser, state["actor_optimiser"])
+        load_own_state(self.critic_optimiser, state["critic_optimiser"])
 
 
 def _views(buffer: Tensor, like: list[Tensor]) -> list[Tensor]:

@@ -26,6 +26,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
 from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
+from safe_marl.algorithms.adam import load_own_state
 from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
 from safe_marl.algorithms.nets import Actor, Critic
 from safe_marl.algorithms.settings import DDPGSettings, TD3Settings
@@ -145,12 +146,8 @@ class TorchRLAgents:
             raise ValueError(f"this checkpoint's learner is the fused update's (keys {sorted(state)}); this run "
                              "trains with loss=torchrl")
         self.loss.load_state_dict(state["loss"])  # in place: the optimisers keep the live parameters
-        for optimiser, key in ((self.actor_optimiser, "actor_optimiser"), (self.critic_optimiser, "critic_optimiser")):
-            optimiser.load_state_dict(state[key])
-            for param_state in optimiser.state.values():  # own copies, not another learner's live moments
-                for name, value in param_state.items():
-                    if isinstance(value, Tensor):
-                        param_state[name] = value.clone()
+        load_own_state(self.actor_optimiser, state["actor_optimiser"])
+        load_own_state(self.critic_optimiser, state["critic_optimiser"])
         self.updates = int(state["updates"])
 
 

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from tensordict import TensorDict
 from torch import Tensor
+from torchrl.collectors import Collector
 
+from safe_marl.compat import collector_carrier, load_collector_carrier
 from safe_marl.stepping import AGENTS, Step, StepPath, first_episode_cuts
 
 __all__ = ["CollectorSteps", "Step", "StepPath", "actor_of", "first_episode_cuts", "updater_of"]
@@ -30,14 +33,23 @@ def updater_of(agents) -> Callable[[object], tuple[Tensor, ...]]:
 class CollectorSteps:
     """The same :class:`Step` stream from a TorchRL collector (``collector=multisync``: env copies in workers).
 
-    The workers run TorchRL's own path (``agents.policy(safety)``, ``step_and_maybe_reset``); there is no staggered
-    start and no exact checkpoint (their in-flight steps live in the workers).
+    The collector runs TorchRL's own path (``agents.policy(safety)``, ``step_and_maybe_reset``); there is no
+    staggered start. A single-process ``Collector`` checkpoints exactly (:meth:`carrier`); a multi-process one
+    does not (its in-flight steps live in the workers).
     """
 
     def __init__(self, collector, start_flag: Tensor, n_agents: int):
         self.collector, self.start_flag, self.n_agents = collector, start_flag, n_agents
         self._iterator = iter(collector)
         self.last_batch = None
+        self.exact = isinstance(collector, Collector)  # whether carrier() holds everything the next step needs
+
+    def carrier(self) -> TensorDict:
+        """What the collector's next step starts from (its carried step), for exact checkpoints."""
+        return collector_carrier(self.collector)
+
+    def load_carrier(self, carrier: TensorDict) -> None:
+        load_collector_carrier(self.collector, carrier)
 
     def step(self, random: bool = False, explore: bool = True) -> Step:
         self.start_flag.fill_(random)

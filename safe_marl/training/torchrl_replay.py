@@ -4,7 +4,7 @@ behind the interface of :class:`~safe_marl.training.replay.ReplayBuffer`: the ``
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict
 from torch import Tensor
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
 
@@ -57,11 +57,7 @@ class TorchRLReplay:
         the storage copies at once)."""
         if cost is not None:
             raise ValueError("TorchRL's replay here stores no cost (the Lagrangian learners are loss=fused's)")
-        self.extend_batch(as_batch(observation, action, reward, next_observation, terminated, done))
-
-    def extend_batch(self, batch: TensorDictBase) -> None:
-        """Append a TensorDict ``(B,)`` of the group's keys (the other keys are left out)."""
-        self.buffer.extend(batch.select(*_KEYS.values()))
+        self.buffer.extend(as_batch(observation, action, reward, next_observation, terminated, done))
 
     def sample(self, batch_size: int) -> TensorDict:
         """A uniform batch (with replacement), a TensorDict ``(batch_size,)``."""

@@ -14,7 +14,6 @@ import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from safe_marl.algorithms import DDPGAgents, TorchRLAgents
-from safe_marl.compat import collector_carrier, load_collector_carrier
 from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
@@ -333,15 +332,10 @@ class Trainer:
             state["safety_config"] = self.safety.model.config()
         return state
 
-    def _exact(self) -> bool:
-        """Whether this collection can checkpoint exactly (multisync: its workers own the in-flight steps)."""
-        return isinstance(self.path, StepPath) or isinstance(self.collector, Collector)
-
     def _save(self) -> None:
-        if not self._exact():
-            return
-        content = self.buffer.content()
-        carrier = self.path.carrier() if isinstance(self.path, StepPath) else collector_carrier(self.collector)
+        if not self.path.exact:
+            return  # multisync: its workers own the in-flight steps
+        carrier, content = self.path.carrier(), self.buffer.content()
         self.sink.flush()
         save_checkpoint(self.run_dir / "checkpoints" / f"epoch_{self.counters['epoch']:03d}", self._state(), content,
                         carrier, self.sink.path, settings_file=self.run_dir / SETTINGS_FILE)
@@ -357,7 +351,7 @@ class Trainer:
                 f"safety model {(state['safety_config'] or {}).get('kind', 'none')!r}; this run has "
                 f"{self.env.n_agents} agent(s) with {(config or {}).get('kind', 'none')!r}"
             )
-        if not self._exact():
+        if not self.path.exact:
             raise ValueError("resume needs collector=sync or torchrl (the multisync workers' in-flight steps are "
                              "not saved)")
         if content is None and state.get("buffer_len", 0) > 0:
@@ -371,10 +365,7 @@ class Trainer:
         self.tracker.load_state_dict(state["tracker"])
         self.env.load_arena_state(state["env"])
         self.buffer.restore(content, state.get("replay_cursor", 0 if content is None else content.batch_size[0]))
-        if isinstance(self.path, StepPath):
-            self.path.load_carrier(carrier)
-        else:
-            load_collector_carrier(self.collector, carrier)
+        self.path.load_carrier(carrier)
         torch.set_rng_state(state["rng"])
         if self.sink.path.stat().st_size == 0:  # a sink that already holds the history (scripts/train.py) keeps it
             self.sink.restore(checkpoint.metrics_file)
