@@ -97,12 +97,19 @@ class StepPath:
         stagger: cut the first episodes as in the module docstring.
         direct_start: the start steps' uniform actions are executed as drawn, without noise and safety layer
             (``algo.random_start=direct``, the original code, DESIGN §6 row 12); else they go through both.
+        frozen_target: the policy reads, in every step of an episode, the noisy target of the episode's reset
+            observation, while every other dim (positions, velocities) and the layer's inputs stay current: the
+            original code's evaluation, which never assigned the next observation (DESIGN §6 row 19). Needs the
+            env's ``observation_target_index``.
     """
 
     def __init__(self, env, act: Callable[[Tensor], Tensor], safety: Corrector | None = None,
-                 noise_std: float = 0.0, stagger: bool = False, direct_start: bool = False):
+                 noise_std: float = 0.0, stagger: bool = False, direct_start: bool = False,
+                 frozen_target: bool = False):
         self.env, self.act, self.safety, self.noise_std, self.stagger = env, act, safety, float(noise_std), stagger
         self.direct_start = direct_start
+        self._target_dims = env.observation_target_index if frozen_target else None
+        self._held_target = None  # (B, N, 2): the reset observation's target part, under frozen_target
         spec = env.full_action_spec_unbatched[AGENTS, "action"]
         self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
         B, N = env.num_envs, env.n_agents
@@ -130,6 +137,8 @@ class StepPath:
         with torch.inference_mode():
             out = self.env.reset()
         self._carry(out)
+        if self._target_dims is not None:
+            self._held_target = self.observation.index_select(-1, self._target_dims)
         self._t.zero_()
         self._cut.fill_(_NEVER)
         if self.stagger and self.env.num_envs > 1:
@@ -206,6 +215,8 @@ class StepPath:
         step = Step(obs, self.state, self.constraint, mu, action, agents["reward"], agents["cost"], next_obs,
                     terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"],
                     agents["state"], ended)
+        if self._target_dims is not None:  # row 19: the next input keeps the reset's target
+            next_obs = next_obs.index_copy(-1, self._target_dims, self._held_target)
         self.observation, self.state, self.constraint = next_obs, agents["state"], agents["constraint"]
         if ended:
             self._reset_done(done)
@@ -224,3 +235,6 @@ class StepPath:
         self.observation, self.state, self.constraint = (
             carried.index_put((rows,), fresh[AGENTS, key])
             for carried, key in zip((self.observation, self.state, self.constraint), _CARRIED))
+        if self._target_dims is not None:
+            self._held_target = self._held_target.index_put(
+                (rows,), fresh[AGENTS, "observation"].index_select(-1, self._target_dims))

@@ -104,3 +104,10 @@ def require_flag(name: str, value) -> bool:
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be true or false, got {value!r}")  # noqa: TRY004 - a user error, one line
     return value
+
+
+def require_choice(name: str, value, allowed: tuple[str, ...]) -> str:
+    """``value`` must be one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; allowed: {', '.join(map(repr, allowed))}")
+    return value

@@ -44,7 +44,7 @@ from safe_marl.reproduction import (ROOT, RunSpec, Study, code_fingerprint, expa
                                     updates_bounds, write_done)
 from safe_marl.training.threads import usable_cores
 
-FAMILIES = "reward,clipping,geometry,observation,stored_observation,init,safety_model,learner"
+FAMILIES = "reward,clipping,geometry,observation,stored_observation,init,safety_model,learner,evaluation"
 # Each study as the committed reports used it (docs/results/*: the sweeps their heads list).
 STUDIES = (
     Study("thesis_single", "thesis_single"),
@@ -53,7 +53,7 @@ STUDIES = (
     Study("thesis_code_two", "thesis_code_two"),
     # the ablations' "none" rows are the base protocols' own sweeps (thesis_code_two, thesis_two)
     Study("ablation_two", "ablation_two", {"+ablation/to_text": FAMILIES}),
-    Study("ablation_two_reverse", "ablation_two_reverse", {"+ablation/to_code": FAMILIES, "seed": "0,1,2"}),
+    Study("ablation_two_reverse", "ablation_two_reverse", {"+ablation/to_code": FAMILIES}),
     Study("converged_two", "converged_two", reuse={"thesis_two": {"safety": "none"}}),
     Study("joint_two", "joint_two", {"safety": "joint,joint_analytic"}, reuse={"thesis_two": {"safety": "none,rsgsm"}}),
     Study("scaling", "scaling", {"train.epochs": "3"}),

@@ -227,6 +227,7 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     if checkpoint is not None:
         check_resume(checkpoint, settings, train.epochs)
     env = instantiate(cfg.env, device=device)
+    train.check_eval_env(cfg.collector.kind)
     eval_env = instantiate(cfg.env, device=device, num_envs=train.eval_envs, seed=cfg.seed + 1)
     algo = instantiate(cfg.algo)
     check_learner(algo, cfg.loss.kind)
@@ -292,7 +293,7 @@ def main(cfg: DictConfig) -> dict:
     if not any(k.startswith("eval/episode_reward/") for k in final):
         print(f"warning: no evaluation episode ended within train.eval_steps={cfg.train.eval_steps} "
               f"(over train.eval_envs={cfg.train.eval_envs}); the summary has no eval reward", file=sys.stderr)
-    summary = ", ".join(f"{k.split('/', 1)[1]}={v:.3g}" for k, v in final.items())
+    summary = ", ".join(f"{k.removeprefix('eval/')}={v:.3g}" for k, v in final.items())
     print(f"{name}: {summary}\nrun directory: {run_dir}")
     return final
 

@@ -283,7 +283,7 @@ def test_the_readme_arena_switches_state_the_library_defaults_and_the_code_proto
     """README's DESIGN §6 table: the default column is ArenaParams's, the original-code column protocol=code's."""
     rows = _table((ROOT / "README.md").read_text(), "| row | switch | default (thesis text) | original code |")
     code = compose_cfg("protocol=code").env
-    assert len(rows) == 7
+    assert len(rows) == 8
     for _, switch, default, original in rows:
         name = _first_code(switch)
         assert _same(_first_code(default), DEFAULTS[f"env.{name}"]), name

@@ -14,7 +14,7 @@ BACKENDS = ["torch", "pybullet"]
 # Every arena row of DESIGN.md §6 switched to the original code's behaviour.
 CODE = dict(
     reward="delta", clip_actions=False, safe_box=(0.05, 0.95), spawn="uniform", respawn="window",
-    reset_zero_step=True, observe_velocity=False,
+    reset_zero_step=True, observe_velocity=False, respawn_order="before_reward",
 )
 
 

@@ -24,7 +24,7 @@ TINY = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "tr
         "env.num_envs=2", "env.max_steps=25", "train.log_every=10", "safety.pretrain.epochs=2",
         "safety.pretrain.steps_per_epoch=200", "safety.pretrain.eval_steps=50", "safety.pretrain.quality_steps=0"]
 CODE = {"reward": "code", "clipping": "code", "geometry": "code", "observation": "code", "stored_observation": "code",
-        "init": "code", "safety_model": "code", "learner": "code"}
+        "init": "code", "safety_model": "code", "learner": "code", "evaluation": "code"}
 
 
 # ------------------------------------------------------------------------------------- the .wandb file reader

@@ -8,3 +8,4 @@ defaults:
   - init: code
   - safety_model: code
   - learner: code
+  - evaluation: code

@@ -8,3 +8,4 @@ defaults:
   - init: text
   - safety_model: text
   - learner: text
+  - evaluation: text

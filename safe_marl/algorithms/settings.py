@@ -6,19 +6,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from safe_marl.algorithms.nets import INITS
-from safe_marl.validation import (require_at_most, require_flag, require_int, require_lr, require_positive,
-                                  require_real, require_sizes)
+from safe_marl.validation import (require_at_most, require_choice, require_flag, require_int, require_lr,
+                                  require_positive, require_real, require_sizes)
 
 LOSSES = ("l2", "smooth_l1")
 UPDATE_ORDERS = ("critic_first", "simultaneous")
 RANDOM_STARTS = ("through_policy", "direct")
 REPLAYS = ("shared", "per_agent")
 COSTS = ("violations", "failure")
+UPDATE_STARTS = ("buffer", "step_index")
 
 
 def _choice(name: str, value, allowed: Sequence[str]) -> None:
-    if value not in allowed:
-        raise ValueError(f"unknown algo.{name} {value!r}; allowed: {', '.join(map(repr, allowed))}")
+    require_choice(f"algo.{name}", value, tuple(allowed))
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,8 @@ class DDPGSettings:
         buffer_size: replay capacity (transitions).
         start_steps: first env steps taken with uniform random actions.
         update_after: updates start once the buffer holds this many transitions.
+        update_start: how ``update_after`` is read: ``buffer`` (as above) or ``step_index`` (the original code,
+            DESIGN §6 row 22: once the 0-based index of the step just taken reaches it, i.e. one transition more).
         updates_per_episode: thesis schedule: after each finished episode, ``min(length, this)`` updates.
         utd_ratio: if set, replaces the thesis schedule by this many updates per collected transition.
         update_order: ``critic_first`` (the critic steps, then the actor loss reads the *updated* critic: the
@@ -84,6 +86,7 @@ class DDPGSettings:
     buffer_size: int = 1_000_000
     start_steps: int = 500
     update_after: int = 2000
+    update_start: str = "buffer"
     updates_per_episode: int = 10
     utd_ratio: float | None = None
     update_order: str = "critic_first"
@@ -115,7 +118,8 @@ class DDPGSettings:
         if self.utd_ratio is not None:
             require_positive("algo.utd_ratio", self.utd_ratio)
         for name, allowed in (("loss_function", LOSSES), ("update_order", UPDATE_ORDERS), ("init", INITS),
-                              ("random_start", RANDOM_STARTS), ("replay", REPLAYS), ("cost", COSTS)):
+                              ("random_start", RANDOM_STARTS), ("replay", REPLAYS), ("cost", COSTS),
+                              ("update_start", UPDATE_STARTS)):
             _choice(name, getattr(self, name), allowed)
         for name in ("actor_lr", "critic_lr"):
             require_lr(f"algo.{name}", getattr(self, name))
@@ -129,6 +133,12 @@ class DDPGSettings:
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")
+
+    @property
+    def updates_from(self) -> int:
+        """Transitions the buffer holds when updates may start: ``update_after``, one more under
+        ``update_start="step_index"``."""
+        return self.update_after + (self.update_start == "step_index")
 
 
 @dataclass(frozen=True)

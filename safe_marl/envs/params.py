@@ -11,6 +11,7 @@ REWARDS = ("absolute", "delta")
 FAILURES = ("boundary", "collision", "constraint")
 SPAWNS = ("separated", "uniform")
 RESPAWNS = ("every", "window")
+RESPAWN_ORDERS = ("after_reward", "before_reward")
 ARENA = (0.0, 1.0)
 # Spawns keep this distance inside every constraint so a fresh state never starts on a constraint plane.
 SPAWN_MARGIN = 1e-3
@@ -67,6 +68,11 @@ class ArenaParams:
         respawn: row 5. ``"every"``: the target moves at the end of every ``respawn_every``-th step;
             ``"window"``: it is resampled at the end of every step whose pre-step count ``t`` since reset has
             ``t mod respawn_every < respawn_window`` (steps 0-9, 50-59, ... by default).
+        respawn_order: row 20. ``"after_reward"``: the step's reward is measured against the target the agents
+            observed, then the target respawns (as above); ``"before_reward"``: the original code's order, the
+            respawn test runs first, on the clock that counts the reset's zero step (``t + 1`` with
+            ``reset_zero_step``), and the reward (both terms of ``"delta"``) is measured against the target it
+            drew, which the agents have not observed (``"window"`` with the zero step: steps 1-9, 50-59, ...).
         respawn_window: length of that window, ``1 <= respawn_window <= respawn_every`` (checked under
             ``"window"`` only).
         reset_zero_step: row 6. Reset ends with one zero-action step before the first observation. The step
@@ -92,6 +98,7 @@ class ArenaParams:
     spawn: str = "separated"
     respawn: str = "every"
     respawn_window: int = 10
+    respawn_order: str = "after_reward"
     reset_zero_step: bool = False
     observe_velocity: bool = True
 
@@ -110,6 +117,7 @@ class ArenaParams:
         set_("reward", _choices("reward", [self.reward], REWARDS)[0])
         set_("spawn", _choices("spawn", [self.spawn], SPAWNS)[0])
         set_("respawn", _choices("respawn", [self.respawn], RESPAWNS)[0])
+        set_("respawn_order", _choices("respawn_order", [self.respawn_order], RESPAWN_ORDERS)[0])
         if self.respawn == "window" and self.respawn_window > self.respawn_every:
             raise ValueError(
                 f"respawn_window={self.respawn_window} must be <= respawn_every={self.respawn_every} "
@@ -154,3 +162,8 @@ class ArenaParams:
         """Observation dims holding agent positions, own ``(x, y)`` first, then each rival's: ``2N`` indices."""
         per_agent = 4 if self.observe_velocity else 2
         return tuple(per_agent * a + d for a in range(self.n_agents) for d in range(2))
+
+    @property
+    def observation_target_dims(self) -> tuple[int, int]:
+        """Observation dims holding the noisy target ``(x, y)``: the last two."""
+        return self.obs_dim - 2, self.obs_dim - 1

@@ -53,6 +53,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         params: the :class:`~safe_marl.envs.params.ArenaParams`.
         observation_position_index: ``(2N,)`` long, the observation dims that hold agent positions (own ``x, y``
             first, then each rival's), e.g. to overwrite them with post-step positions.
+        observation_target_index: ``(2,)`` long, the observation dims that hold the noisy target.
 
     Args:
         n_agents: agents per env, ``1 <= N <= 8`` with the default boxes.
@@ -110,6 +111,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         self.n_agents = n_agents
         self._action_shape = torch.Size((num_envs, n_agents, 2))
         self.observation_position_index = torch.tensor(params.observation_position_dims, device=device)
+        self.observation_target_index = torch.tensor(params.observation_target_dims, device=device)
         self._make_specs()
         self._rng = torch.Generator(device=device)
         self._set_seed(seed)
@@ -126,6 +128,10 @@ class ReachEnv(FastStepMixin, EnvBase):
         self._failures = tuple(f in params.terminate_on for f in ("boundary", "collision", "constraint"))
         self._clip = params.clip_actions
         self._delta_reward, self._respawn_each = params.reward == "delta", params.respawn == "every"
+        self._respawn_first = params.respawn_order == "before_reward"
+        # what the respawn rule adds to the step clock (see _respawn)
+        offset = int(params.reset_zero_step) - 1 if self._respawn_first else (0 if self._respawn_each else -1)
+        self._clock_offset = torch.tensor(offset, device=device)
         self._s = _ArenaState(B, N, device)
         self._arena: ArenaBackend
         if backend == "pybullet":
@@ -159,8 +165,23 @@ class ReachEnv(FastStepMixin, EnvBase):
 
     @property
     def step_count(self) -> Tensor:
-        """Steps taken in the current episode of each env ``(B,)``."""
+        """Steps taken in the current episode of each env ``(B,)`` (what truncation reads)."""
         return self._s.steps.clone()
+
+    @property
+    def respawn_clock(self) -> Tensor:
+        """Steps since each env's last reset ``(B,)`` (what the respawn reads; equal to :attr:`step_count` except
+        after :meth:`set_episode_steps`)."""
+        return self._s.clock.clone()
+
+    def set_episode_steps(self, steps: Tensor) -> None:
+        """Set the episode-length counters ``(B,)`` (truncation at ``max_steps``) and leave the respawn clock and
+        everything else as it is: the original code evaluated on its training env and then went on counting the
+        interrupted training episode's length on its own counter (DESIGN §6 row 21)."""
+        steps = torch.as_tensor(steps, device=self.device)
+        if steps.shape != (self.num_envs,) or steps.is_floating_point() or bool((steps < 0).any()):
+            raise ValueError(f"episode steps must be {self.num_envs} non-negative integers, got {steps.tolist()}")
+        self._s.steps = steps.to(torch.long).clone()
 
     def factory(self, **overrides) -> functools.partial:
         """A picklable constructor of this env (e.g. for collectors that build envs in worker processes)."""
@@ -169,7 +190,8 @@ class ReachEnv(FastStepMixin, EnvBase):
     def arena_state(self) -> dict[str, Tensor]:
         """Everything that fixes the env's future given the actions (for checkpoints): a dict of copies.
 
-        ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)``, ``steps`` ``(B,)`` and the generator state ``rng``.
+        ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)``, ``steps`` and ``clock`` ``(B,)`` and the generator
+        state ``rng``.
         """
         s = self._s
         state = {name: getattr(s, name).clone() for name in _ArenaState.FIELDS}
@@ -179,6 +201,8 @@ class ReachEnv(FastStepMixin, EnvBase):
     def load_arena_state(self, state: dict[str, Tensor]) -> None:
         """Restore a state from :meth:`arena_state` (bodies are moved too on the PyBullet backend)."""
         expected = self.arena_state()
+        if "clock" not in state and "steps" in state:  # a checkpoint from before the clock had its own field
+            state = {**state, "clock": state["steps"]}
         if set(state) != set(expected) or any(state[k].shape != v.shape for k, v in expected.items()):
             got = {k: tuple(v.shape) for k, v in state.items()}
             raise ValueError(f"arena state does not fit this env ({self.num_envs} envs x {self.n_agents} agents): {got}")
@@ -276,6 +300,7 @@ class ReachEnv(FastStepMixin, EnvBase):
         self._arena.place_target(s.target[:, 0], mask)
         s.seen = s.seen.index_put((rows,), target_new + std * noise.index_select(0, rows))
         s.steps = s.steps.index_fill(0, rows, 0)
+        s.clock = s.clock.index_fill(0, rows, 0)
         s.respawn_free = 0
         return rows
 
@@ -296,18 +321,18 @@ class ReachEnv(FastStepMixin, EnvBase):
             self._raise_non_finite(action)
         # The clone keeps the stored velocity apart from a buffer the caller may overwrite in place.
         vel = action.clamp(-1.0, 1.0) if self._clip else action.clone()
-        before, target, geometry = s.pos, s.target, self._geometry
+        before, geometry = s.pos, self._geometry
         pos = self._arena.move_agents(before + vel * self._dt)  # on the CPU for PyBullet, the env's device
+        s.steps, s.clock = s.steps + self._one_step, s.clock + self._one_step
+        if self._respawn_first:  # row 20: the original code redrew the target before the reward
+            self._maybe_respawn(s)
+        target = s.target
         reward = geometry.reward(pos, target)
         if self._delta_reward:
             reward = reward - geometry.reward(before, target)
         s.pos, s.vel = pos, vel
-        s.steps = s.steps + self._one_step
-
-        if s.respawn_free:  # on the state object: a Module attribute write goes through __setattr__
-            s.respawn_free -= 1
-        else:
-            self._respawn(s)
+        if not self._respawn_first:
+            self._maybe_respawn(s)
         noise = torch.randn(s.target.shape, generator=self._rng, device=self.device)
         s.seen = s.target + noise * self._noise_std
 
@@ -326,18 +351,26 @@ class ReachEnv(FastStepMixin, EnvBase):
         truncated = (s.steps >= self._max_steps).unsqueeze(-1) > terminated  # and not terminated (bools)
         return self._outputs(constraint, observation, state, terminated, truncated, reward, cost)
 
+    def _maybe_respawn(self, s: _ArenaState) -> None:
+        if s.respawn_free:  # on the state object: a Module attribute write goes through __setattr__
+            s.respawn_free -= 1
+        else:
+            self._respawn(s)
+
     def _respawn(self, s: _ArenaState) -> None:
         """Respawn the targets due at this step, and count the steps after it on which none can be due."""
-        # ``s.steps`` now counts this step: "every" respawns at the end of step 50, 100, ...; "window" on every
-        # step whose pre-step count t has t mod respawn_every < respawn_window.
-        every = self._respawn_every
-        phase = s.steps % every  # the next step's pre-step count, mod respawn_every
+        # ``s.clock`` now counts this step (c = 1 on an episode's first). The rules test p = c + offset:
+        # "every" when p mod respawn_every == 0 (after the reward: the end of step 50, 100, ...), "window" when
+        # p mod respawn_every < respawn_window (after the reward p is the pre-step count: steps 0-9, 50-59, ...).
+        # Before the reward (row 20) p is the original code's clock, which counted the reset's zero step.
+        every, p = self._respawn_every, s.clock + self._clock_offset
+        nxt = (p + self._one_step) % every  # the next step's p, mod respawn_every
         if self._respawn_each:
-            respawn = phase == 0
-            wait = every - phase  # steps until the next "every" respawn of each env: 1 = the next step
+            respawn = (p % every == 0) & (p > 0)
+            wait = (every - nxt) % every + self._one_step  # steps until the next respawn: 1 = the next step
         else:
-            respawn = (s.steps - self._one_step) % every < self._respawn_window
-            wait = torch.where(phase < self._respawn_window, 1, every - phase + 1)
+            respawn = p % every < self._respawn_window
+            wait = torch.where(nxt < self._respawn_window, 1, every - nxt + self._one_step)
         if respawn.any():
             rows = respawn.nonzero().squeeze(-1)
             fresh = geo.sample_target(self.num_envs, self.params, self._rng, self.device, rows=rows)

@@ -59,13 +59,15 @@ class ArenaState:
     """Mutable per-env state, kept off the ``nn.Module`` so that updating it each step costs no ``__setattr__``.
 
     ``pos``, ``vel`` (last clipped action), ``target`` (true, repeated per agent) and ``seen`` (noisy target as
-    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode (these are ``FIELDS``, what
-    a checkpoint keeps). ``respawn_free`` counts the steps to come on which no env can respawn its target (a lower
-    bound, 0 = look): the step clocks all advance by one, so it is known from the clocks; a reset may bring a
-    respawn nearer ("window" respawns on an episode's first step), so every reset and load sets it to 0.
+    observed) are ``(B, N, 2)``; ``steps`` ``(B,)`` counts steps in the current episode (what truncation reads) and
+    ``clock`` ``(B,)`` the steps since the env's last reset (what the respawn reads). The two are equal except
+    after :meth:`~safe_marl.envs.ReachEnv.set_episode_steps` (the original code's evaluation on its training env,
+    DESIGN §6 row 21). These are ``FIELDS``, what a checkpoint keeps. ``respawn_free`` counts the steps to come
+    on which no env can respawn its target (a lower bound, 0 = look): the step clocks all advance by one, so it is
+    known from the clocks; a reset may bring a respawn nearer ("window" respawns on an episode's first step), so every reset and load sets it to 0.
     """
 
-    FIELDS = ("pos", "vel", "target", "seen", "steps")
+    FIELDS = ("pos", "vel", "target", "seen", "steps", "clock")
     __slots__ = (*FIELDS, "respawn_free")
 
     def __init__(self, num_envs: int, n_agents: int, device: torch.device):
@@ -73,4 +75,5 @@ class ArenaState:
             torch.zeros(num_envs, n_agents, 2, device=device) for _ in range(4)
         )
         self.steps = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self.clock = torch.zeros(num_envs, dtype=torch.long, device=device)
         self.respawn_free = 0

@@ -13,8 +13,8 @@ from safe_marl.report.claims import Claim, all_claims
 from safe_marl.report.runs import Run, group
 from safe_marl.training.records import FAMILIES
 
-ROWS = {"reward": "1", "clipping": "2", "geometry": "3-6", "observation": "7", "stored_observation": "8",
-        "init": "9", "safety_model": "10-11", "learner": "12-15"}
+ROWS = {"reward": "1", "clipping": "2", "geometry": "3-6, 20", "observation": "7", "stored_observation": "8",
+        "init": "9", "safety_model": "10-11, 22", "learner": "12-15, 22", "evaluation": "19, 21"}
 
 
 def families(run: Run) -> dict[str, str]:

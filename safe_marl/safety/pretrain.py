@@ -55,6 +55,8 @@ class PretrainSettings:
             ``joint`` through Adam's ``eps`` only, which matters here: the losses are ~1e-7.
         post_step_positions: the model's input state holds the *next* state's positions (the original code's
             stored-observation bug, DESIGN §6 row 8), in the training pass and in the per-epoch eval loss.
+        drop_last: skip each epoch's last batch when it is partial (the original code, DESIGN §6 row 22: 46
+            batches of 256 agent transitions of 12000, not 47).
     """
 
     epochs: int = 10
@@ -69,6 +71,7 @@ class PretrainSettings:
     batch_unit: str = "env_step"
     optimiser: str = "joint"
     post_step_positions: bool = False
+    drop_last: bool = False
 
     def __post_init__(self) -> None:
         for name in ("steps_per_epoch", "eval_steps", "batch_size", "num_envs"):
@@ -77,7 +80,7 @@ class PretrainSettings:
             require_int(f"safety.pretrain.{name}", getattr(self, name), minimum=0)
         require_lr("safety.pretrain.lr", self.lr)
         require_seed("safety.pretrain.seed", self.seed)
-        for name in ("shuffle", "post_step_positions"):
+        for name in ("shuffle", "post_step_positions", "drop_last"):
             require_flag(f"safety.pretrain.{name}", getattr(self, name))
         for name, allowed in (("batch_unit", BATCH_UNITS), ("optimiser", OPTIMISERS)):
             if getattr(self, name) not in allowed:
@@ -173,14 +176,17 @@ def with_post_step_positions(data: TensorDict) -> TensorDict:
 def _batches(data: TensorDict, settings: PretrainSettings, n_agents: int):
     """Yield ``(rows, agent)`` per Adam step: env-step rows and ``agent=None``, or for ``batch_unit="agent_step"``
     the env step of each agent transition (repeated per agent in the batch) and that agent's index ``(B,)``."""
+    size = settings.batch_size
     if settings.batch_unit == "env_step":
         order = torch.randperm(data.shape[0]) if settings.shuffle else None
-        for batch in (data[order] if order is not None else data).split(settings.batch_size):
-            yield batch, None
+        for batch in (data[order] if order is not None else data).split(size):
+            if batch.shape[0] == size or not settings.drop_last:
+                yield batch, None
         return
     flat = torch.randperm(data.shape[0] * n_agents) if settings.shuffle else torch.arange(data.shape[0] * n_agents)
-    for idx in flat.split(settings.batch_size):  # row r = step r // N, agent r % N: time-major, as the code stored
-        yield data[idx // n_agents], idx % n_agents
+    for idx in flat.split(size):  # row r = step r // N, agent r % N: time-major, as the code stored
+        if idx.shape[0] == size or not settings.drop_last:
+            yield data[idx // n_agents], idx % n_agents
 
 
 def pretrain_constraint_model(

@@ -11,10 +11,12 @@ from safe_marl.training.loop import StepPath
 
 
 @torch.no_grad()
-def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
+def evaluate(path: StepPath, steps: int, seed: int | None, prefix: str = "eval") -> dict[str, float]:
     """Run ``path``'s policy deterministically for ``steps`` env steps (split over its env batch) from a fresh reset.
 
-    Returns (means over the episodes that ended within the steps):
+    ``seed`` reseeds the env's generator first; ``None`` draws on from where it is (the training env, evaluated
+    as the original code did, DESIGN §6 row 21). ``prefix`` names the metrics (``eval/...``). Returns (means over
+    the episodes that ended within the steps):
 
     - ``eval/episode_reward/agent_i``, ``eval/episode_length``;
     - ``eval/action_abs_mean/agent_i``: per episode the mean over its steps of ``mean_d |a_d|`` of the executed
@@ -26,7 +28,8 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
     """
     env = path.env
     B, N = env.num_envs, env.n_agents
-    env.set_seed(seed)
+    if seed is not None:
+        env.set_seed(seed)
     path.reset()
     tracker = EpisodeTracker(B, N, env.device, track_extra=True)
     returns, lengths, abs_means, costs, terminations = [], [], [], [], []
@@ -43,9 +46,9 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
     out: dict[str, float] = {}
     if lengths:
         returns, lengths, abs_means = torch.cat(returns), torch.cat(lengths), torch.cat(abs_means)
-        out.update({f"eval/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(N)})
-        out["eval/episode_length"] = lengths.float().mean().item()
-        out.update({f"eval/action_abs_mean/agent_{i}": abs_means[:, i].mean().item() for i in range(N)})
+        out.update({f"{prefix}/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(N)})
+        out[f"{prefix}/episode_length"] = lengths.float().mean().item()
+        out.update({f"{prefix}/action_abs_mean/agent_{i}": abs_means[:, i].mean().item() for i in range(N)})
     else:
         warnings.warn(
             f"train.eval_steps={steps} gives {T} steps in each of {B} eval envs and no evaluation episode ended "
@@ -53,7 +56,7 @@ def evaluate(path: StepPath, steps: int, seed: int) -> dict[str, float]:
             f"eval/action_abs_mean are not logged; raise train.eval_steps to at least {env.params.max_steps * B}",
             stacklevel=2,
         )
-    out.update({f"eval/action_magnitude/agent_{i}": (norm[i] / (T * B)).item() for i in range(N)})
-    out["eval/violations"] = int((torch.cat(costs) > 0).sum()) / (T * B)
-    out["eval/failures"] = float(torch.cat(terminations).sum())
+    out.update({f"{prefix}/action_magnitude/agent_{i}": (norm[i] / (T * B)).item() for i in range(N)})
+    out[f"{prefix}/violations"] = int((torch.cat(costs) > 0).sum()) / (T * B)
+    out[f"{prefix}/failures"] = float(torch.cat(terminations).sum())
     return out

@@ -17,9 +17,12 @@ RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_check
                      "threads", "update_threads", "progress", "logger", "study", "resume")
 # Settings added after runs were recorded, with the value those runs had: a run recorded before a setting existed
 # ran with its default (loss.kind: every run before loss=torchrl trained on the fused update).
-ADDED_LATER = {"loss.kind": "fused"}
+ADDED_LATER = {"loss.kind": "fused", "env.respawn_order": "after_reward", "train.eval_observation": "fresh",
+               "train.eval_env": "separate", "train.eval_both": False, "algo.update_start": "buffer",
+               "safety.pretrain.drop_last": False}
 # The families of DESIGN §6 rows that conf/protocol switches between text and code; run.json records each choice.
-FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner")
+FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner",
+            "evaluation")
 # Keys that say how Hydra builds an object, not what it is.
 _HYDRA_KEYS = ("_target_", "_partial_", "_convert_", "_recursive_", "_args_")
 

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from safe_marl.validation import require_flag, require_int
+from safe_marl.validation import require_choice, require_flag, require_int
 
 # A signal above this counts as a violation "by depth" (train/deep_violations_cumulative); smaller ones are a state
 # grazing a constraint plane, within float32 rounding of the step.
 VIOLATION_DEPTH = 1e-3
+EVAL_OBSERVATIONS = ("fresh", "frozen_target")
+EVAL_ENVS = ("separate", "training")
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,17 @@ class TrainSettings:
             observation's position dims hold the *post-step* positions (those of the next observation).
         eval_after_last: evaluate after the last epoch too; ``False`` is the thesis code's protocol (after
             epochs 1 to ``epochs - 1`` only, DESIGN §6 row 15).
+        eval_observation: what the evaluated policy reads (DESIGN §6 row 19): ``"fresh"``, each step's
+            observation; ``"frozen_target"``, the original code's evaluation, whose observation keeps the
+            reset's noisy target for the whole episode (positions stay current).
+        eval_env: where the evaluation runs (row 21): ``"separate"``, its own env batch, reseeded per evaluation;
+            ``"training"``, the original code's: the training env, mid-episode. The evaluation resets and steps
+            it, then training goes on from the pre-evaluation observation with the episode's old length counter,
+            in the env's post-evaluation state and respawn clock. Each of the training batch's envs runs the
+            ``eval_steps / eval_envs`` steps an eval env would. Needs the lean step path (``collector=sync``).
+        eval_both: also evaluate under the other ``eval_observation`` after each evaluation, logged as
+            ``eval_<semantics>/...`` (``eval_fresh/...``), on the separate eval env with the same seed: one run
+            then measures both semantics without changing its training.
     """
 
     epochs: int = 10
@@ -43,10 +56,22 @@ class TrainSettings:
     stagger: bool = True
     store_post_step_positions: bool = False
     eval_after_last: bool = True
+    eval_observation: str = "fresh"
+    eval_env: str = "separate"
+    eval_both: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every",
                      "keep_checkpoints"):
             require_int(f"train.{name}", getattr(self, name))
-        for name in ("stagger", "store_post_step_positions", "eval_after_last"):
+        for name in ("stagger", "store_post_step_positions", "eval_after_last", "eval_both"):
             require_flag(f"train.{name}", getattr(self, name))
+        require_choice("train.eval_observation", self.eval_observation, EVAL_OBSERVATIONS)
+        require_choice("train.eval_env", self.eval_env, EVAL_ENVS)
+
+    def check_eval_env(self, collector: str) -> None:
+        """Refuse ``eval_env="training"`` where it cannot run: it evaluates on the training env itself, which only
+        the lean step path (``collector="sync"``) steps in this process."""
+        if self.eval_env == "training" and collector != "sync":
+            raise ValueError(f"train.eval_env='training' evaluates on the training env of the lean step path: it "
+                             f"needs collector=sync, not collector={collector!r}")

@@ -117,7 +117,15 @@ class Trainer:
                                                 auto_register_policy_transforms=False)
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
             num_envs = env.num_envs * workers
-        self.eval_path = StepPath(eval_env, act, safety)
+        settings.check_eval_env(collector)
+        frozen = settings.eval_observation == "frozen_target"
+        # DESIGN §6 rows 19 and 21: what the evaluated policy reads and which env it runs on
+        self.eval_path = StepPath(env if settings.eval_env == "training" else eval_env, act, safety,
+                                  frozen_target=frozen)
+        self.other_eval = None  # (metric prefix, path) of eval_both's second evaluation
+        if settings.eval_both:
+            other = "fresh" if frozen else "frozen_target"
+            self.other_eval = f"eval_{other}", StepPath(eval_env, act, safety, frozen_target=not frozen)
         self.lagrangian = agents.multiplier is not None
         if agents.stack == "torchrl":
             self.buffer = TorchRLReplay(hp.buffer_size, env.n_agents, env.device)
@@ -143,7 +151,7 @@ class Trainer:
     # ------------------------------------------------------------------------------------------- schedule
     def _n_updates(self, lengths: torch.Tensor, frames: int) -> int:
         hp = self.agents.settings
-        if len(self.buffer) < hp.update_after or (hp.utd_ratio is None and not lengths.numel()):
+        if len(self.buffer) < hp.updates_from or (hp.utd_ratio is None and not lengths.numel()):
             return 0
         if hp.utd_ratio is not None:
             self.utd_credit += hp.utd_ratio * frames
@@ -315,7 +323,17 @@ class Trainer:
         return last_eval
 
     def _evaluate(self, epoch: int) -> dict[str, float]:
-        metrics = evaluate(self.eval_path, self.settings.eval_steps, self.seed + 10_000 + epoch)
+        steps, seed = self.settings.eval_steps, self.seed + 10_000 + epoch
+        if self.eval_path.env is self.env:  # eval_env="training": no reseed, and the interrupted episode's counter
+            episode_steps = self.env.step_count  # goes on (the training path still carries its observation)
+            per_env = -(-steps // self.settings.eval_envs)  # each training env runs what an eval env would
+            metrics = evaluate(self.eval_path, per_env * self.env.num_envs, None)
+            self.env.set_episode_steps(episode_steps)
+        else:
+            metrics = evaluate(self.eval_path, steps, seed)
+        if self.other_eval is not None:
+            prefix, path = self.other_eval
+            metrics.update(evaluate(path, steps, seed, prefix=prefix))
         self.sink.log(metrics, self.counters["frames"], epoch)
         return metrics
 

@@ -1,0 +1,2 @@
+# @package _global_
+# The thesis text's evaluation: the defaults of train, unchanged.
