@@ -23,6 +23,7 @@ from safe_marl.cli import user_errors_exit
 from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, check_lengths, draw_all,
                               find_runs, finished_runs, group, used_runs_lines, variant, write_protocol_report,
                               write_report)
+from safe_marl.report.protocols import evaluations
 from safe_marl.report.markdown import read_notes
 
 DEFAULT_OUT = Path("outputs/report")
@@ -63,14 +64,33 @@ def main(argv: list[str] | None = None) -> Path:
     variants = {}
     for name, chosen in members.items():
         groups, single, two = split(chosen)
-        figures = draw_all(single, two, args.out / "figures" / name) if name in BASES else {}
-        variants[name] = Variant(all_claims(single, two), groups, figures)
+        own, others = evaluations(chosen)
+        drawn = {"eval": f", {own}" if others else "", **{f"eval_{o}": f", {o}" for o in others}}
+        figures = draw_all(single, two, args.out / "figures" / name, drawn) if name in BASES else {}
+        variants[name] = Variant(all_claims(single, two), groups, figures, own,
+                                 {o: all_claims(single, two, f"eval_{o}") for o in others})
+    for base in BASES:
+        ablation_seeds(variants, members, base)
     report = write_protocol_report(args.out / "report.md", variants, command, notes, BASES, used)
     print(f"{len(runs)} runs in {len(variants)} protocol variants -> {report}")
     for name, v in variants.items():
         verdicts = ", ".join(f"{c.key} {c.verdict}" for c in v.claims if not c.verdict.startswith("not measured"))
         print(f"  {name}: {verdicts or 'no claim measured'}")
     return report
+
+
+def ablation_seeds(variants: dict[str, Variant], members: dict[str, list[Run]], base: str) -> None:
+    """Where ``base`` ran more seeds than its ablation's flips, measure its ablation row on the flips' seeds."""
+    flips = [name for name in members if name.startswith(base + ", ")]
+    if base not in members or not flips:
+        return
+    seeds = {r.seed for name in flips for r in members[name]}
+    if seeds >= {r.seed for r in members[base]}:
+        return
+    _, single, two = split([r for r in members[base] if r.seed in seeds])
+    v = variants[base]
+    v.ablation_claims, v.ablation_seeds = all_claims(single, two), tuple(sorted(seeds))
+    v.ablation_others = {o: all_claims(single, two, f"eval_{o}") for o in v.other_evaluations}
 
 
 def split(runs: list[Run]) -> tuple[dict, dict, dict]:

@@ -1,6 +1,6 @@
 """Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
 
-    python scripts/reproduce.py                       # everything: ~360 full-protocol runs, then the five reports
+    python scripts/reproduce.py                       # everything: ~470 full-protocol runs, then the five reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing

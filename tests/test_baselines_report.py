@@ -11,7 +11,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from safe_marl.report import find_runs
-from safe_marl.report.baselines import cells, iqm, iqm_ci, lambda_settling, setting_label, verdicts
+from safe_marl.report.baselines import cells, lambda_settling, setting_label, verdicts
+from safe_marl.report.stats import iqm, iqm_ci
 
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("baselines_report", ROOT / "scripts" / "baselines_report.py")

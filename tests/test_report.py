@@ -24,19 +24,22 @@ FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7",
 def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 200.0, violations: float = 10.0,
              failures: float = 2.0, reward=lambda t, i: 10.0 * t + i, magnitude: float = 0.5, windows: int = 20,
              norm: float | None = None, reward_kind: str = "absolute", eval_length: float | None = None,
-             epochs: int | None = None, step: int = 1000):
+             epochs: int | None = None, step: int = 1000, train_config: dict | None = None,
+             other_eval: tuple[str, float] | None = None, updates_per_window: int = 10):
     """A run directory with ``windows`` train records of ``step`` steps, one eval record every 5 windows (an
-    epoch); its ``run.json`` records ``epochs`` (default: as many as the windows make) of ``5 step`` steps."""
+    epoch); its ``run.json`` records ``epochs`` (default: as many as the windows make) of ``5 step`` steps.
+    ``other_eval``: ``(prefix, action magnitude)`` of a second evaluation in each eval record (train.eval_both)."""
     run = root / f"{setting}_{agents}_{seed}"
     run.mkdir(parents=True)
-    train = {"epochs": epochs if epochs is not None else -(-windows // 5), "steps_per_epoch": 5 * step}
+    train = {"epochs": epochs if epochs is not None else -(-windows // 5), "steps_per_epoch": 5 * step,
+             **(train_config or {})}
     (run / "run.json").write_text(json.dumps({"safety": setting, "agents": agents, "seed": seed, "reward": reward_kind,
                                               "config": {"train": train}}))
     rng = np.random.default_rng(seed)
     lines = []
     for w in range(1, windows + 1):
         t = w / windows
-        rec = {"step": step * w, "epoch": (w - 1) // 5, "train/updates": 10 * w,
+        rec = {"step": step * w, "epoch": (w - 1) // 5, "train/updates": updates_per_window * w,
                "train/violations_cumulative": violations * t, "train/failures": failures * t,
                "train/deep_violations_cumulative": violations * t / 2, "train/violation_depth_max": 0.01 * violations,
                "train/episode_length": length + rng.normal(0, 1), "time/fps": 1000.0}
@@ -50,6 +53,10 @@ def make_run(root: Path, setting: str, agents: int, seed: int, length: float = 2
             ev.update({f"eval/action_abs_mean/agent_{i}": magnitude for i in range(agents)})
             ev.update({f"eval/action_magnitude/agent_{i}": magnitude if norm is None else norm for i in range(agents)})
             ev.update({f"eval/episode_reward/agent_{i}": float(reward(t, i)) for i in range(agents)})
+            if other_eval is not None:
+                prefix, value = other_eval
+                ev.update({k.replace("eval/", f"{prefix}/"): v for k, v in ev.items() if k.startswith("eval/")})
+                ev.update({f"{prefix}/action_abs_mean/agent_{i}": value for i in range(agents)})
             lines.append(ev)
     (run / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in lines) + "\n")
     return run
@@ -279,7 +286,8 @@ def test_ordering_headline_shows_the_measured_relation(tmp_path):
         for setting, length in (("none", 100.0), ("rsgsm", 300.0), ("rasm", 200.0)):
             make_run(tmp_path, setting, 2, s, length=length)
     claim = c3_episode_length({s: r for (a, s), r in group(find_runs([tmp_path])).items()})
-    assert claim.verdict == FAILS and re.fullmatch(r"none [\d.]+ < rsgsm [\d.]+ > rasm [\d.]+", claim.headline)
+    assert claim.verdict == FAILS and re.fullmatch(r"none [\d.]+ < rsgsm [\d.]+ > rasm [\d.]+ \(stay in: "
+                                                  r"none 0/2, rsgsm 2/2, rasm 2/2\)", claim.headline)
 
 
 def test_notes_file_goes_to_the_head_and_into_the_regenerate_command(tmp_path):
@@ -360,3 +368,53 @@ def test_report_refuses_runs_of_one_variant_with_different_lengths(tmp_path, cap
     used = (tmp_path / "out" / "report.md").read_text().split("## Runs used", 1)[1].split("\n## ", 1)[0]
     assert "- protocol=text: 1 run of 14 epochs x 1000 steps" in used
     assert "- protocol=code: 1 run of 1 epoch x 80 steps" in used
+
+
+def test_regimes_count_the_seeds_that_stay_in_and_their_updates(tmp_path):
+    from safe_marl.report.figures import label
+    from safe_marl.report.regimes import count, late_length, regime_table, stays_in
+
+    for s, (length, updates) in enumerate([(300.0, 10), (35.0, 60), (298.0, 12)]):
+        make_run(tmp_path, "none", 2, s, length=length, updates_per_window=updates)
+    runs = sorted(find_runs([tmp_path]), key=lambda r: r.seed)
+    assert [stays_in(r) for r in runs] == [True, False, True] and abs(late_length(runs[1]) - 35) < 3
+    assert count(runs) == "2/3"
+    table = regime_table({"code": group(runs)}, label)
+    row = next(line for line in table if line.startswith("| code | 2 | Unsafe"))
+    assert "| 2/3 |" in row and "| 200-240 | 1200-1200 |" in row  # 20 windows x 10/12 and x 60 updates
+    assert row.endswith("| eval: 1/3 |")  # the last evaluation at max_steps = 300: the seed of length 300 only
+
+
+def test_code_runs_with_both_evaluations_get_a_column_each_and_the_ablation_base_its_flips_seeds(tmp_path, capsys):
+    """C6 reads evaluations: under protocol=code it is measured on the run's own (frozen-target) evaluation and on
+    its fresh one; the ablation's base row is measured on the seeds the flips ran."""
+    code = {"eval_observation": "frozen_target", "eval_both": True}
+    magnitude = {"rasm": 0.9, "rsgsm": 0.6, "none": 0.3}  # the code's own evaluation: C6 holds
+    fresh = {"rasm": 0.3, "rsgsm": 0.6, "none": 0.9}  # fresh observations: reversed
+    for s in range(4):
+        for setting in ("none", "rsgsm", "rasm"):
+            _with_protocol(make_run(tmp_path / "code", setting, 2, s, magnitude=magnitude[setting], train_config=code,
+                                    other_eval=("eval_fresh", fresh[setting])), base="code")
+            if s < 2:
+                _with_protocol(make_run(tmp_path / "flip", setting, 2, s, magnitude=magnitude[setting],
+                                        train_config=code, other_eval=("eval_fresh", fresh[setting])),
+                               base="code", reward="text")
+            _with_protocol(make_run(tmp_path / "text", setting, 2, s, magnitude=magnitude[setting]), base="text")
+    out = tmp_path / "report"
+    code_, _, err = _report([tmp_path / d for d in ("code", "flip", "text")] + ["--out", out], capsys)
+    assert code_ == 0, err
+    text = (out / "report.md").read_text()
+    head = next(line for line in text.splitlines() if line.startswith("| claim | rests on |"))
+    assert head.endswith("| protocol=text | protocol=code, frozen-target evaluation (as the code) | "
+                         "protocol=code, fresh-observation evaluation |")
+    c6 = next(line for line in text.splitlines() if line.startswith("| **C6**"))
+    assert "| evaluation (executed actions) |" in c6
+    assert [cell.split("**")[1] for cell in c6.split(" | ")[2:]] == [HOLDS, HOLDS, FAILS]
+    assert "The base row `code` is measured on seeds 0, 1, the seeds the flips ran, of its 4." in text
+    ablation = next(line for line in text.splitlines() if line.startswith("| variant | rows | seeds |"))
+    assert ablation.endswith("| C6 | C6 (fresh-observation evaluation) |")
+    base_row = next(line for line in text.splitlines() if line.startswith("| code | – | 2 |"))
+    assert base_row.endswith(f"**{FAILS}**: rasm 0.3 < rsgsm 0.6 < none 0.9 |")
+    assert "## Regimes: seeds by outcome, every variant" in text
+    assert (out / "figures" / "code" / "fig4_6_fresh.png").is_file()
+    assert (out / "figures" / "code" / "regimes_two.png").is_file()

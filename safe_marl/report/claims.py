@@ -12,11 +12,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from safe_marl.report.regimes import regime_counts
 from safe_marl.report.runs import Run, ema
+from safe_marl.report.stats import ci_text
 from safe_marl.training.settings import VIOLATION_DEPTH
 
 HOLDS, FAILS, MIXED, MISSING = "holds", "does not hold", "mixed", "not measured (runs missing)"
 DEPTH = VIOLATION_DEPTH
+# What each verdict is measured on. Only evaluation numbers change with the evaluation's semantics (DESIGN §6
+# rows 19 and 21); C3's evaluation lengths are reported beside its training-length verdict.
+EVIDENCE = {"C1": "training (hard failures)", "C2": "training (episode reward)",
+            "C3": "training (episode length; evaluation length beside)", "C4": "training (episode reward)",
+            "C5": "training (episode reward, actor loss)", "C6": "evaluation (executed actions)"}
 
 
 @dataclass
@@ -133,17 +140,26 @@ def _ordering(claim: str, text: str, groups: dict[str, list[Run]], order: list[s
     return Claim(claim, text, _verdict(aggregate, checks), summary, per_seed, headline)
 
 
-def c3_episode_length(groups: dict[str, list[Run]]) -> Claim:
-    """Verdict on the training episode length (figure 4.3); the evaluation episode length is reported beside it."""
+def c3_episode_length(groups: dict[str, list[Run]], eval_prefix: str = "eval") -> Claim:
+    """Verdict on the training episode length (figure 4.3); the evaluation episode length (``eval_prefix``'s) and
+    the regime counts (:func:`~safe_marl.report.regimes.regime_counts`: outcomes are bimodal per seed, so a mean
+    mixes regimes) are reported beside it."""
     order = ["none", "rsgsm", "rasm"]
     claim = _ordering("C3", "two agents: mean episode length ordering Unsafe > RSGSM > RASM", groups, order,
                       lambda r: _nanmean(r.series("train/episode_length")[1]))
     if claim.verdict == MISSING:
         return claim
-    evals = _ordering("C3", claim.text, groups, order, lambda r: _nanmean(r.series("eval/episode_length", "eval")[1]))
+    evals = _ordering("C3", claim.text, groups, order,
+                      lambda r: _nanmean(r.series(f"{eval_prefix}/episode_length", "eval")[1]))
     for seed, row in evals.per_seed.items():
         claim.per_seed.setdefault(seed, {}).update({f"eval_{k}": v for k, v in row.items()})
-    claim.summary = f"training: {claim.summary}; evaluation ({evals.verdict}): {evals.summary.split('; ', 1)[1]}"
+    counts = regime_counts({name: groups[name] for name in order})
+    bands = ", ".join(f"{name} {ci_text([_nanmean(r.series('train/episode_length')[1]) for r in groups[name]], '.0f')}"
+                      for name in order)
+    claim.summary = (f"training: {claim.summary}; evaluation ({evals.verdict}): {evals.summary.split('; ', 1)[1]}"
+                     f"; seeds whose agents learn to stay in: {counts}; training episode length, IQM [95% CI] "
+                     f"over seeds: {bands}")
+    claim.headline += f" (stay in: {counts})"
     return claim
 
 
@@ -215,12 +231,14 @@ def action_magnitude(run: Run, late: float = 0.5, prefix: str = "eval/action_abs
     return _nanmean([_nanmean(_window(s, late, 1)) for s in series])
 
 
-def c6_action_magnitude(groups: dict[str, list[Run]]) -> Claim:
+def c6_action_magnitude(groups: dict[str, list[Run]], eval_prefix: str = "eval") -> Claim:
     order = ["rasm", "rsgsm", "none"]
-    claim = _ordering("C6", "two agents: action magnitude RASM > RSGSM > Unsafe", groups, order, action_magnitude)
+    claim = _ordering("C6", "two agents: action magnitude RASM > RSGSM > Unsafe", groups, order,
+                      lambda r: action_magnitude(r, prefix=f"{eval_prefix}/action_abs_mean/"))
     if claim.verdict == MISSING:
         return claim
-    norm = _ordering("C6", claim.text, groups, order, lambda r: action_magnitude(r, prefix="eval/action_magnitude/"))
+    norm = _ordering("C6", claim.text, groups, order,
+                     lambda r: action_magnitude(r, prefix=f"{eval_prefix}/action_magnitude/"))
     for seed, row in norm.per_seed.items():
         claim.per_seed.setdefault(seed, {}).update({f"norm_{k}": v for k, v in row.items()})
     claim.summary = (f"mean |a_d| (the thesis's metric): {claim.summary}; mean norm ||a|| ({norm.verdict}): "
@@ -228,9 +246,12 @@ def c6_action_magnitude(groups: dict[str, list[Run]]) -> Claim:
     return claim
 
 
-def all_claims(single: dict[str, list[Run]], two: dict[str, list[Run]]) -> list[Claim]:
-    """C1-C6 from the single-agent and two-agent groups (setting name -> runs)."""
+def all_claims(single: dict[str, list[Run]], two: dict[str, list[Run]], eval_prefix: str = "eval") -> list[Claim]:
+    """C1-C6 from the single-agent and two-agent groups (setting name -> runs), the evaluation numbers from the
+    ``eval_prefix`` metrics (``eval``: the run's own evaluation; ``eval_fresh``/``eval_frozen_target``: the other
+    semantics of a run with ``train.eval_both``)."""
     safe = single.get("dalal") or single.get("rasm", [])  # with one agent the rasm preset is Dalal's layer
     return [c1_zero_violations(safe, single.get("none", [])),
             c2_safe_overtakes(safe, single.get("none", [])),
-            c3_episode_length(two), c4_oscillation(two), c5_dominance(two), c6_action_magnitude(two)]
+            c3_episode_length(two, eval_prefix), c4_oscillation(two), c5_dominance(two),
+            c6_action_magnitude(two, eval_prefix)]

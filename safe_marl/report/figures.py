@@ -1,4 +1,5 @@
-"""The thesis's figures 4.1-4.8 redrawn over seeds (mean over seeds and its 95% bootstrap interval, EMA-0.6 curves), plus violations."""
+"""The thesis's figures 4.1-4.8 redrawn over seeds (every seed as a thin line, their mean and its 95% bootstrap
+interval, EMA-0.6 curves), plus violations and the seeds' regimes (one point per seed)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safe_marl.report.regimes import late_length  # noqa: E402
 from safe_marl.report.runs import Run, ema, mean_band  # noqa: E402
 
 LABELS = {"none": "Unsafe", "rasm": "RASM", "rsgsm": "RSGSM", "rgsm": "RGSM", "rsgsm_exact": "RSGSM (exact)",
@@ -40,6 +42,8 @@ def _draw(ax, runs: list[Run], curve: Curve, name: str, smooth: bool = True, sty
     x = pairs[0][0][: len(mean)]
     line, = ax.plot(x, mean, style, label=f"{name} (n={len(pairs)})")
     ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+    for xs, ys in pairs:  # every seed, thin: a band over bimodal seeds hides that no seed runs near the mean
+        ax.plot(xs[: len(ys)], ys, style, color=line.get_color(), linewidth=0.5, alpha=0.35)
 
 
 def _series(key: str, phase: str = "train") -> Curve:
@@ -55,7 +59,7 @@ def _ranked(prefix: str, rank: int, phase: str = "train") -> Curve:
 
 def _mean_over_agents(prefix: str, phase: str = "eval") -> Curve:
     def curve(run: Run):
-        steps = run.series("eval/violations", phase)[0]
+        steps = run.series("eval/violations", phase)[0]  # eval_both's second evaluation shares the record
         return steps, np.nanmean(np.stack([run.series(f"{prefix}agent_{i}", phase)[1] for i in range(run.agents)]), 0)
     return curve
 
@@ -75,8 +79,33 @@ def _figure(path: Path, title: str, ylabel: str, draw) -> Path:
     return path
 
 
-def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path) -> dict[str, Path]:
-    """Write every figure as PNG under ``out``; return ``{figure id: path}``."""
+def draw_regimes(groups: dict[str, list[Run]], path: Path, title: str) -> Path:
+    """One point per seed: the updates the run made against its late training episode length."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    for (setting, runs), marker in zip(groups.items(), "osD^v<>"):
+        ax.scatter([r.final("train/updates") for r in runs], [late_length(r) for r in runs], marker=marker,
+                   alpha=0.75, label=f"{label(setting, runs[0].agents)} (n={len(runs)})")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("updates made (train/updates)")
+    ax.set_ylabel("training episode length, last tenth")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+EVALUATIONS = {"eval": "", "eval_fresh": ", fresh observations", "eval_frozen_target": ", frozen target"}
+
+
+def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path,
+             evaluations: dict[str, str] | None = None) -> dict[str, Path]:
+    """Write every figure as PNG under ``out``; return ``{figure id: path}``.
+
+    ``evaluations``: metric prefix -> caption of the evaluation figures to draw (``{"eval": ""}``; a run with
+    ``train.eval_both`` adds ``eval_fresh`` or ``eval_frozen_target``, whose figure ids end in that semantics).
+    """
     out.mkdir(parents=True, exist_ok=True)
     figs: dict[str, Path] = {}
 
@@ -105,8 +134,9 @@ def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path)
          lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rasm"}, per_agent=True)),
         ("fig4_5", two, "Fig. 4.5: mean episodic reward, RSGSM and Unsafe", reward,
          lines(two, lambda rank: _ranked("train/episode_reward/", rank), {"none", "rsgsm"}, per_agent=True)),
-        ("fig4_6", two, "Fig. 4.6: mean action magnitude (evaluation), two agents", "mean |a_d| per step",
-         lines(two, _mean_over_agents("eval/action_abs_mean/"))),  # the thesis's metric (DESIGN §6 row 16)
+        *((f"fig4_6{prefix.removeprefix('eval')}", two, f"Fig. 4.6: mean action magnitude (evaluation{caption}), "
+           "two agents", "mean |a_d| per step", lines(two, _mean_over_agents(f"{prefix}/action_abs_mean/")))
+          for prefix, caption in (evaluations or {"eval": ""}).items()),  # the thesis's metric (DESIGN §6 row 16)
         ("fig4_7", two, "Fig. 4.7: actor loss of the leading agent (agent 1)", "actor loss",
          lines(two, _ranked("train/actor_loss/", 0))),
         ("fig4_8", two, "Fig. 4.8: actor loss of the rival agent (agent 2)", "actor loss",
@@ -121,4 +151,7 @@ def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path)
     for key, groups, title, ylabel, draw in specs:
         if groups:
             figs[key] = _figure(out / f"{key}.png", title, ylabel, draw)
+    for key, groups, who in (("regimes_single", single, "single agent"), ("regimes_two", two, "two agents")):
+        if groups:
+            figs[key] = draw_regimes(groups, out / f"{key}.png", f"Regimes, {who}: one point per seed")
     return figs

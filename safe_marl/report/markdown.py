@@ -12,23 +12,39 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from safe_marl.report.claims import Claim, deep_violation_share
+from safe_marl.report.claims import EVIDENCE, Claim, deep_violation_share
 from safe_marl.report.figures import label
 from safe_marl.report.protocols import ablation_table, drivers, side_by_side
 from safe_marl.report.quality import quality_table
+from safe_marl.report.regimes import regime_table
 from safe_marl.report.runs import Run
 from safe_marl.report.walltime import wall_time_table
 
 Groups = dict[tuple[int, str], list[Run]]
 
 
+# The evaluation semantics (train.eval_observation, DESIGN §6 row 19) as the report names them.
+EVALUATIONS = {"fresh": "fresh-observation evaluation", "frozen_target": "frozen-target evaluation (as the code)"}
+
+
 @dataclass
 class Variant:
-    """One protocol variant's claims, runs by ``(agents, setting)`` and figures (``{}``: not drawn)."""
+    """One protocol variant's claims, runs by ``(agents, setting)`` and figures (``{}``: not drawn).
+
+    ``evaluation`` is the semantics of its runs' own evaluation (``eval/...``); ``other_evaluations`` the claims
+    under the other one where its runs measured it too (``train.eval_both``: ``{"frozen_target": claims}``);
+    ``ablation_claims`` (and ``ablation_others``, under the other evaluations) its claims on the seeds its
+    ablation's flips ran, ``ablation_seeds`` (``None``: the same seeds).
+    """
 
     claims: list[Claim]
     groups: Groups
     figures: dict[str, Path] = field(default_factory=dict)
+    evaluation: str = "fresh"
+    other_evaluations: dict[str, list[Claim]] = field(default_factory=dict)
+    ablation_claims: list[Claim] | None = None
+    ablation_others: dict[str, list[Claim]] = field(default_factory=dict)
+    ablation_seeds: tuple[int, ...] = ()
 
 
 def read_notes(path: Path | None) -> str:
@@ -138,23 +154,54 @@ def write_protocol_report(path: Path, variants: dict[str, Variant], command: str
         used: as :func:`write_report`'s.
     """
     claims = {name: v.claims for name, v in variants.items()}
+    columns, headers = [], {}
+    for base in (b for b in bases if b in variants):
+        v = variants[base]
+        columns.append(base)
+        headers[base] = f"protocol={base}" + (f", {EVALUATIONS[v.evaluation]}" if v.other_evaluations else "")
+        for other, other_claims in v.other_evaluations.items():
+            key = f"{base} [{other}]"  # not a variant name, so no ablation row
+            columns.append(key)
+            claims[key], headers[key] = other_claims, f"protocol={base}, {EVALUATIONS[other]}"
     lines = ["# Reproduction of the thesis's claims: the thesis text's protocol and its original code's", "",
              f"Regenerate: `{command}`", ""]
     if notes:
         lines += [notes, ""]
     lines += used_section(used)
-    table = side_by_side(claims, bases)
+    table = side_by_side(claims, tuple(columns), headers)
     if table:
         lines += ["## The claims under both protocols", "",
                   "Each cell: the verdict and the number behind it (means over seeds; the per-seed numbers are in "
-                  "each protocol's section below).", "", *table, ""]
+                  "each protocol's section below). `rests on` says which numbers decide the verdict: only the "
+                  "evaluation's change with the evaluation's semantics (DESIGN §6 rows 19 and 21).", "", *table, ""]
     for base, other in (("code", "text"), ("text", "code")):
-        ablation = ablation_table(claims, base)
+        if base not in variants:
+            continue
+        v = variants[base]
+        others = {}  # the claims that read evaluations, under the base's other evaluation, for each flip too
+        for semantics in v.other_evaluations:
+            by = {name: w.other_evaluations[semantics] for name, w in variants.items()
+                  if semantics in w.other_evaluations}
+            others[EVALUATIONS[semantics]] = {**by, base: v.ablation_others.get(semantics) or by[base]}
+        ablation = ablation_table(claims, base, v.ablation_claims, others)
         if not ablation:
             continue
+        subset = (f" The base row `{base}` is measured on seeds {', '.join(map(str, v.ablation_seeds))}, the seeds the "
+                  f"flips ran, of its {len({r.seed for runs in v.groups.values() for r in runs})}."
+                  if v.ablation_claims is not None else "")
         lines += [f"## Ablation: protocol={base} with one family of rows set to the {other}'s", "",
-                  "`rows` are the rows of DESIGN §6 (docs/design.md) that the flipped family holds.", "", *ablation,
-                  "", f"### What drives each claim (from protocol={base})", "", *drivers(claims, base), ""]
+                  f"`rows` are the rows of DESIGN §6 (docs/design.md) that the flipped family holds.{subset}", "",
+                  *ablation, "", f"### What drives each claim (from protocol={base})", "",
+                  *drivers(claims, base, v.ablation_claims), ""]
+    regimes = regime_table({name: v.groups for name, v in variants.items()}, label)
+    if regimes:
+        lines += ["## Regimes: seeds by outcome, every variant", "",
+                  "In a seed the agents either learn to stay in the arena or never do, so means over seeds mix two "
+                  "regimes. A run *stays in* when its training episodes over the last tenth of training last more "
+                  "than half of `env.max_steps` on average. Lengths are interquartile means over seeds with 95% "
+                  "percentile-bootstrap intervals (2000 resamples). The last column counts the seeds whose last "
+                  "evaluation ran every episode to `env.max_steps`, under each evaluation the runs logged (`eval`: "
+                  "their own; `eval_fresh`: fresh observations beside the code's frozen target).", "", *regimes, ""]
     lines += ["## Safety while training, every variant", "",
               *safety_table({name: v.groups for name, v in variants.items()}), ""]
     quality = quality_table({name: v.groups for name, v in variants.items()}, label)
@@ -172,6 +219,10 @@ def write_protocol_report(path: Path, variants: dict[str, Variant], command: str
         v = variants[base]
         lines += [f"## protocol={base}", "", "### Runs", "", *runs_table(v.groups), "", "### Claims", "",
                   *claims_sections(v.claims, "####"), ""]
+        for other, other_claims in v.other_evaluations.items():  # the claims that read evaluations
+            shown = [c for c in other_claims if "evaluation" in EVIDENCE.get(c.key, "")]
+            lines += [f"### Claims that read evaluations, under the {EVALUATIONS[other]}", "",
+                      *claims_sections(shown, "####"), ""]
         if v.figures:
             lines += ["### Figures", "", *figure_lines(v.figures, path)]
     path.write_text("\n".join(lines) + "\n")

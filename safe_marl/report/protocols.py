@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from safe_marl.report.claims import Claim, all_claims
+from safe_marl.report.claims import EVIDENCE, Claim, all_claims
 from safe_marl.report.runs import Run, group
 from safe_marl.training.records import FAMILIES
 
@@ -30,6 +30,19 @@ def variant(run: Run) -> str:
     base = "code" if code * 2 > len(FAMILIES) else "text"
     flipped = [f"{f}={v}" for f, v in choice.items() if v != base]
     return ", ".join([base, *flipped])
+
+
+def evaluations(runs: list[Run]) -> tuple[str, list[str]]:
+    """The semantics of the runs' own evaluation (``train.eval_observation`` in ``run.json``, ``"fresh"`` where
+    not recorded; one for all of them) and the other semantics that every run measured too (``train.eval_both``)."""
+    train = [(r.info.get("config") or {}).get("train") or {} for r in runs]
+    own = {str(t.get("eval_observation", "fresh")) for t in train}
+    if len(own) != 1:
+        raise ValueError(f"runs of one variant evaluated under different train.eval_observation: {sorted(own)}")
+    semantics = own.pop()
+    other = "fresh" if semantics == "frozen_target" else "frozen_target"
+    both = bool(runs) and all(t.get("eval_both", False) for t in train)
+    return semantics, [other] if both else []
 
 
 def by_variant(runs: list[Run]) -> dict[str, list[Run]]:
@@ -63,36 +76,60 @@ def _cell(claim: Claim) -> str:
     return f"**{claim.verdict}**" + (f": {claim.headline}" if claim.headline else "")
 
 
-def side_by_side(claims: dict[str, list[Claim]], variants: tuple[str, ...] = ("text", "code")) -> list[str]:
-    """Markdown table: one row per claim, one column per protocol."""
+def side_by_side(claims: dict[str, list[Claim]], variants: tuple[str, ...] = ("text", "code"),
+                 headers: dict[str, str] | None = None) -> list[str]:
+    """Markdown table: one row per claim with what its verdict rests on, one column per entry of ``variants``
+    found in ``claims`` (a variant, or a variant's claims under another evaluation), headed by ``headers``
+    (default ``protocol=<name>``)."""
     present = [v for v in variants if v in claims]
     if not present:
         return []
-    lines = ["| claim | " + " | ".join(f"protocol={v}" for v in present) + " |", "|---" * (len(present) + 1) + "|"]
+    headers = headers or {}
+    lines = ["| claim | rests on | " + " | ".join(headers.get(v, f"protocol={v}") for v in present) + " |",
+             "|---" * (len(present) + 2) + "|"]
     for i, claim in enumerate(claims[present[0]]):
-        lines.append(f"| **{claim.key}** {claim.text} | " + " | ".join(_cell(claims[v][i]) for v in present) + " |")
+        lines.append(f"| **{claim.key}** {claim.text} | {EVIDENCE.get(claim.key, '')} | "
+                     + " | ".join(_cell(claims[v][i]) for v in present) + " |")
     return lines
 
 
-def ablation_table(claims: dict[str, list[Claim]], base: str) -> list[str]:
-    """Markdown table: one row per variant of ``base`` (itself first), one column per measured claim."""
-    rows = [v for v in claims if v == base or v.startswith(base + ", ")]
+def ablation_rows(claims: dict[str, list[Claim]], base: str) -> list[str]:
+    """``base`` and its one-family flips (``"code"``, ``"code, reward=text"``, ...), in ``claims``' order."""
+    return [v for v in claims if v == base or v.startswith(base + ", ")]
+
+
+def ablation_table(claims: dict[str, list[Claim]], base: str, base_claims: list[Claim] | None = None,
+                   others: dict[str, dict[str, list[Claim]]] | None = None) -> list[str]:
+    """Markdown table: one row per variant of ``base`` (itself first), one column per measured claim.
+
+    Args:
+        base_claims: the base row's claims in place of ``claims[base]`` (e.g. on the seeds the flips ran).
+        others: column label -> {variant: claims under another evaluation}; each adds a column for every claim
+            that rests on evaluations (:data:`~safe_marl.report.claims.EVIDENCE`), where every row has it.
+    """
+    rows = ablation_rows(claims, base)
     if len(rows) < 2:
         return []
-    measured = [i for i in range(len(claims[rows[0]]))
-                if any(not claims[v][i].verdict.startswith("not measured") for v in rows)]
-    keys = [claims[rows[0]][i].key for i in measured]
-    lines = ["| variant | rows | seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 3) + "|"]
+    table = {**claims, base: base_claims or claims[base]}
+    measured = [i for i in range(len(table[rows[0]]))
+                if any(not table[v][i].verdict.startswith("not measured") for v in rows)]
+    keys = [table[rows[0]][i].key for i in measured]
+    extra = [(name, i, by) for name, by in (others or {}).items() if all(v in by for v in rows)
+             for i in measured if EVIDENCE.get(table[rows[0]][i].key, "").startswith("evaluation")]
+    heads = keys + [f"{table[rows[0]][i].key} ({name})" for name, i, _ in extra]
+    lines = ["| variant | rows | seeds | " + " | ".join(heads) + " |", "|---" * (len(heads) + 3) + "|"]
     for v in rows:
         flipped = v.split(", ")[1:]
         rows_cell = ", ".join(ROWS.get(f.split("=")[0], "?") for f in flipped) or "–"
-        seeds = max((len(claims[v][i].per_seed) for i in measured), default=0)  # seeds with every setting
-        lines.append(f"| {v} | {rows_cell} | {seeds} | " + " | ".join(_cell(claims[v][i]) for i in measured) + " |")
+        seeds = max((len(table[v][i].per_seed) for i in measured), default=0)  # seeds with every setting
+        cells = [_cell(table[v][i]) for i in measured] + [_cell(by[v][i]) for _, i, by in extra]
+        lines.append(f"| {v} | {rows_cell} | {seeds} | " + " | ".join(cells) + " |")
     return lines
 
 
-def drivers(claims: dict[str, list[Claim]], base: str) -> list[str]:
-    """One markdown bullet per measured claim: its verdict under ``base`` and every flip that changes it.
+def drivers(claims: dict[str, list[Claim]], base: str, base_claims: list[Claim] | None = None) -> list[str]:
+    """One markdown bullet per measured claim: its verdict under ``base`` (``base_claims`` in place of
+    ``claims[base]``, as in :func:`ablation_table`) and every flip that changes it.
 
     Mechanical on purpose: the sentences only restate the ablation table, so they cannot say more than it shows.
     """
@@ -100,7 +137,7 @@ def drivers(claims: dict[str, list[Claim]], base: str) -> list[str]:
     if base not in claims or not rows:
         return []
     out = []
-    for i, claim in enumerate(claims[base]):
+    for i, claim in enumerate(base_claims or claims[base]):
         if claim.verdict.startswith("not measured"):
             continue
         measured = [(v.split(", ", 1)[1], claims[v][i]) for v in rows
