@@ -405,14 +405,14 @@ def test_code_runs_with_both_evaluations_get_a_column_each_and_the_ablation_base
     assert code_ == 0, err
     text = (out / "report.md").read_text()
     head = next(line for line in text.splitlines() if line.startswith("| claim | rests on |"))
-    assert head.endswith("| protocol=text | protocol=code, frozen-target evaluation (as the code) | "
+    assert head.endswith("| protocol=text | protocol=code, frozen-target evaluation, as the code | "
                          "protocol=code, fresh-observation evaluation |")
     c6 = next(line for line in text.splitlines() if line.startswith("| **C6**"))
     assert "| evaluation (executed actions) |" in c6
     assert [cell.split("**")[1] for cell in c6.split(" | ")[2:]] == [HOLDS, HOLDS, FAILS]
     assert "The base row `code` is measured on seeds 0, 1, the seeds the flips ran, of its 4." in text
     ablation = next(line for line in text.splitlines() if line.startswith("| variant | rows | seeds |"))
-    assert ablation.endswith("| C6 | C6 (fresh-observation evaluation) |")
+    assert ablation.endswith("| C6 | C6 (frozen-target evaluation, as the code) | C6 (fresh-observation evaluation) |")
     base_row = next(line for line in text.splitlines() if line.startswith("| code | – | 2 |"))
     assert base_row.endswith(f"**{FAILS}**: rasm 0.3 < rsgsm 0.6 < none 0.9 |")
     assert "## Regimes: seeds by outcome, every variant" in text

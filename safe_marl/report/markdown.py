@@ -24,7 +24,7 @@ Groups = dict[tuple[int, str], list[Run]]
 
 
 # The evaluation semantics (train.eval_observation, DESIGN §6 row 19) as the report names them.
-EVALUATIONS = {"fresh": "fresh-observation evaluation", "frozen_target": "frozen-target evaluation (as the code)"}
+EVALUATIONS = {"fresh": "fresh-observation evaluation", "frozen_target": "frozen-target evaluation, as the code"}
 
 
 @dataclass
@@ -178,11 +178,12 @@ def write_protocol_report(path: Path, variants: dict[str, Variant], command: str
         if base not in variants:
             continue
         v = variants[base]
-        others = {}  # the claims that read evaluations, under the base's other evaluation, for each flip too
-        for semantics in v.other_evaluations:
-            by = {name: w.other_evaluations[semantics] for name, w in variants.items()
-                  if semantics in w.other_evaluations}
-            others[EVALUATIONS[semantics]] = {**by, base: v.ablation_others.get(semantics) or by[base]}
+        others = {}  # the claims that read evaluations under each semantics, where a row measured it
+        for semantics in (v.evaluation, *v.other_evaluations) if v.other_evaluations else ():
+            by = {name: w.claims if w.evaluation == semantics else w.other_evaluations[semantics]
+                  for name, w in variants.items() if w.evaluation == semantics or semantics in w.other_evaluations}
+            on_seeds = v.ablation_claims if semantics == v.evaluation else v.ablation_others.get(semantics)
+            others[EVALUATIONS[semantics]] = {**by, base: on_seeds or by[base]}
         ablation = ablation_table(claims, base, v.ablation_claims, others)
         if not ablation:
             continue
