@@ -96,9 +96,6 @@ def draw_regimes(groups: dict[str, list[Run]], path: Path, title: str) -> Path:
     return path
 
 
-EVALUATIONS = {"eval": "", "eval_fresh": ", fresh observations", "eval_frozen_target": ", frozen target"}
-
-
 def draw_all(single: dict[str, list[Run]], two: dict[str, list[Run]], out: Path,
              evaluations: dict[str, str] | None = None) -> dict[str, Path]:
     """Write every figure as PNG under ``out``; return ``{figure id: path}``.

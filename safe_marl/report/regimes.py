@@ -80,9 +80,11 @@ def regime_table(variants: dict[str, dict[tuple[int, str], list[Run]]], label: C
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 length = ci_text([late_length(r) for r in runs], ".0f")
-            inside = [r for r in runs if stays_in(r)]
-            outside = [r for r in runs if stays_in(r) is False]
+            regime = {id(r): stays_in(r) for r in runs}  # read once per run: it scans the run's series
+            inside = [r for r in runs if regime[id(r)]]
+            outside = [r for r in runs if regime[id(r)] is False]
             full = "; ".join(f"{p}: {count(runs, lambda r, p=p: full_evaluation(r, p))}" for p in _evaluations(runs))
-            lines.append(f"| {name} | {agents} | {label(setting, agents)} | {count(runs)} | {length} | "
+            known = f"{len(inside)}/{len(inside) + len(outside)}"  # as count(runs) gives it
+            lines.append(f"| {name} | {agents} | {label(setting, agents)} | {known} | {length} | "
                          f"{_updates(inside)} | {_updates(outside)} | {full or '–'} |")
     return lines if len(lines) > 2 else []
