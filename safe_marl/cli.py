@@ -14,13 +14,15 @@ from typing import TypeVar
 
 from omegaconf import OmegaConf
 
+from safe_marl.diskio import WriteFailed
 from safe_marl.structured_configs import register_configs
 from safe_marl.training.records import algo_name, protocol_suffix, setting_name
 
 T = TypeVar("T")
 
-# Errors that mean "the input was wrong": config values, files, actions.
-USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, KeyError)
+# Errors that mean "the input was wrong": config values, files, actions; and a write the disk refused (full or
+# failing), which names what it was writing, where, and the space left.
+USER_ERRORS = (ValueError, FileNotFoundError, PermissionError, KeyError, WriteFailed)
 
 
 def _root_cause(exc: BaseException) -> BaseException:

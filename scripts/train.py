@@ -26,13 +26,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from safe_marl.algorithms import DDPGSettings, build_learner, check_learner
 from safe_marl.cli import check_output_dirs, one_line_warnings, user_errors_exit, with_recorded_overrides
+from safe_marl.diskio import remove_stale_tmp
 from safe_marl.envs import ReachEnv
 from safe_marl.overrides import check_overrides
 from safe_marl.safety import PretrainSettings
 from safe_marl.structured_configs import register_configs
 from safe_marl.training import COLLECTORS, MetricsSink, Trainer, TrainSettings
 from safe_marl.training.checkpoint import (SETTINGS_FILE, STATE_FILE, SUMS_FILE, Checkpoint, checkpoint_dirs,
-                                          read_checkpoint)
+                                          read_checkpoint, remove_partial_checkpoints)
 from safe_marl.training.logging import METRICS_FILE, check_logger, make_run_logger, run_id
 from safe_marl.training.records import (FAMILIES, algo_name, code_version, plain_settings, protocol_variant,
                                        resume_mismatches, setting_name, write_json_atomic)
@@ -170,6 +171,18 @@ RUN_FILES = (SETTINGS_FILE, METRICS_FILE, METRICS_FILE + ".tmp", "timing.json", 
              "csv", "tensorboard", "wandb")
 
 
+# The files of a run folder written under a temporary name and renamed (safe_marl.diskio): a temporary one that a
+# killed run left is removed on the next start or resume.
+RENAMED_FILES = (SETTINGS_FILE, METRICS_FILE, "timing.json", "safety_model.pt")
+
+
+def remove_partial_writes(run_dir: Path) -> None:
+    """Remove, with a warning each, what writes killed mid-way left in ``run_dir`` (``.run.json.tmp``,
+    ``checkpoints/epoch_003.tmp/``, ...); none of it was read (every reader lists final names only)."""
+    remove_stale_tmp(run_dir, RENAMED_FILES)
+    remove_partial_checkpoints(run_dir)
+
+
 def unstarted(path: Path) -> bool:
     """``path`` is a run directory that holds a ``run.json`` but no checkpoint yet (a run killed in pre-training or
     its first epoch): nothing in it can be continued. A checkpoint directory (which holds a copy of run.json) is
@@ -253,6 +266,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None) -> tuple[dict
     if plan.replaces:
         remove_run_files(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    remove_partial_writes(run_dir)
     write_json_atomic(run_dir / SETTINGS_FILE, plan.info)
     if plan.checkpoint is None:
         safety, pretrain_log = plan.build_safety(plan.env, save_to=run_dir / "safety_model.pt", progress=cfg.progress)

@@ -13,6 +13,7 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safe_marl.diskio import save_figure  # noqa: E402
 from safe_marl.report.regimes import late_length  # noqa: E402
 from safe_marl.report.runs import Run, ema, mean_band  # noqa: E402
 
@@ -74,7 +75,7 @@ def _figure(path: Path, title: str, ylabel: str, draw) -> Path:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -91,7 +92,7 @@ def draw_regimes(groups: dict[str, list[Run]], path: Path, title: str) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 

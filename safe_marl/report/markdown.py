@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from safe_marl.diskio import remove_stale_tmp, write_text_atomic
 from safe_marl.report.claims import EVIDENCE, Claim, deep_violation_share
 from safe_marl.report.figures import label
 from safe_marl.report.protocols import ablation_table, drivers, side_by_side
@@ -125,6 +126,12 @@ def used_section(used: Sequence[str]) -> list[str]:
     return ["## Runs used", "", *used, ""] if used else []
 
 
+def remove_partial_pages(out: Path) -> None:
+    """Remove the temporary pages and figures that a report killed mid-write left under ``out``, with a warning
+    each (a failed write removes its own)."""
+    remove_stale_tmp(out, ("*.md", "*.png"), recursive=True)
+
+
 def write_report(path: Path, claims: list[Claim], groups: Groups, figures: dict[str, Path],
                  command: str, notes: str = "", used: Sequence[str] = ()) -> Path:
     """Write ``path`` (markdown) for the runs of one protocol variant and return it.
@@ -140,7 +147,7 @@ def write_report(path: Path, claims: list[Claim], groups: Groups, figures: dict[
     if quality:
         lines += ["## Constraint-model quality after pre-training", "", *quality, ""]
     lines += ["## Claims", "", *claims_sections(claims), "", "## Figures", "", *figure_lines(figures, path)]
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n", "the report page")
     return path
 
 
@@ -226,5 +233,5 @@ def write_protocol_report(path: Path, variants: dict[str, Variant], command: str
                       *claims_sections(shown, "####"), ""]
         if v.figures:
             lines += ["### Figures", "", *figure_lines(v.figures, path)]
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n", "the report page")
     return path

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +13,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite
 from torchrl.envs.utils import RandomPolicy
 
+from safe_marl.diskio import atomic_file
 from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
@@ -268,19 +268,16 @@ def data_env(env_or_params: ReachEnv, settings: PretrainSettings) -> ReachEnv:
 
 
 def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: PretrainLog | None = None) -> Path:
-    """Write ``model`` (config, weights, pre-training log) atomically to ``path``."""
+    """Write ``model`` (config, weights, pre-training log) atomically to ``path`` (a disk that refuses it raises
+    :class:`~safe_marl.diskio.WriteFailed` and leaves ``path`` as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"config": model.config(), "state_dict": model.state_dict(),
                "log": dataclasses.asdict(log) if log is not None else None}
     # a name of its own, created by torch.save with the umask's mode like every other run file (mkstemp makes 0600)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
+    with atomic_file(path, "the safety model", unique=True,
+                     needed=sum(t.numel() * t.element_size() for t in payload["state_dict"].values())) as tmp:
         torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path
 
 

@@ -8,6 +8,9 @@ containers only, read with ``weights_only=True``); ``<dir>/buffer`` (newest chec
 ``<dir>/checksums.json`` the size and SHA-256 of every other file. The directory is written under a temporary
 name and renamed, so a crash never leaves a half-written checkpoint; a file changed or cut short later (a bad
 disk, a partial copy) fails its checksum, and the reader falls back to an older checkpoint instead of reading it.
+A disk that fills or fails mid-write ends the write with :class:`~safe_marl.diskio.WriteFailed` (one line) and
+no temporary left; one a killed process left is never read and goes on the next start
+(:func:`remove_partial_checkpoints`).
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from safe_marl.diskio import guarded, remove_stale_tmp, require_space, tmp_path, write_text_atomic
+
 STATE_FILE = "state.pt"
 SETTINGS_FILE = "run.json"
 SUMS_FILE = "checksums.json"
@@ -34,6 +39,7 @@ _META = "meta.json"
 _DTYPES = {str(d): d for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8,
                                torch.int16, torch.int32, torch.int64, torch.bool)}
 _KEY = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")  # the keys our memory maps hold: plain names, never a path
+_SUMS_TMP = tmp_path(SUMS_FILE).name  # a rewrite of the checksums a killed process left: no file of the checkpoint
 
 
 def _sha256(path: Path) -> str:
@@ -46,11 +52,31 @@ def _sha256(path: Path) -> str:
 
 def write_checksums(directory: Path) -> None:
     """``directory/checksums.json``: ``{relative path: [size, sha256]}`` of every file under ``directory``."""
-    files = sorted(p for p in directory.rglob("*") if p.is_file() and p.name != SUMS_FILE)
+    files = sorted(p for p in directory.rglob("*") if p.is_file() and p.name not in (SUMS_FILE, _SUMS_TMP))
     sums = {p.relative_to(directory).as_posix(): [p.stat().st_size, _sha256(p)] for p in files}
-    tmp = directory / f".{SUMS_FILE}.tmp"
-    tmp.write_text(json.dumps(sums, indent=1))
-    os.replace(tmp, directory / SUMS_FILE)
+    write_text_atomic(directory / SUMS_FILE, json.dumps(sums, indent=1),
+                      f"the checksums of checkpoint {directory.name}")
+
+
+def _tensor_bytes(obj) -> int:
+    """The bytes of the tensors in a state (nested dicts, lists and tuples): what ``torch.save`` of it needs."""
+    if isinstance(obj, torch.Tensor):
+        return obj.numel() * obj.element_size()
+    if isinstance(obj, dict):
+        return sum(_tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in obj)
+    return 0
+
+
+def _memmap_sizes(td: TensorDictBase):
+    """The files ``td.memmap`` writes, in bytes: each node's meta.json (a block at most) and each leaf's data."""
+    yield 1
+    for value in td.values():
+        if isinstance(value, TensorDictBase):
+            yield from _memmap_sizes(value)
+        else:
+            yield value.numel() * value.element_size()
 
 
 def save_checkpoint(
@@ -75,22 +101,27 @@ def save_checkpoint(
     tmp = directory.with_name(directory.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    torch.save(state, tmp / STATE_FILE)
-    if buffer is not None and buffer.numel() > 0:
-        buffer.memmap(tmp / "buffer", num_threads=0)
-    carrier.memmap(tmp / "carrier", num_threads=0)
-    shutil.copyfile(metrics_file, tmp / "metrics.jsonl")
-    if settings_file is not None and Path(settings_file).is_file():
-        shutil.copyfile(settings_file, tmp / SETTINGS_FILE)
-    write_checksums(tmp)
-    if directory.exists():
-        old = directory.with_name(directory.name + ".old")
-        os.replace(directory, old)
-        os.replace(tmp, directory)
-        shutil.rmtree(old)
-    else:
-        os.replace(tmp, directory)
+    what = f"checkpoint {directory.name}"
+    with guarded(what, directory, tmp, needed=_tensor_bytes(state)):
+        tmp.mkdir(parents=True)
+        torch.save(state, tmp / STATE_FILE)
+        maps = {"buffer": buffer} if buffer is not None and buffer.numel() > 0 else {}
+        maps["carrier"] = carrier
+        # TensorDict writes through mmap, where a full disk is SIGBUS (the process dies), not an error: room first
+        require_space(tmp, [n for td in maps.values() for n in _memmap_sizes(td)], what)
+        for name, td in maps.items():
+            td.memmap(tmp / name, num_threads=0)
+        shutil.copyfile(metrics_file, tmp / "metrics.jsonl")
+        if settings_file is not None and Path(settings_file).is_file():
+            shutil.copyfile(settings_file, tmp / SETTINGS_FILE)
+        write_checksums(tmp)
+        if directory.exists():
+            old = directory.with_name(directory.name + ".old")
+            os.replace(directory, old)
+            os.replace(tmp, directory)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, directory)
     return directory
 
 
@@ -104,6 +135,15 @@ def checkpoint_dirs(run_dir: str | os.PathLike) -> list[Path]:
 def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
     """The complete checkpoints under ``run_dir/checkpoints``, oldest first."""
     return [c for c in checkpoint_dirs(run_dir) if (c / STATE_FILE).is_file()]
+
+
+def remove_partial_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
+    """Remove what a killed checkpoint write left under ``run_dir/checkpoints`` (``epoch_003.tmp/``, a
+    checkpoint's ``.checksums.json.tmp``), with a warning each; return what was removed."""
+    removed = remove_stale_tmp(Path(run_dir) / "checkpoints", [f"{_PREFIX}*"])
+    for directory in checkpoint_dirs(run_dir):
+        removed += remove_stale_tmp(directory, [SUMS_FILE])
+    return removed
 
 
 def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:
@@ -151,7 +191,7 @@ def _check_sums(directory: Path) -> bool:
     if not isinstance(sums, dict) or not all(isinstance(v, list) and len(v) == 2 for v in sums.values()):
         raise ValueError(f"{SUMS_FILE} is not a list of file checksums")
     found = {p.relative_to(directory).as_posix(): p for p in directory.rglob("*")
-             if p.is_file() and p.name != SUMS_FILE}
+             if p.is_file() and p.name not in (SUMS_FILE, _SUMS_TMP)}
     for name in sorted(set(sums) | set(found)):
         if name not in found:
             raise ValueError(f"{name} is missing")

@@ -7,12 +7,12 @@ import math
 import os
 import re
 import secrets
-import shutil
 import string
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, Logger
 
+from safe_marl.diskio import LineFile, copy_atomic, guarded
 from safe_marl.training.records import flatten, protocol_variant
 
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
@@ -149,6 +149,7 @@ class MetricsSink:
     """Writes every metric to ``run_dir/metrics.jsonl`` (one JSON object per log call) and to a TorchRL logger.
 
     Each line is ``{"step": frames, "epoch": e, "<name>": value, ...}``; ``scripts/report.py`` reads these files.
+    A line the disk refuses is cut back off (never a torn line) and raises :class:`~safe_marl.diskio.WriteFailed`.
 
     Args:
         run_dir: the run's directory.
@@ -164,28 +165,25 @@ class MetricsSink:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.logger = logger
         if history is not None:
-            tmp = self.path.with_name(self.path.name + ".tmp")
-            shutil.copyfile(history, tmp)
-            os.replace(tmp, self.path)
+            copy_atomic(history, self.path, "the metrics", tmp=self.path.with_name(self.path.name + ".tmp"))
             append = True
-        self._file = open(self.path, "a" if append else "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
+        self._file = LineFile(self.path, "the metrics", append=append)
 
     def log(self, metrics: dict[str, float], step: int, epoch: int) -> None:
         clean = {k: float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
         self._file.write(json.dumps({"step": int(step), "epoch": int(epoch), **clean}) + "\n")
-        self._file.flush()
         if self.logger is not None and clean:
             # one call: one wandb history row per record (each scalar alone made a row of its own)
-            self.logger.log_metrics(clean, step=int(step))
+            with guarded(f"the {type(self.logger).__name__}'s records", self.path.parent):
+                self.logger.log_metrics(clean, step=int(step))
 
     def flush(self) -> None:
-        self._file.flush()
+        """Nothing to do: every record is on disk when :meth:`log` returns (kept for the sinks' interface)."""
 
     def restore(self, records_file: str | os.PathLike) -> None:
         """Start with the records of an earlier run (a resumed run keeps the whole history in its file)."""
         with open(records_file, encoding="utf-8") as f:
             self._file.write(f.read())
-        self._file.flush()
 
     def close(self) -> None:
         self._file.close()

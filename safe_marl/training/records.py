@@ -7,10 +7,11 @@ names.
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
+
+from safe_marl import diskio
 
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
@@ -117,13 +118,10 @@ def protocol_suffix(choices) -> str:
     return "" if variant == "text" else f"__{variant}"
 
 
-def write_json_atomic(path: str | os.PathLike, obj) -> Path:
-    """Write ``obj`` as JSON to a new file next to ``path``, then rename it over ``path`` (never a half file)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
-    return path
+def write_json_atomic(path: str | os.PathLike, obj, what: str = "the run's settings") -> Path:
+    """Write ``obj`` as JSON to a new file next to ``path``, then rename it over ``path`` (never a half file); a
+    refused write raises :class:`~safe_marl.diskio.WriteFailed` naming ``what``."""
+    return diskio.write_json_atomic(path, obj, what)
 
 
 def code_version() -> dict:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -29,3 +30,12 @@ class PhaseTimes:
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
+
+
+def load_average() -> list[float] | None:
+    """The host's 1-, 5- and 15-minute load averages (``os.getloadavg``), or ``None`` where it has none: what the
+    run's timings were measured beside."""
+    try:
+        return list(os.getloadavg())
+    except OSError:
+        return None

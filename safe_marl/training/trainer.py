@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 import warnings
 from collections import Counter, defaultdict
@@ -14,6 +13,7 @@ import torch
 from torchrl.collectors import Collector, MultiSyncCollector
 
 from safe_marl.algorithms import DDPGAgents, TorchRLAgents
+from safe_marl.diskio import write_json_atomic
 from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
@@ -25,7 +25,7 @@ from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, up
 from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
 from safe_marl.training.threads import UpdateThreads
-from safe_marl.training.timing import PhaseTimes
+from safe_marl.training.timing import PhaseTimes, load_average
 from safe_marl.training.torchrl_replay import TorchRLReplay
 
 COLLECTORS = ("sync", "torchrl", "multisync")
@@ -248,7 +248,7 @@ class Trainer:
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
         """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics."""
-        run_start, started_at, iterations = time.perf_counter(), time.time(), 0
+        run_start, started_at, iterations, load_at_start = time.perf_counter(), time.time(), 0, load_average()
         updates_before = self.counters["updates"]
         s, hp, times = self.settings, self.agents.settings, self.times
         remote = isinstance(self.path, CollectorSteps)  # the collector reset its envs when it was built
@@ -318,8 +318,9 @@ class Trainer:
         record = {**times.as_dict(), "run_started_at": started_at, "iterations": iterations,
                   "update_threads": self.update_threads.summary(),
                   "updates_run": self.counters["updates"] - updates_before,
-                  "updates_per_iteration": {str(k): v for k, v in sorted(self.schedule.items())}}
-        (self.run_dir / "timing.json").write_text(json.dumps(record, indent=2))
+                  "updates_per_iteration": {str(k): v for k, v in sorted(self.schedule.items())},
+                  "load_average": {"start": load_at_start, "end": load_average()}}
+        write_json_atomic(self.run_dir / "timing.json", record, "the run's timings")
         return last_eval
 
     def _evaluate(self, epoch: int) -> dict[str, float]:
