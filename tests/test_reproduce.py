@@ -114,8 +114,9 @@ def test_killed_and_restarted_it_finishes_every_run_once_and_writes_the_report(t
 
     second = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
-    assert f"4 runs in 1 studies under {root}: {len(before)} complete" in second.stdout
+    assert f"4 runs in 1 studies under {root}: {len(before)} complete and valid, 0 stale" in second.stdout
     assert "CPU floor of the" in second.stdout and "x the floor" in second.stdout
+    assert "measured floor of the" in second.stdout and "at the measured floor" in second.stdout
     after = _records(root)
     assert set(after) == {f"thesis_single__{s}__{i}" for s in ("none", "rasm") for i in range(2)}
     assert all(after[k] == v for k, v in before.items())  # finished runs were not run again
@@ -127,5 +128,7 @@ def test_killed_and_restarted_it_finishes_every_run_once_and_writes_the_report(t
     assert (root / "reports" / "report.md").is_file()
 
     third = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
-    assert third.returncode == 0 and "4 complete, 0 to resume, 0 to start" in third.stdout
+    assert third.returncode == 0, third.stdout[-3000:] + third.stderr[-3000:]
+    assert "4 complete and valid, 0 stale (finished under other behaviour: to run again), 0 to resume, 0 to start" \
+        in third.stdout
     assert _records(root) == after
