@@ -15,10 +15,11 @@ import shlex
 import sys
 from pathlib import Path
 
-from safe_marl.cli import user_errors_exit
+from safe_marl.cli import one_line_warnings, user_errors_exit
 from safe_marl.report import find_runs
 from safe_marl.report.baselines import setting_label, write_baselines_report
-from safe_marl.report.markdown import read_notes
+from safe_marl.report.provenance import gather, stamp
+from safe_marl.report.markdown import read_notes, remove_partial_pages
 from safe_marl.report.runs import check_lengths, finished_runs
 
 DEFAULT_OUT = Path("outputs/report")
@@ -37,6 +38,7 @@ def check_one_per_cell(runs) -> None:
 
 @user_errors_exit
 def main(argv: list[str] | None = None) -> Path:
+    one_line_warnings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories, or folders above them")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"where baselines.md and figures/ go "
@@ -51,7 +53,9 @@ def main(argv: list[str] | None = None) -> Path:
                + f" --out {args.out}")
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"
+    remove_partial_pages(args.out)
     page = write_baselines_report(args.out / "baselines.md", runs, left_out, command, notes)
+    stamp(page, gather(r.path for r in runs), command)
     print(f"{len(runs)} runs -> {page}")
     return page
 

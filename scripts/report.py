@@ -19,12 +19,13 @@ import shlex
 import sys
 from pathlib import Path
 
-from safe_marl.cli import user_errors_exit
+from safe_marl.cli import one_line_warnings, user_errors_exit
 from safe_marl.report import (Run, Variant, all_claims, by_variant, check_distinct, check_lengths, draw_all,
                               find_runs, finished_runs, group, used_runs_lines, variant, write_protocol_report,
                               write_report)
 from safe_marl.report.protocols import evaluations
-from safe_marl.report.markdown import read_notes
+from safe_marl.report.provenance import gather, stamp
+from safe_marl.report.markdown import read_notes, remove_partial_pages
 
 DEFAULT_OUT = Path("outputs/report")
 BASES = ("text", "code")  # the protocols that get a full section with figures
@@ -32,6 +33,7 @@ BASES = ("text", "code")  # the protocols that get a full section with figures
 
 @user_errors_exit
 def main(argv: list[str] | None = None) -> Path:
+    one_line_warnings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories, or folders above them (e.g. a multirun sweep)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"where report.md and figures/ go "
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> Path:
     command = "python scripts/report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"
+    remove_partial_pages(args.out)
     members = by_variant(runs)
     used = used_runs_lines(runs, left_out, variant if len(members) > 1 else None)
     if len(members) == 1:
@@ -56,6 +59,7 @@ def main(argv: list[str] | None = None) -> Path:
         figures = draw_all(single, two, args.out / "figures")
         report = write_report(args.out / "report.md", all_claims(single, two), groups, figures, command, notes,
                               used)
+        stamp(report, gather(r.path for r in runs), command)
         print(f"{len(runs)} runs, {len(figures)} figures -> {report}")
         for line in report.read_text().splitlines():
             if line.startswith("| **C"):
@@ -72,6 +76,7 @@ def main(argv: list[str] | None = None) -> Path:
     for base in BASES:
         ablation_seeds(variants, members, base)
     report = write_protocol_report(args.out / "report.md", variants, command, notes, BASES, used)
+    stamp(report, gather(r.path for r in runs), command)
     print(f"{len(runs)} runs in {len(variants)} protocol variants -> {report}")
     for name, v in variants.items():
         verdicts = ", ".join(f"{c.key} {c.verdict}" for c in v.claims if not c.verdict.startswith("not measured"))

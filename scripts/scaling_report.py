@@ -14,9 +14,10 @@ import shlex
 import sys
 from pathlib import Path
 
-from safe_marl.cli import user_errors_exit
+from safe_marl.cli import one_line_warnings, user_errors_exit
 from safe_marl.report import check_distinct, find_runs
-from safe_marl.report.markdown import read_notes
+from safe_marl.report.markdown import read_notes, remove_partial_pages
+from safe_marl.report.provenance import gather, stamp
 from safe_marl.report.scaling import draw_scaling, scaling_rows, write_scaling_report
 
 DEFAULT_OUT = Path("outputs/report")
@@ -24,6 +25,7 @@ DEFAULT_OUT = Path("outputs/report")
 
 @user_errors_exit
 def main(argv: list[str] | None = None) -> Path:
+    one_line_warnings()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories, or folders above them (e.g. a multirun sweep)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where scaling.md and figures/ go "
@@ -34,11 +36,13 @@ def main(argv: list[str] | None = None) -> Path:
     notes = read_notes(args.notes_file)  # a missing file fails before anything is written
     runs = find_runs(args.runs)  # raises the one-line error before anything is written
     check_distinct(runs)
+    remove_partial_pages(args.out)
     figure = draw_scaling(scaling_rows(runs), args.out / "figures" / "scaling.png")
     command = "python scripts/scaling_report.py " + " ".join(shlex.quote(r) for r in args.runs) + f" --out {args.out}"
     if args.notes_file is not None:
         command += f" --notes-file {shlex.quote(str(args.notes_file))}"
     report = write_scaling_report(args.out / "scaling.md", runs, figure, command, notes)
+    stamp(report, gather(r.path for r in runs), command)
     print(f"{len(runs)} runs -> {report}, {figure}")
     return report
 

@@ -17,10 +17,11 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safe_marl.diskio import save_figure, write_text_atomic  # noqa: E402
 from safe_marl.report.claims import deep_violation_share  # noqa: E402
 from safe_marl.report.runs import Run, mean_band  # noqa: E402
 from safe_marl.report.stats import ci_text, iqm  # noqa: E402
-from safe_marl.report.walltime import run_times  # noqa: E402
+from safe_marl.report.walltime import load_line, run_times  # noqa: E402
 
 # Table and legend order; a setting not listed goes after these.
 ORDER = ("Unsafe", "IDDPG-Lag (d=7.5)", "IDDPG-Lag (d=1)", "MADDPG-Lag (d=7.5)", "MADDPG-Lag (d=1)",
@@ -221,7 +222,7 @@ def _finish(fig, axes: dict, xlabel: str, ylabel: str, path: Path) -> Path:
 def _save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -334,7 +335,7 @@ def write_baselines_report(path: Path, runs: list[Run], left_out: list[str], com
               "share counts training agent-steps whose deepest safety signal exceeds 1e-3; the deepest signal is "
               "over every training agent-step of every seed; reward is the last evaluation's episode reward, mean "
               "over agents; wall time is pre-training and setup plus the training loop, mean over seeds.", "",
-              *per_seed_table(groups), "",
+              *per_seed_table(groups), "", load_line([r for runs in groups.values() for r in runs]), "",
               "## Aggregates", "",
               "Interquartile means over seeds (the middle 3 of 5) with 95% percentile-bootstrap intervals over seeds "
               "(2000 resamples, within each cell: rliable's stratified bootstrap for a single task; the interval "
@@ -357,5 +358,5 @@ def write_baselines_report(path: Path, runs: list[Run], left_out: list[str], com
                   "`safe_marl.safety.quality`).", "", *quality, ""]
     lines += ["## Runs used", "", *used_runs_lines(runs, left_out), ""]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines), "the baselines page")
     return path

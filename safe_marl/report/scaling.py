@@ -19,11 +19,12 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from safe_marl.diskio import save_figure, write_text_atomic  # noqa: E402
 from safe_marl.report.claims import deep_violation_share  # noqa: E402
 from safe_marl.report.figures import label  # noqa: E402
 from safe_marl.report.markdown import fmt, mean_of, pct  # noqa: E402
 from safe_marl.report.runs import Run, group  # noqa: E402
-from safe_marl.report.walltime import read_timing  # noqa: E402
+from safe_marl.report.walltime import load_line, read_timing  # noqa: E402
 from safe_marl.training.records import flatten  # noqa: E402
 from safe_marl.training.settings import VIOLATION_DEPTH  # noqa: E402
 
@@ -220,7 +221,7 @@ def draw_scaling(rows: list[ScalingRow], path: Path) -> Path:
     if axes[0].get_legend_handles_labels()[0]:
         axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return path
 
@@ -253,7 +254,7 @@ def write_scaling_report(path: Path, runs: list[Run], figure: Path, command: str
                      f"{pct(row.deep_share)} | {fmt(row.depth_max)} | {pct(row.infeasible_share)} | "
                      f"{fmt(row.eval_reward)} | {fmt(row.ms_per_step)} | {fmt(row.collection_ms_per_step)} | "
                      f"{fmt(row.ms_per_update)} |")
-    lines += ["", "## Figure", "", f"![scaling]({figure.relative_to(path.parent).as_posix()})", ""]
+    lines += ["", load_line(runs), "", "## Figure", "", f"![scaling]({figure.relative_to(path.parent).as_posix()})", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines), "the scaling page")
     return path
