@@ -385,6 +385,19 @@ def _legacy_fingerprints(legacy: Path, studies: list[Study], records: dict[str, 
         return fingerprints(studies, cache, code_root=Path(tmp), jobs=jobs, log=print), f"commit {commit[:10]}"
 
 
+def pages_made_from(legacy: Path, results: Path = RESULTS) -> dict[Path, list[str]]:
+    """The pages under ``results`` whose regenerate command reads runs of ``legacy``, with the studies it reads."""
+    made_from = {page: studies_under(command, legacy.name) for page in pages(results)
+                 if (command := regenerate_command(page)) is not None}
+    return {page: named for page, named in made_from.items() if named}
+
+
+def migrated_studies(legacy: Path, studies: list[Study], results: Path = RESULTS) -> set[str]:
+    """The studies a migration of ``legacy`` concerns: those with a folder there, and those its pages read."""
+    return ({s.name for s in studies if (legacy / s.name).is_dir()}
+            | {n for named in pages_made_from(legacy, results).values() for n in named})
+
+
 def migrate(legacy: Path, root: Path, studies: list[Study], records: dict[str, dict], cache: Path, jobs: int,
             results: Path = RESULTS) -> int:
     """Adopt a source-hash root (``multirun/reproduce/<12 hex>``, from before runs were keyed by behaviour): where
@@ -393,10 +406,8 @@ def migrate(legacy: Path, root: Path, studies: list[Study], records: dict[str, d
     fingerprints of the code that made it (:func:`~safe_marl.report.provenance.stamp`), current or not. A root
     not on this machine (its name alone) still dates its pages. Returns the runs moved; the runs of a study that
     behaves differently now stay where they are, said in a line."""
-    made_from = {page: studies_under(command, legacy.name) for page in pages(results)
-                 if (command := regenerate_command(page)) is not None}
-    made_from = {page: named for page, named in made_from.items() if named}
-    wanted = {s.name for s in studies if (legacy / s.name).is_dir()} | {n for v in made_from.values() for n in v}
+    made_from = pages_made_from(legacy, results)
+    wanted = migrated_studies(legacy, studies, results)
     chosen = [s for s in studies if s.name in wanted]
     if not chosen:
         raise ValueError(f"--migrate {legacy}: no study folder there and no page under {results} made from it; "
@@ -476,8 +487,9 @@ def main(argv: list[str] | None = None) -> int:
     runs, members = plan(args.only, extra, where)
     root = protocol_root(args.root, extra)
     # every study whose runs are read, including the owners of reused runs: a run is valid under its own study's
-    # (with --migrate, every study: a page made from the old root may name any)
-    needed = {s.name for s in STUDIES} if args.migrate else {r.study for r in runs} | set(members)
+    # (with --migrate, also every study of the old roots' folders and of the pages made from them)
+    needed = {r.study for r in runs} | set(members)
+    needed |= {n for legacy in args.migrate for n in migrated_studies(legacy, list(STUDIES))}
     records = fingerprints([s for s in STUDIES if s.name in needed],
                            args.root / ".fingerprints", jobs=args.jobs, log=print)
     prints = {name: rec["fingerprint"] for name, rec in records.items()}
