@@ -3,10 +3,9 @@ and the env's behaviour on bad actions."""
 
 import pytest
 import torch
-from torchrl.data import Unbounded
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.envs import ArenaParams
+from safe_marl.envs import ArenaParams, check_safe_env
 
 from arena_helpers import make, scripted_rollout
 
@@ -65,9 +64,9 @@ def test_row2_action_spec_declares_what_the_env_accepts():
     big = torch.full((1, 2, 2), 30.0)
     assert not clipped.action_spec["agents", "action"].is_in(big)
     spec = raw.action_spec["agents", "action"]
-    assert isinstance(spec, Unbounded) and spec.is_in(big)
-    assert torch.isfinite(spec.space.low).all() and torch.isfinite(spec.space.high).all()  # finite values only
-    assert clipped.action_bounds == (-1.0, 1.0) and raw.action_bounds == (-float("inf"), float("inf"))
+    assert spec.is_in(big)  # executed unclipped; declared +-1000, what the safety layers project onto
+    assert spec.space.low.unique().tolist() == [-1000.0] and spec.space.high.unique().tolist() == [1000.0]
+    assert check_safe_env(clipped).low == (-1.0, -1.0) and check_safe_env(raw).high == (1000.0, 1000.0)
     td = raw.reset()
     td["agents", "action"] = torch.tensor([[[float("inf"), 0.0], [0.0, 0.0]]])
     with pytest.raises(ValueError, match="non-finite action for agent 0 in env 0"):

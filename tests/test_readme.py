@@ -1,4 +1,5 @@
-"""Every code block of README.md runs as written (with tiny protocol overrides), so the docs cannot drift.
+"""Every code block of README.md and of the docs pages (:data:`PAGES`) runs as written (with tiny protocol
+overrides), so the docs cannot drift.
 
 Convention (documented in the README): a block preceded by ``<!-- skip-test: reason -->`` is not run (installs,
 the test suite itself); one preceded by ``<!-- slow-test -->`` runs under ``-m slow``. ``python`` blocks are
@@ -17,6 +18,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+PAGES = (README, ROOT / "docs" / "env_contract.md")
 
 # Appended to each script's command line: the same commands, a tiny protocol.
 _TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "train.eval_envs=2",
@@ -29,8 +31,9 @@ TINY = {"train.py": _TRAIN, "rollout.py": ["rollout.steps=50"], "render.py": ["-
 EXPERIMENT_SEEDS = "hydra.sweeper.params.seed='0,1'"
 
 
-def blocks(text: str) -> list[dict]:
-    """The fenced code blocks of ``text``: language, code, line number, and the marker comment before it."""
+def blocks(text: str, page: str = "README.md") -> list[dict]:
+    """The fenced code blocks of ``text`` (of ``page``): language, code, line number, and the marker comment before
+    it. Blocks in ``text`` (shown output) are not code."""
     found, lines = [], text.splitlines()
     i = 0
     while i < len(lines):
@@ -43,20 +46,23 @@ def blocks(text: str) -> list[dict]:
             j += 1
         before = next((lines[k].strip() for k in range(start - 1, -1, -1) if lines[k].strip()), "")
         marker = re.match(r"<!--\s*(skip-test|slow-test)\b:?\s*(.*?)\s*-->", before)
-        found.append({"lang": m.group(1), "code": "\n".join(lines[start + 1:j]), "line": start + 1,
+        found.append({"page": page, "lang": m.group(1), "code": "\n".join(lines[start + 1:j]), "line": start + 1,
                       "marker": marker.group(1) if marker else None, "reason": marker.group(2) if marker else ""})
         i = j + 1
     return found
 
 
 BLOCKS = blocks(README.read_text())
+DOC_BLOCKS = [b for page in PAGES[1:] for b in blocks(page.read_text(), page.relative_to(ROOT).as_posix())
+              if b["lang"] != "text"]
 
 
 def _param(block):
     marks = [pytest.mark.slow] if block["marker"] == "slow-test" else []
     if block["marker"] == "skip-test":
         marks.append(pytest.mark.skip(reason=f"README: {block['reason']}"))
-    return pytest.param(block, id=f"{block['lang']}-line{block['line']}", marks=marks)
+    page = "" if block["page"] == "README.md" else block["page"].replace("/", "-") + "-"
+    return pytest.param(block, id=f"{page}{block['lang']}-line{block['line']}", marks=marks)
 
 
 def _fill_placeholders(arg: str, cwd: Path) -> str:
@@ -98,17 +104,30 @@ def test_readme_blocks_are_found_and_marked_sparingly():
     assert len(skipped) <= len(BLOCKS) // 3
 
 
-@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS if b["lang"] == "python"])
+@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS + DOC_BLOCKS if b["lang"] == "python"])
 def test_python_block_runs(block, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    exec(compile(block["code"], f"README.md:{block['line']}", "exec"), {"__name__": "__readme__"})
+    exec(compile(block["code"], f"{block['page']}:{block['line']}", "exec"), {"__name__": "__readme__"})
 
 
-@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS if b["lang"] == "bash"])
+@pytest.mark.parametrize("block", [_param(b) for b in BLOCKS + DOC_BLOCKS if b["lang"] == "bash"])
 def test_bash_block_runs(block, tmp_path):
     for argv in commands(block["code"]):
         out = run_command(argv, tmp_path)
-        assert out.returncode == 0, f"README.md:{block['line']}: {shlex.join(argv)}\n{out.stderr[-3000:]}"
+        assert out.returncode == 0, f"{block['page']}:{block['line']}: {shlex.join(argv)}\n{out.stderr[-3000:]}"
+
+
+def test_docs_pages_have_only_python_bash_and_shown_output_blocks():
+    assert DOC_BLOCKS and {b["lang"] for b in DOC_BLOCKS} <= {"bash", "python"}
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import safe_marl.contract
+
+    result = doctest.testmod(safe_marl.contract, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 1 and result.failed == 0
 
 
 def test_safety_table_lists_every_preset():

@@ -12,14 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from safe_marl.contract import rival_index
 from safe_marl.envs.params import ARENA, SPAWN_MARGIN, ArenaParams
-
-
-def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
-    """Rivals of each agent in increasing index order: ``(N, N - 1)`` long, row ``i`` lists ``j != i``."""
-    idx = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
-    keep = ~torch.eye(n_agents, dtype=torch.bool, device=device)
-    return idx[keep].view(n_agents, n_agents - 1)
 
 
 class ArenaGeometry:

@@ -13,6 +13,10 @@ SPAWNS = ("separated", "uniform")
 RESPAWNS = ("every", "window")
 RESPAWN_ORDERS = ("after_reward", "before_reward")
 ARENA = (0.0, 1.0)
+# What the unclipped arena (clip_actions=False) declares as its action bounds: it executes any finite action, but
+# the safety layers project onto the declared bounds, and a velocity of 1000 crosses the arena 10 times in one step
+# (dt = 0.01): no bounded proposal or correction of one gets there.
+UNCLIPPED_ACTION_BOUND = 1e3
 # Spawns keep this distance inside every constraint so a fresh state never starts on a constraint plane.
 SPAWN_MARGIN = 1e-3
 

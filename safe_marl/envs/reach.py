@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -14,6 +13,7 @@ from torch import Tensor
 from torchrl.envs import EnvBase
 
 from safe_marl.compat import unchecked_tensordict
+from safe_marl.contract import SafetyMetadata
 from safe_marl.envs import geometry as geo
 from safe_marl.envs.backend import ArenaBackend, TorchArena
 from safe_marl.envs.fast_step import FastStepMixin
@@ -159,9 +159,10 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._s.target[:, 0].clone()
 
     @property
-    def action_bounds(self) -> tuple[float, float]:
-        """``(low, high)`` of the velocity an action can execute: ``(-1, 1)`` clipped, ``(-inf, inf)`` unclipped."""
-        return (-1.0, 1.0) if self.params.clip_actions else (-math.inf, math.inf)
+    def safety_metadata(self) -> SafetyMetadata:
+        """What the safety layers read beyond the specs (:mod:`safe_marl.contract`): the four safe-box rows of
+        each agent are hard, the separation rows are not; the first two state dims are the position."""
+        return SafetyMetadata(hard=(True,) * 4 + (False,) * (self.params.n_signals - 4), position_dim=2)
 
     @property
     def step_count(self) -> Tensor:

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from safe_marl.envs.params import ArenaParams
+from safe_marl.envs.params import UNCLIPPED_ACTION_BOUND, ArenaParams
 
 
 def reach_specs(params: ArenaParams, num_envs: int, device: torch.device) -> dict[str, Composite]:
@@ -25,11 +25,10 @@ def reach_specs(params: ArenaParams, num_envs: int, device: torch.device) -> dic
         ),
         shape=(B,), device=dev,
     )
-    # Unclipped actions: the env takes any finite float32 action, which is what Unbounded's space declares.
-    if params.clip_actions:
-        action = Bounded(-1.0, 1.0, (B, N, 2), device=dev)
-    else:
-        action = Unbounded((B, N, 2), device=dev)
+    # Unclipped actions: the env executes any finite float32 action; the spec declares +-UNCLIPPED_ACTION_BOUND,
+    # the bounds the safety layers project onto (the contract: a bounded action spec, safe_marl.contract)
+    bound = 1.0 if params.clip_actions else UNCLIPPED_ACTION_BOUND
+    action = Bounded(-bound, bound, (B, N, 2), device=dev)
     action_spec = Composite(agents=agents(action=action), shape=(B,), device=dev)
     reward = Composite(
         agents=agents(reward=Unbounded((B, N, 1), device=dev), cost=Unbounded((B, N, 1), device=dev)),

@@ -18,8 +18,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.envs.geometry import rival_index
-from safe_marl.safety.model import ACTION_DIM, MODELS, STATE_DIM, LinearSignalModel
+from safe_marl.contract import rival_index
+from safe_marl.safety.model import MODELS, LinearSignalModel
+
+# the arena's per-agent state (x, v) and action (a velocity): this model is its exact linearisation
+ARENA_STATE, ARENA_ACTION = 4, 2
 
 
 def exact_signal_gradients(positions: Tensor, dt: float) -> tuple[Tensor, Tensor]:
@@ -76,7 +79,7 @@ class AnalyticSignalModel(LinearSignalModel):
             raise ValueError(f"unknown safety model {kind!r}; allowed: {', '.join(map(repr, MODELS))}")
         self.kind, self.n_agents, self.dt = kind, n_agents, float(dt)
         self.n_signals = 4 + 2 * (n_agents - 1)
-        self.rival_dim = ACTION_DIM * (n_agents - 1) if kind == "rgsm" else 0
+        self.rival_dim = ARENA_ACTION * (n_agents - 1) if kind == "rgsm" else 0
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
 
     def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
@@ -85,8 +88,8 @@ class AnalyticSignalModel(LinearSignalModel):
         Args:
             state: all agents' states ``(*batch, N, 4)``; only the positions ``state[..., :2]`` are used.
         """
-        if state.shape[-2:] != (self.n_agents, STATE_DIM):
-            raise ValueError(f"states must have shape (*batch, {self.n_agents}, {STATE_DIM}), got {tuple(state.shape)}")
+        if state.shape[-2:] != (self.n_agents, ARENA_STATE):
+            raise ValueError(f"states must have shape (*batch, {self.n_agents}, {ARENA_STATE}), got {tuple(state.shape)}")
         g, g_rival = exact_signal_gradients(state[..., :2], self.dt)
         return g, (g_rival if self.uses_rival_actions else None)
 

@@ -6,6 +6,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from safe_marl.contract import SafeEnvSpec, safe_env_spec
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint_layer import JointSafetyLayer
@@ -22,10 +23,16 @@ from safe_marl.safety.pretrain import (
 )
 from safe_marl.validation import require_flag
 
-# A velocity of 1000 crosses the arena 10 times in one step (dt = 0.01): no correction of a bounded proposal gets there.
-UNCLIPPED_BOUND = 1e3
 CHOICES = ("none", *MODELS, "joint")
 SIGNAL_MODELS = ("learned", "analytic")
+
+
+def uniform_bounds(spec: SafeEnvSpec) -> tuple[float, float]:
+    """The one ``(low, high)`` of every action dim, which the layers take; per-dim bounds are refused in one line."""
+    if spec.scalar_bounds is None:
+        raise ValueError(f"the safety layers take one (low, high) for every action dim; this env's action spec "
+                         f"declares low {list(spec.low)}, high {list(spec.high)}")
+    return spec.scalar_bounds
 
 
 def build_safety_layer(
@@ -85,17 +92,16 @@ def build_safety_layer(
     if model == "none":
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
-    # The bounds the env executes: (-1, 1) when it clips. An unclipped env executes any finite action, but the
-    # exact and joint solvers need finite bounds: they get +-UNCLIPPED_BOUND, far beyond any correction they make.
-    low, high = env.action_bounds
-    low, high = max(low, -UNCLIPPED_BOUND), min(high, UNCLIPPED_BOUND)
+    spec = safe_env_spec(env)
+    low, high = uniform_bounds(spec)  # the action spec's bounds: what the layers project onto
     if signal_model == "analytic":
-        analytic = AnalyticSignalModel(kind, env.n_agents, env.params.dt)
+        analytic = AnalyticSignalModel(kind, spec.n_agents, env.params.dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
             return JointSafetyLayer(analytic, dedupe=True, low=low, high=high).to(env.device), None
         return SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high).to(env.device), None
     constraint_model = ConstraintModel(
-        kind, env.n_agents, env.params.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init
+        kind, spec.n_agents, spec.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init,
+        state_dim=spec.state_dim, action_dim=spec.action_dim, position_dim=spec.position_dim,
     )
     if model == "joint":
         layer = JointSafetyLayer(constraint_model, low=low, high=high)

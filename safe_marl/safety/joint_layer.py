@@ -6,7 +6,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
-from safe_marl.envs.geometry import rival_index
+from safe_marl.contract import rival_index
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection_batch_last
 from safe_marl.safety.layer import SafetyLayer, check_inputs

@@ -13,15 +13,12 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from safe_marl.envs.geometry import rival_index
+from safe_marl.contract import rival_index
 from safe_marl.compat import buffer, child, own_parameters
 
 MODELS = ("rasm", "rsgsm", "rgsm")
 INPUTS = ("state", "positions")  # what z holds of each agent: (x, v), or x alone (the original code, DESIGN §6 row 10)
 INITS = ("default", "thesis_code")  # DESIGN §6 row 9
-STATE_DIM = 4  # (x, v) per agent
-POSITION_DIM = 2
-ACTION_DIM = 2
 
 
 def _check_hidden(hidden: Sequence[int]) -> tuple[int, ...]:
@@ -169,7 +166,7 @@ class LinearSignalModel(nn.Module):
         return self.rival_dim > 0
 
     def rival_actions(self, action: Tensor) -> Tensor:
-        """Each agent's rivals' actions in rival order: ``(*batch, N, 2)`` -> ``(*batch, N, 2 (N - 1))``."""
+        """Each agent's rivals' actions in rival order: ``(*batch, N, A)`` -> ``(*batch, N, A (N - 1))``."""
         # index_select copies the same values as ``action[..., self.rivals, :]`` at a fraction of the cost
         n, r = self.rivals.shape
         return action.index_select(-2, self.rivals.view(-1)).view(*action.shape[:-2], n, r * action.shape[-1])
@@ -178,7 +175,7 @@ class LinearSignalModel(nn.Module):
         """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
 
         Args:
-            state: ``(*batch, N, 4)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, 2)``.
+            state: ``(*batch, N, S)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, A)``.
         """
         g, g_rival = self(state)
         pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
@@ -191,7 +188,7 @@ class ConstraintModel(LinearSignalModel):
     """Per-agent gradients ``g_k`` (and ``g^R_k`` for ``rgsm``) of the linearised safety signals.
 
     ``z`` is the agent's own state ``(x_i, v_i)`` for ``rasm``, and its own followed by its rivals' states (in
-    :func:`~safe_marl.envs.geometry.rival_index` order) for ``rsgsm`` and ``rgsm``. With
+    :func:`~safe_marl.contract.rival_index` order) for ``rsgsm`` and ``rgsm``. With
     ``inputs="positions"`` every state is cut to its position ``x`` (the original code, DESIGN §6 row 10:
     ``rasm`` sees ``x_i`` alone, ``rsgsm`` ``(x_i, x_rivals)``).
 
@@ -203,6 +200,10 @@ class ConstraintModel(LinearSignalModel):
         shared: one set of heads for all agents (default; the arena is symmetric) or one per agent.
         inputs: ``"state"`` (``(x, v)`` of each agent) or ``"positions"`` (``x`` only).
         init: the heads' initialisation, ``"default"`` or ``"thesis_code"`` (see :class:`HeadBank`).
+        state_dim: ``S``, each agent's state size (the env's ``(group, "state")``; the arena's ``(x, v)``: 4).
+        action_dim: ``A``, each agent's action size (the env's action spec; the arena's: 2).
+        position_dim: the leading state dims that ``inputs="positions"`` keeps (default: half the state, the
+            position of an ``(x, v)`` state).
     """
 
     def __init__(
@@ -214,6 +215,9 @@ class ConstraintModel(LinearSignalModel):
         shared: bool = True,
         inputs: str = "state",
         init: str = "default",
+        state_dim: int = 4,
+        action_dim: int = 2,
+        position_dim: int | None = None,
     ):
         super().__init__()
         if kind not in MODELS:
@@ -222,13 +226,18 @@ class ConstraintModel(LinearSignalModel):
             raise ValueError(f"unknown safety.inputs {inputs!r}; allowed: {', '.join(map(repr, INPUTS))}")
         if n_agents < 1 or n_signals < 1:
             raise ValueError(f"n_agents and n_signals must be >= 1, got {n_agents} and {n_signals}")
+        position_dim = state_dim // 2 if position_dim is None else position_dim
+        if state_dim < 1 or action_dim < 1 or not 1 <= position_dim <= state_dim:
+            raise ValueError(f"state_dim and action_dim must be >= 1 and position_dim in 1..state_dim, got "
+                             f"{state_dim}, {action_dim} and {position_dim}")
         self.kind, self.n_agents, self.n_signals, self.shared = kind, n_agents, n_signals, shared
+        self.state_dim, self.action_dim, self.position_dim = state_dim, action_dim, position_dim
         self.hidden, self.input_kind = _check_hidden(hidden), inputs
-        per_agent = STATE_DIM if inputs == "state" else POSITION_DIM
+        per_agent = state_dim if inputs == "state" else position_dim
         in_dim = per_agent if kind == "rasm" else per_agent * n_agents
-        self.rival_dim = ACTION_DIM * (n_agents - 1) if kind == "rgsm" else 0
+        self.rival_dim = action_dim * (n_agents - 1) if kind == "rgsm" else 0
         self.heads = HeadBank(
-            n_signals, in_dim, ACTION_DIM + self.rival_dim, self.hidden, 1 if shared else n_agents, init=init
+            n_signals, in_dim, action_dim + self.rival_dim, self.hidden, 1 if shared else n_agents, init=init
         )
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
         # rows of z in one gather: agent i's own state, then its rivals' (N N,)
@@ -236,9 +245,9 @@ class ConstraintModel(LinearSignalModel):
                              persistent=False)
 
     def inputs(self, state: Tensor) -> Tensor:
-        """Model input ``z`` from all agents' states ``(*batch, N, 4)`` -> ``(*batch, N, in_dim)``."""
+        """Model input ``z`` from all agents' states ``(*batch, N, S)`` -> ``(*batch, N, in_dim)``."""
         if self.input_kind == "positions":
-            state = state[..., :POSITION_DIM]
+            state = state[..., :self.position_dim]
         if self.kind == "rasm":
             return state
         n = self.n_agents  # one index_select: the same copy as cat((state, state[..., rivals, :].flatten(-2)), -1)
@@ -258,20 +267,20 @@ class ConstraintModel(LinearSignalModel):
         """Gradients of the signals with respect to the own and the rivals' actions.
 
         Args:
-            state: all agents' states ``(*batch, N, 4)``.
+            state: all agents' states ``(*batch, N, S)``.
 
         Returns:
-            ``g`` ``(*batch, N, K, 2)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, 2 (N - 1))``
+            ``g`` ``(*batch, N, K, A)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, A (N - 1))``
             (rival actions in rival order), else ``None``.
         """
-        if state.shape[-2:] != (self.n_agents, STATE_DIM):
+        if state.shape[-2:] != (self.n_agents, self.state_dim):
             raise ValueError(
-                f"states must have shape (*batch, {self.n_agents}, {STATE_DIM}), got {tuple(state.shape)}"
+                f"states must have shape (*batch, {self.n_agents}, {self.state_dim}), got {tuple(state.shape)}"
             )
         out = self._heads(self.inputs(state))
         if not self.rival_dim:
             return out, None
-        return out[..., :ACTION_DIM], out[..., ACTION_DIM:]
+        return out[..., :self.action_dim], out[..., self.action_dim:]
 
     def config(self) -> dict:
         """What a checkpoint must match to be loaded into this model."""

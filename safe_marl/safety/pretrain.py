@@ -301,6 +301,11 @@ def load_constraint_model(model: ConstraintModel, path: str | os.PathLike) -> Pr
     if config != expected:
         diff = ", ".join(f"{k}={config.get(k)!r} (expected {v!r})" for k, v in expected.items() if config.get(k) != v)
         raise ValueError(f"safety checkpoint {str(path)!r} was made for another model: {diff}")
+    own = model.state_dict()
+    wrong = [f"{k} {tuple(v.shape)} (expected {tuple(own[k].shape)})" for k, v in state.items()
+             if k in own and tuple(v.shape) != tuple(own[k].shape)]
+    if wrong:  # the same config over other state or action sizes
+        raise ValueError(f"safety checkpoint {str(path)!r} was made for other state or action sizes: {', '.join(wrong)}")
     model.load_state_dict(state)
     log = payload.get("log")
     if not log:
