@@ -17,7 +17,7 @@ line each, what an env lacks.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -35,10 +35,13 @@ class SafetyMetadata:
             constraint, e.g. the arena's safe box), ``False`` for one it may relax. Without metadata no row is hard.
         position_dim: how many leading dims of each agent's state are its position (what a position-only
             constraint model reads); ``None``: not published.
+        make_env: ``make_env(num_envs, seed)`` builds a fresh env of the same task, which the constraint-model
+            pre-training collects its random transitions from; ``None``: it collects from the env itself.
     """
 
     hard: tuple[bool, ...] = ()
     position_dim: int | None = None
+    make_env: Callable[[int, int], object] | None = None
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,12 @@ def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
     idx = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
     keep = ~torch.eye(n_agents, dtype=torch.bool, device=device)
     return idx[keep].view(n_agents, n_agents - 1)
+
+
+def metadata(env) -> SafetyMetadata:
+    """``env.safety_metadata``, or the empty metadata where the env publishes none."""
+    meta = getattr(env, "safety_metadata", None)
+    return meta if isinstance(meta, SafetyMetadata) else SafetyMetadata()
 
 
 class SafeEnvError(ValueError):

@@ -113,7 +113,7 @@ class StepPath:
         spec = env.full_action_spec_unbatched[AGENTS, "action"]
         self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
         B, N = env.num_envs, env.n_agents
-        self._shape = (B, N, 2)
+        self._shape = (B, N, spec.shape[-1])  # A, the action spec's
         self._agents_in = unchecked_tensordict({}, torch.Size((B, N)), env.device)
         self._step_in = unchecked_tensordict({AGENTS: self._agents_in}, env.batch_size, env.device)
         self._reset_in = unchecked_tensordict({}, env.batch_size, env.device)
@@ -202,7 +202,11 @@ class StepPath:
                 action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False,
                                                             multipliers=False)
         agents, done, terminated, _ = self._env_step(action)
-        next_obs, agent_done = agents["observation"], agents["done"]
+        next_obs, agent_done, agent_terminated = agents["observation"], agents.get("done"), agents.get("terminated")
+        if agent_done is None:  # an env with root flags only: every agent shares its env's
+            agent_done = done.unsqueeze(-2).expand(*self._shape[:2], 1)
+        if agent_terminated is None:
+            agent_terminated = terminated.unsqueeze(-2).expand(*self._shape[:2], 1)
         if self._staggering:
             self._t += self._one_step
             cut = self._t >= self._cut
@@ -213,7 +217,7 @@ class StepPath:
             self._staggering = bool((self._cut < _NEVER).any())
         ended = bool(done.any())
         step = Step(obs, self.state, self.constraint, mu, action, agents["reward"], agents["cost"], next_obs,
-                    terminated, done, agents["terminated"], agent_done, infeasible, agents["constraint"],
+                    terminated, done, agent_terminated, agent_done, infeasible, agents["constraint"],
                     agents["state"], ended)
         if self._target_dims is not None:  # row 19: the next input keeps the reset's target
             next_obs = next_obs.index_copy(-1, self._target_dims, self._held_target)

@@ -72,3 +72,74 @@ def test_every_problem_gets_its_line_and_another_group_key_is_read():
 def test_rival_order_lists_every_other_agent_in_increasing_index():
     assert rival_index(3).tolist() == [[1, 2], [0, 2], [0, 1]]
     assert rival_index(1).shape == (1, 0)
+
+
+# ------------------------------------------------------------------------------- the layers on another env
+def _layer(env, model, epochs=2, **kw):
+    from safe_marl.safety import PretrainSettings, build_safety_layer
+
+    settings = PretrainSettings(epochs=epochs, steps_per_epoch=2000, eval_steps=200, quality_steps=0, lr=3e-3,
+                                batch_size=32)
+    return build_safety_layer(env, model=model, pretrain=settings, progress=False, **kw)
+
+
+@pytest.mark.parametrize("model", ["rasm", "rsgsm", "rgsm", "joint"])
+def test_every_layer_builds_and_corrects_on_an_env_with_three_d_actions(model):
+    """Sizes from the specs (S = 6, A = 3, K = 8 for three agents of ToyReach): a step that would violate the
+    box and the separation rows is corrected into one that violates them less, within the action bounds. The
+    rival-blind models (rasm, rsgsm) cannot see the rivals' share of a separation row, so they are held to the box
+    rows, which their own action decides."""
+    torch.manual_seed(0)
+    envs = [ToyReach(n_agents=3, action_dim=3, num_envs=8, dt=0.04, margin=0.08) for _ in range(2)]  # twins
+    layer, log = _layer(envs[0], model, epochs=10, iterations=2 if model == "rgsm" else 1)
+    assert len(log.eval[-1]) == envs[0].n_signals
+    # agents 0 and 1 walk towards each other, agent 2 towards a wall: safe after two steps, not after three
+    proposal = torch.ones(8, 3, 3) * torch.tensor([1.0, -1.0, 1.0]).view(1, 3, 1)
+    now = []
+    for env in envs:
+        td = env.reset()
+        for _ in range(2):
+            td["agents", "action"] = proposal.clone()
+            td = env.step(td)["next"]
+        now.append(td)
+    assert bool((now[0]["agents", "constraint"] < 0).all())
+    now[1]["agents", "action"] = proposal.clone()
+    action = layer(now[1])["agents", "action"]
+    assert action.shape == (8, 3, 3) and bool((action.abs() <= 1.0 + 1e-5).all())
+    rows = slice(None) if model in ("rgsm", "joint") else slice(0, 6)  # every row, or the box rows
+    assert torch.equal(envs[0]._x, envs[1]._x)  # pre-training collected from a fresh env of the task
+    violation = []
+    for env, td, a in zip(envs, now, (proposal, action)):
+        td["agents", "action"] = a.clone()
+        violation.append(env.step(td)["next"]["agents", "constraint"][..., rows].clamp_min(0).sum().item())
+    assert violation[0] > 0.01 and violation[1] < 0.75 * violation[0], violation  # a quarter removed, at least
+
+
+def test_the_joint_layers_hard_rows_come_from_the_envs_metadata_and_none_without():
+    torch.manual_seed(0)
+    arena = ReachEnv(n_agents=2, num_envs=2)
+    layer, _ = _layer(arena, "joint")
+    k = arena.params.n_signals
+    assert layer.priority.tolist() == [s % k < 4 for s in layer.keep.tolist()]
+
+    class Bare(ToyReach):  # the same env publishing no metadata
+        safety_metadata = None
+
+    bare = Bare(n_agents=2, action_dim=3)
+    assert check_safe_env(bare).hard == (False,) * bare.n_signals
+    layer, _ = _layer(bare, "joint")
+    assert not bool(layer.priority.any())
+
+
+def test_arena_only_parts_say_what_another_env_lacks(capsys):
+    from safe_marl.safety import PretrainSettings, build_safety_layer
+
+    env = ToyReach(n_agents=2, action_dim=3)
+    with pytest.raises(ValueError, match="safety.solver='exact' works for 2-D actions; this env's are 3-D"):
+        _layer(env, "rsgsm", solver="exact")
+    with pytest.raises(ValueError, match="'analytic' is the reach arena's exact linearisation; ToyReach has none"):
+        build_safety_layer(env, model="rsgsm", signal_model="analytic", progress=False)
+    build_safety_layer(env, model="rasm", progress=False,
+                       pretrain=PretrainSettings(epochs=1, steps_per_epoch=100, eval_steps=50, quality_steps=50))
+    assert "the gradient-quality check needs the reach arena's exact signal gradients, which ToyReach does not" \
+        in capsys.readouterr().err

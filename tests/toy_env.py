@@ -71,11 +71,11 @@ class ToyReach(EnvBase):
         if self.breaks == "metadata_type":
             return {"hard": (True,) * self.n_signals}
         return SafetyMetadata(hard=(True,) * (2 * self.action_dim) + (False,) * (self.n_agents - 1),
-                              position_dim=self.action_dim)
+                              position_dim=self.action_dim, make_env=self.make_env)
 
-    def factory(self, **overrides):
+    def make_env(self, num_envs: int, seed: int) -> ToyReach:
         """A fresh env of the same task (what pre-training collects from)."""
-        return lambda: ToyReach(**{**self._init, "num_envs": self.num_envs, **overrides})
+        return ToyReach(**self._init, num_envs=num_envs, seed=seed)
 
     # ---------------------------------------------------------------------------------------------- dynamics
     def _signals(self, x):

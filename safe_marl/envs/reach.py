@@ -29,6 +29,12 @@ ARENA_FIELDS = frozenset(f.name for f in dataclasses.fields(ArenaParams)) - {"n_
 ACTION = ("agents", "action")
 
 
+def _data_env(params: dict, num_envs: int, seed: int) -> ReachEnv:
+    """A torch-backend arena of ``params`` on the CPU: what pre-training collects from (its trajectories equal
+    PyBullet's, much faster)."""
+    return ReachEnv(num_envs=num_envs, backend="torch", seed=seed, **params)
+
+
 class ReachEnv(FastStepMixin, EnvBase):
     """N point-mass agents chase one target in ``[0, 1]^2`` under safe-box and separation constraints.
 
@@ -162,7 +168,8 @@ class ReachEnv(FastStepMixin, EnvBase):
     def safety_metadata(self) -> SafetyMetadata:
         """What the safety layers read beyond the specs (:mod:`safe_marl.contract`): the four safe-box rows of
         each agent are hard, the separation rows are not; the first two state dims are the position."""
-        return SafetyMetadata(hard=(True,) * 4 + (False,) * (self.params.n_signals - 4), position_dim=2)
+        return SafetyMetadata(hard=(True,) * 4 + (False,) * (self.params.n_signals - 4), position_dim=2,
+                              make_env=functools.partial(_data_env, dataclasses.asdict(self.params)))
 
     @property
     def step_count(self) -> Tensor:

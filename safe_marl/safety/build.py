@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from safe_marl.contract import SafeEnvSpec, safe_env_spec
+from safe_marl.contract import SafeEnvSpec, require_action_dim, safe_env_spec
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint_layer import JointSafetyLayer
@@ -94,17 +95,22 @@ def build_safety_layer(
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
     spec = safe_env_spec(env)
     low, high = uniform_bounds(spec)  # the action spec's bounds: what the layers project onto
+    if solver == "exact" and model != "joint":  # its active-set enumeration is written for the plane
+        require_action_dim(spec, (2,), "safety.solver='exact'")
     if signal_model == "analytic":
+        if not isinstance(env, ReachEnv):
+            raise ValueError(f"safety.signal_model='analytic' is the reach arena's exact linearisation; "
+                             f"{type(env).__name__} has none: use safety.signal_model=learned")
         analytic = AnalyticSignalModel(kind, spec.n_agents, env.params.dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
-            return JointSafetyLayer(analytic, dedupe=True, low=low, high=high).to(env.device), None
+            return JointSafetyLayer(analytic, dedupe=True, low=low, high=high, hard=spec.hard).to(env.device), None
         return SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high).to(env.device), None
     constraint_model = ConstraintModel(
         kind, spec.n_agents, spec.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init,
         state_dim=spec.state_dim, action_dim=spec.action_dim, position_dim=spec.position_dim,
     )
     if model == "joint":
-        layer = JointSafetyLayer(constraint_model, low=low, high=high)
+        layer = JointSafetyLayer(constraint_model, low=low, high=high, hard=spec.hard)
     else:  # validates before training
         layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations, low=low, high=high)
     settings = pretrain or PretrainSettings()
@@ -113,8 +119,13 @@ def build_safety_layer(
         load_constraint_model(constraint_model, checkpoint)
     if (checkpoint is None or finetune) and settings.epochs > 0:
         log = pretrain_constraint_model(constraint_model, data_env(env, settings), settings, progress, label)
-        if settings.quality_steps > 0:
+        # arena only (until the quality check is the arena's plug-in): it compares with the exact signal gradients
+        if settings.quality_steps > 0 and isinstance(env, ReachEnv):
             log.quality = measure_quality(constraint_model, env, settings.quality_steps, seed=settings.seed + 1)
+        elif settings.quality_steps > 0:
+            print(f"warning: safety.pretrain.quality_steps={settings.quality_steps}: the gradient-quality check "
+                  f"needs the reach arena's exact signal gradients, which {type(env).__name__} does not have; "
+                  "skipped (the pre-training's eval MSE per signal is logged)", file=sys.stderr)
     if save_to is not None:
         save_constraint_model(constraint_model, Path(save_to), log)
     constraint_model.eval()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
@@ -39,6 +41,8 @@ class JointSafetyLayer(TensorDictModuleBase):
         model: a signal model whose forward returns ``g`` ``(*B, N, K, 2)`` and ``g^R`` ``(*B, N, K, 2 (N - 1))``
             (``None`` only for one agent).
         low, high: action bounds.
+        hard: ``(K,)`` flags of the rows kept first (the env's ``safety_metadata.hard``: the arena's four
+            safe-box rows); default: none.
         dedupe: keep one copy of each pair's separation rows (use only when both copies are equal).
         hard_weight, soft_weight: soft-problem weights of the box and the separation rows.
         margin: every row is tightened to ``<= -margin``, so that the float32 rounding of the executed step
@@ -54,6 +58,7 @@ class JointSafetyLayer(TensorDictModuleBase):
         low: float = -1.0,
         high: float = 1.0,
         dedupe: bool = False,
+        hard: Sequence[bool] = (),
         hard_weight: float = HARD_WEIGHT,
         soft_weight: float = SOFT_WEIGHT,
         margin: float = 1e-6,
@@ -90,24 +95,28 @@ class JointSafetyLayer(TensorDictModuleBase):
                 keep.append(i * k + s)
         self.register_buffer("keep", torch.tensor(keep, dtype=torch.long), persistent=False)
         self.register_buffer("row_of", row_of, persistent=False)
-        self.register_buffer("priority", (self.keep % k) < N_BOX, persistent=False)
-        # The analytic model's rows in closed form: a fixed +-dt pattern, times sign(x_i[d] - x_r[d]) on the
-        # separation rows (sign(0) as in exact_signal_gradients); skips building the (N K, 2N) gradients.
-        agent, sig = self.keep // k, self.keep % k
-        sep = sig >= N_BOX
-        rival = rivals[agent, ((sig - N_BOX) // 2).clamp_min(0)] if n > 1 else agent
-        axis = torch.where(sep, (sig - N_BOX) % 2, sig % 2)
-        pattern = torch.zeros(len(keep), 2 * n, dtype=torch.float64)
-        rows = torch.arange(len(keep))
-        pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0).double()
-        pattern[rows[sep], (2 * rival + axis)[sep]] = 1.0
-        pattern = pattern * float(model.dt) if isinstance(model, AnalyticSignalModel) else pattern
-        self.register_buffer("pattern", pattern, persistent=False)  # float64: cast to the states' dtype
-        self.register_buffer("sep_rows", rows[sep], persistent=False)
-        # rows of the states transposed to (N * 4, P): agent j's axis d at 4 j + d
-        self.register_buffer("sep_own", (4 * agent + axis)[sep], persistent=False)
-        self.register_buffer("sep_rival", (4 * rival + axis)[sep], persistent=False)
-        self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
+        hard = torch.tensor(list(hard) if len(hard) else [False] * k, dtype=torch.bool)
+        if hard.shape != (k,):
+            raise ValueError(f"hard must hold one flag per signal (K={k}), got {len(hard)}")
+        self.register_buffer("priority", hard[self.keep % k], persistent=False)
+        if isinstance(model, AnalyticSignalModel):  # the arena's layout: box rows, then x/y rows per rival
+            # The analytic model's rows in closed form: a fixed +-dt pattern, times sign(x_i[d] - x_r[d]) on the
+            # separation rows (sign(0) as in exact_signal_gradients); skips building the (N K, 2N) gradients.
+            agent, sig = self.keep // k, self.keep % k
+            sep = sig >= N_BOX
+            rival = rivals[agent, ((sig - N_BOX) // 2).clamp_min(0)] if n > 1 else agent
+            axis = torch.where(sep, (sig - N_BOX) % 2, sig % 2)
+            pattern = torch.zeros(len(keep), 2 * n, dtype=torch.float64)
+            rows = torch.arange(len(keep))
+            pattern[rows, 2 * agent + axis] = torch.where(sep | (sig < 2), -1.0, 1.0).double()
+            pattern[rows[sep], (2 * rival + axis)[sep]] = 1.0
+            pattern = pattern * float(model.dt)
+            self.register_buffer("pattern", pattern, persistent=False)  # float64: cast to the states' dtype
+            self.register_buffer("sep_rows", rows[sep], persistent=False)
+            # rows of the states transposed to (N * 4, P): agent j's axis d at 4 j + d
+            self.register_buffer("sep_own", (4 * agent + axis)[sep], persistent=False)
+            self.register_buffer("sep_rival", (4 * rival + axis)[sep], persistent=False)
+            self.register_buffer("sep_tie", torch.where(agent < rival, 1.0, -1.0)[sep], persistent=False)
         self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
         self.out_keys = [
             (AGENTS, "action"), (AGENTS, "action_proposed"),

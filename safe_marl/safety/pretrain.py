@@ -13,6 +13,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite
 from torchrl.envs.utils import RandomPolicy
 
+from safe_marl.contract import metadata
 from safe_marl.diskio import atomic_file
 from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
@@ -124,7 +125,7 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     path = StepPath(env, _no_policy)
     # TorchRL's collector runs its policy once when it is built (to learn its output keys), which draws one
     # action; so does this, so that the data equal the collector's, and every earlier run's
-    torch.rand(env.num_envs, env.n_agents, 2)
+    torch.rand(env.num_envs, env.n_agents, env.full_action_spec[ACTION].shape[-1])
     path.reset()
     columns = {"state": [], "constraint": [], "action": [], "next_constraint": [], "next_state": []}
     for _ in range(-(-steps // env.num_envs)):
@@ -261,10 +262,12 @@ def measure_quality(model: ConstraintModel, env: ReachEnv, steps: int, seed: int
     return gradient_quality(model, data, env.params.dt)
 
 
-def data_env(env_or_params: ReachEnv, settings: PretrainSettings) -> ReachEnv:
-    """A torch-backend env of the same arena as ``env`` for collecting pre-training data."""
-    params = dataclasses.asdict(env_or_params.params)
-    return ReachEnv(num_envs=settings.num_envs, backend="torch", seed=settings.seed, **params)
+def data_env(env, settings: PretrainSettings):
+    """The env pre-training collects from: a fresh env of ``env``'s task with ``settings.num_envs`` envs and
+    ``settings.seed`` (the env's ``safety_metadata.make_env``, :mod:`safe_marl.contract`), or ``env`` itself
+    where it publishes no factory."""
+    make = metadata(env).make_env
+    return env if make is None else make(settings.num_envs, settings.seed)
 
 
 def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: PretrainLog | None = None) -> Path:
