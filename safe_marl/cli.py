@@ -8,7 +8,7 @@ import os
 import re
 import sys
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
@@ -132,13 +132,15 @@ def _compose(conf_dir: str, groups: tuple[str, ...]):
         return compose(config_name="config", overrides=list(groups))
 
 
-def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") -> list[str]:
+def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json", search: Sequence[Path] = ()
+                       ) -> list[str]:
     """The command-line overrides a run was started with, rebuilt from its ``run.json`` as settings, not strings.
 
     Each recorded override is taken back only as one of two things, and anything else is refused:
 
     - a config group choice (``safety=rsgsm``, ``protocol/reward=code``, ``+experiment=thesis_two``): the group must
-      be a folder of ``conf_dir`` and the choice one of its files; the name passed on is the file's;
+      be a folder of ``conf_dir`` (or of a ``search`` folder: the config folders of the user's own, which the
+      command line names in ``hydra.searchpath``) and the choice one of its files; the name passed on is the file's;
     - a setting of the composed config (``train.epochs=1``): its value comes from the run's recorded resolved
       ``config`` (JSON), must be a scalar or a list of them, of a kind the setting holds (never a whole node), and
       is written out again from its type.
@@ -168,8 +170,9 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
             continue
         if name == "hydra" or name.startswith(("hydra.", "hydra/")):
             raise refuse("is a Hydra setting, never taken from a file")
-        if (conf_dir / name).is_dir():  # a config group
-            options = {p.stem: p.stem for p in (conf_dir / name).glob("*.yaml")}
+        folders = [d / name for d in (conf_dir, *search) if (d / name).is_dir()]
+        if folders:  # a config group
+            options = {p.stem: p.stem for folder in folders for p in folder.glob("*.yaml")}
             choice = override.split("=", 1)[1]
             if plus == "++" or choice not in options:
                 raise refuse(f"chooses {choice[:40]!r}; allowed: {', '.join(sorted(options))}")
@@ -188,7 +191,9 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
             raise refuse(str(exc)) from None
     if settings:  # each setting must exist in the config the recorded groups compose, as a value (not a node)
         try:
-            schema = _compose(str(conf_dir.absolute()), tuple(groups))
+            # the command line's own search path (never the file's) finds the user's groups
+            path = [f"hydra.searchpath=[{','.join(f'file://{d.absolute()}' for d in search)}]"] if search else []
+            schema = _compose(str(conf_dir.absolute()), (*groups, *path))
         except HydraException as exc:
             raise ValueError(f"{where}: its config groups {' '.join(groups)} do not compose "
                              f"({str(exc).splitlines()[0]})") from None
@@ -201,6 +206,16 @@ def recorded_overrides(recorded: dict, conf_dir: Path, where: str = "run.json") 
                 raise ValueError(f"{where}: override {name!r} holds a {type(value).__name__}, where the config has "
                                  f"{'a node' if isinstance(node, DictConfig) else type(node).__name__}; refused")
     return [*groups, *(text for _, _, text in settings)]
+
+
+def search_folders(argv: Sequence[str]) -> list[Path]:
+    """The config folders a command line adds with ``hydra.searchpath=[file://DIR, ...]`` (its own words, never a
+    file's)."""
+    found = []
+    for arg in argv:
+        if arg.lstrip("+").startswith("hydra.searchpath="):
+            found += [Path(p) for p in re.findall(r"file://([^,\]\s'\"]+)", arg)]
+    return found
 
 
 def with_recorded_overrides(argv: list[str], conf_dir: str | os.PathLike) -> list[str]:
@@ -220,7 +235,8 @@ def with_recorded_overrides(argv: list[str], conf_dir: str | os.PathLike) -> lis
     recorded = _recorded_run(Path(resume[-1]))
     if recorded is None:
         return argv  # the training script reports a missing or unreadable checkpoint
-    own = recorded_overrides(recorded, Path(conf_dir), where=f"resume={resume[-1]}: run.json")
+    own = recorded_overrides(recorded, Path(conf_dir), where=f"resume={resume[-1]}: run.json",
+                             search=search_folders(argv))
     # a group the command line adds again (``+baseline=x``, as a sweep's resumed run repeats its own command)
     # would appear twice in Hydra's defaults list, which it refuses: the command line's choice wins
     given = {a.split("=", 1)[0].lstrip("+") for a in argv if "=" in a}

@@ -141,9 +141,10 @@ class StepPath:
             self._held_target = self.observation.index_select(-1, self._target_dims)
         self._t.zero_()
         self._cut.fill_(_NEVER)
-        if self.stagger and self.env.num_envs > 1:
-            self._cut.copy_(first_episode_cuts(self.env.num_envs, self.env.params.max_steps))
-            self._cut[self._cut >= self.env.params.max_steps] = _NEVER  # the env truncates those itself
+        limit = getattr(self.env, "max_steps", None)  # an env without a known episode length starts unstaggered
+        if self.stagger and self.env.num_envs > 1 and isinstance(limit, int):
+            self._cut.copy_(first_episode_cuts(self.env.num_envs, limit))
+            self._cut[self._cut >= limit] = _NEVER  # the env truncates those itself
         self._staggering = bool((self._cut < _NEVER).any())
 
     def _carry(self, out: TensorDictBase) -> None:

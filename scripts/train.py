@@ -127,7 +127,7 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
     return {"name": f"{chosen['env']}__{setting}__{algo}{suffix}__{cfg.seed}", "study": cfg.study,
             "env": chosen["env"], "safety": setting, "safety_preset": chosen["safety"], "algo": algo,
             "seed": cfg.seed, "agents": cfg.agents, "solver": solver, "iterations": iterations,
-            "signal_model": signal_model, "reward": cfg.env.reward, "protocol": protocol, "config": settings,
+            "signal_model": signal_model, "reward": cfg.env.get("reward"), "protocol": protocol, "config": settings,
             "code": code_version(), "wandb_id": run_id(recorded_id),
             # what `resume=` puts back in front of the resuming command line
             "overrides": list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []}
@@ -248,10 +248,11 @@ def prepare(cfg: DictConfig, run_dir: Path) -> Plan:
     # a layer without pre-training validates model, solver, iterations, hidden (and loads safety.checkpoint)
     safety, _ = build_safety(env, checkpoint=None if checkpoint else cfg.safety.get("checkpoint"),
                              pretrain=PretrainSettings(epochs=0), save_to=None, progress=False)
-    if -(-train.eval_steps // train.eval_envs) < env.params.max_steps:
+    max_steps = getattr(env, "max_steps", None)  # the episode length, where the env publishes one
+    if isinstance(max_steps, int) and -(-train.eval_steps // train.eval_envs) < max_steps:
         print(f"warning: train.eval_steps={train.eval_steps} over train.eval_envs={train.eval_envs} is "
               f"{-(-train.eval_steps // train.eval_envs)} steps per env, fewer than an episode "
-              f"(env.max_steps={env.params.max_steps}): evaluations whose episodes do not end report no eval reward",
+              f"(env.max_steps={max_steps}): evaluations whose episodes do not end report no eval reward",
               file=sys.stderr)
     return Plan(train, env, eval_env, algo, build_safety, safety if checkpoint else None, checkpoint,
                 run_info(cfg, settings, checkpoint), wandb_mode, update_threads, replaces=stale)

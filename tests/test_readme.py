@@ -54,7 +54,7 @@ def blocks(text: str, page: str = "README.md") -> list[dict]:
 
 BLOCKS = blocks(README.read_text())
 DOC_BLOCKS = [b for page in PAGES[1:] for b in blocks(page.read_text(), page.relative_to(ROOT).as_posix())
-              if b["lang"] != "text"]
+              if b["lang"] not in ("text", "yaml")]
 
 
 def _param(block):
@@ -119,6 +119,13 @@ def test_bash_block_runs(block, tmp_path):
 
 def test_docs_pages_have_only_python_bash_and_shown_output_blocks():
     assert DOC_BLOCKS and {b["lang"] for b in DOC_BLOCKS} <= {"bash", "python"}
+
+
+def test_the_own_env_config_shown_is_the_one_the_tests_run():
+    page = ROOT / "docs" / "env_contract.md"
+    (shown,) = [b["code"] for b in blocks(page.read_text()) if b["lang"] == "yaml"]
+    used = (ROOT / "tests" / "conf_toy" / "env" / "toy.yaml").read_text()
+    assert shown.strip() == "\n".join(line for line in used.splitlines() if not line.startswith("#")).strip()
 
 
 def test_docstring_examples_run():

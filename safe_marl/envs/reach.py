@@ -165,6 +165,11 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._s.target[:, 0].clone()
 
     @property
+    def max_steps(self) -> int:
+        """The episode length at which the env truncates (what the staggered start and the warnings read)."""
+        return self.params.max_steps
+
+    @property
     def safety_metadata(self) -> SafetyMetadata:
         """What the safety layers read beyond the specs (:mod:`safe_marl.contract`): the four safe-box rows of
         each agent are hard, the separation rows are not; the first two state dims are the position."""

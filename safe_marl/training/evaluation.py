@@ -52,8 +52,8 @@ def evaluate(path: StepPath, steps: int, seed: int | None, prefix: str = "eval")
     else:
         warnings.warn(
             f"train.eval_steps={steps} gives {T} steps in each of {B} eval envs and no evaluation episode ended "
-            f"(episodes last up to {env.params.max_steps} steps), so eval/episode_reward, eval/episode_length and "
-            f"eval/action_abs_mean are not logged; raise train.eval_steps to at least {env.params.max_steps * B}",
+            f"(episodes last up to {getattr(env, 'max_steps', '?')} steps), so eval/episode_reward, "
+            f"eval/episode_length and eval/action_abs_mean are not logged; raise train.eval_steps",
             stacklevel=2,
         )
     out.update({f"{prefix}/action_magnitude/agent_{i}": (norm[i] / (T * B)).item() for i in range(N)})

@@ -28,6 +28,8 @@ from safe_marl.training.threads import UpdateThreads
 from safe_marl.training.timing import PhaseTimes, load_average
 from safe_marl.training.torchrl_replay import TorchRLReplay
 
+AGENTS = "agents"
+
 COLLECTORS = ("sync", "torchrl", "multisync")
 
 
@@ -40,6 +42,14 @@ def torch_threads(n: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def _arena_only(env, attribute: str, setting: str):
+    """``env.<attribute>``, which a setting of the original code's protocol needs: refused in one line on an env
+    that has none."""
+    if not hasattr(env, attribute):
+        raise ValueError(f"{setting} needs the reach arena's {attribute}, which {type(env).__name__} does not have")
+    return getattr(env, attribute)
 
 
 class Trainer:
@@ -118,6 +128,8 @@ class Trainer:
             self.path = CollectorSteps(self.collector, agents.start.random, env.n_agents)
             num_envs = env.num_envs * workers
         settings.check_eval_env(collector)
+        if settings.eval_env == "training":
+            _arena_only(env, "set_episode_steps", "train.eval_env=training")
         frozen = settings.eval_observation == "frozen_target"
         # DESIGN §6 rows 19 and 21: what the evaluated policy reads and which env it runs on
         self.eval_path = StepPath(env if settings.eval_env == "training" else eval_env, act, safety,
@@ -130,7 +142,9 @@ class Trainer:
         if agents.stack == "torchrl":
             self.buffer = TorchRLReplay(hp.buffer_size, env.n_agents, env.device)
         else:
-            self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, env.params.obs_dim, 2, hp.replay, env.device,
+            obs_dim = env.full_observation_spec[AGENTS, "observation"].shape[-1]
+            act_dim = env.full_action_spec[AGENTS, "action"].shape[-1]
+            self.buffer = ReplayBuffer(hp.buffer_size, env.n_agents, obs_dim, act_dim, hp.replay, env.device,
                                        cost=self.lagrangian)
         # episode costs (summed per agent): logged for every learner, and the Lagrangian multipliers' input
         self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device, track_extra=True, extra_mean=False)
@@ -139,7 +153,8 @@ class Trainer:
         self.utd_credit = 0.0
         self.times = PhaseTimes()
         self.schedule: Counter[int] = Counter()  # iterations by the number of updates they ran
-        self._positions = env.observation_position_index if settings.store_post_step_positions else None
+        self._positions = (_arena_only(env, "observation_position_index", "train.store_post_step_positions=true")
+                           if settings.store_post_step_positions else None)
         self._window: dict[str, list] = defaultdict(list)
         self.last_step: Step | None = None  # the latest step of the env batch, for inspection
 
@@ -340,9 +355,11 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------ checkpoints
     def _state(self) -> dict:
+        # an env that cannot snapshot its state (no arena_state): the checkpoint is exact up to the env's state
+        env_state = self.env.arena_state() if hasattr(self.env, "arena_state") else None
         state = {
             "counters": dict(self.counters), "utd_credit": self.utd_credit, "agents": self.agents.state_dict(),
-            "tracker": self.tracker.state_dict(), "env": self.env.arena_state(), "rng": torch.get_rng_state(),
+            "tracker": self.tracker.state_dict(), "env": env_state, "rng": torch.get_rng_state(),
             "n_agents": self.env.n_agents, "safety_model": None, "safety_config": None,
             "buffer_len": len(self.buffer), "replay_cursor": self.buffer.cursor,
         }
@@ -382,9 +399,17 @@ class Trainer:
         if self.safety is not None:
             self.safety.model.load_state_dict(state["safety_model"])
         self.tracker.load_state_dict(state["tracker"])
-        self.env.load_arena_state(state["env"])
         self.buffer.restore(content, state.get("replay_cursor", 0 if content is None else content.batch_size[0]))
-        self.path.load_carrier(carrier)
+        if state["env"] is not None and hasattr(self.env, "load_arena_state"):
+            self.env.load_arena_state(state["env"])
+            self.path.load_carrier(carrier)
+        else:  # the episodes in flight are lost: every env starts a new one
+            warnings.warn(f"{type(self.env).__name__} cannot restore its state (it has no arena_state/"
+                          "load_arena_state): the resumed run is exact up to the env's state, whose episodes start "
+                          "afresh from a reset", stacklevel=2)
+            self.tracker = EpisodeTracker(self.tracker.lengths.shape[0], self.env.n_agents, self.env.device,
+                                          track_extra=True, extra_mean=False)
+            self.path.reset()
         torch.set_rng_state(state["rng"])
         if self.sink.path.stat().st_size == 0:  # a sink that already holds the history (scripts/train.py) keeps it
             self.sink.restore(checkpoint.metrics_file)
