@@ -121,3 +121,15 @@ def test_protocol_code_builds_every_part(tmp_path):
     assert plan.env.num_envs == 1 and not plan.env.params.clip_actions and plan.env.params.obs_dim == 6
     assert plan.algo.replay == "per_agent" and plan.settings.store_post_step_positions
     assert not (tmp_path / "run").exists()  # checking writes nothing
+
+
+def test_import_safe_marl_is_enough_to_compose_conf_from_python(tmp_path):
+    """The schemas conf/ starts from are registered by the package import itself (a fresh process)."""
+    import subprocess
+    import sys
+
+    code = ("import safe_marl\nfrom hydra import compose, initialize_config_dir\n"
+            f"with initialize_config_dir(config_dir={str(CONF)!r}, version_base='1.3'):\n"
+            "    cfg = compose('config', overrides=['safety=rsgsm'])\nprint(cfg.safety.model, cfg.train.epochs)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert out.returncode == 0 and out.stdout.split() == ["rsgsm", "10"], out.stderr[-2000:]

@@ -128,10 +128,10 @@ def code_version() -> dict:
     """The package version and, in a git checkout, its commit and whether the tree had uncommitted changes."""
     import subprocess
 
-    import safe_marl
+    from safe_marl._version import __version__
 
-    root = Path(safe_marl.__file__).resolve().parents[1]
-    version = {"package": safe_marl.__version__, "commit": None, "dirty": None}
+    root = Path(__file__).resolve().parents[2]
+    version = {"package": __version__, "commit": None, "dirty": None}
     try:
         git = lambda *args: subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,  # noqa: E731
                                            timeout=10, check=True).stdout.strip()
