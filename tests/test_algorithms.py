@@ -456,14 +456,11 @@ def test_algo_yaml_defaults_match_the_library(algo):
 
 def test_protocol_switches_run_through_the_trainer(tmp_path):
     """The code-protocol learner switches compose, and the direct start keeps the collector's keys stable."""
-    import importlib.util
 
     from safe_marl.algorithms import DirectStart
     from safe_marl.training import read_metrics
 
-    spec = importlib.util.spec_from_file_location("train_script", CONF.parent / "scripts" / "train.py")
-    train_script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train_script)
+    import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
     overrides = ["safety=rsgsm", "algo.random_start=direct", "algo.init=thesis_code", "algo.update_order=simultaneous",
                  "train.epochs=1", "train.steps_per_epoch=200", "train.eval_steps=30", "train.eval_envs=2",
                  "algo.start_steps=80", "algo.update_after=60", "algo.batch_size=32", "algo.buffer_size=1000",

@@ -18,9 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("baselines_report", ROOT / "scripts" / "baselines_report.py")
 baselines_report = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(baselines_report)
-_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-train_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_script)
+import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
 STEPS, EPOCHS = 100, 2
 
 

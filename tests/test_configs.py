@@ -112,11 +112,8 @@ def test_every_experiment_preset_composes(experiment):
 
 
 def test_protocol_code_builds_every_part(tmp_path):
-    import importlib.util
 
-    spec = importlib.util.spec_from_file_location("train_script", CONF.parent / "scripts" / "train.py")
-    train_script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train_script)
+    import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
     plan = train_script.prepare(compose_cfg("protocol=code", "safety=rsgsm"), tmp_path / "run")
     assert plan.env.num_envs == 1 and not plan.env.params.clip_actions and plan.env.params.obs_dim == 6
     assert plan.algo.replay == "per_agent" and plan.settings.store_post_step_positions

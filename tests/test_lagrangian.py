@@ -2,7 +2,6 @@
 TD target and gradients against autograd, lambda = 0 against plain DDPG/MADDPG bit for bit, and the trainer's
 records and exact resume."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -19,9 +18,7 @@ from safe_marl.training import read_metrics
 from safe_marl.training.replay import ReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-train_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_script)
+import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
 
 
 def make(n_agents=2, **settings):

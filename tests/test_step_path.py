@@ -1,6 +1,5 @@
 """The lean step path, the tensor replay buffer, staggered starts and the trainer's DESIGN §6 switches."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -17,9 +16,7 @@ from safe_marl.training.loop import StepPath, actor_of, first_episode_cuts
 from safe_marl.training.replay import ReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-train_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_script)
+import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
 
 TINY = ["train.epochs=2", "train.steps_per_epoch=120", "train.eval_steps=60", "train.eval_envs=2",
         "algo.start_steps=20", "algo.update_after=40", "algo.batch_size=16", "algo.buffer_size=500",

@@ -2,7 +2,6 @@
 as the fused update; held to it update by update and record by record, resumed exactly, and TD3 behind every
 safety layer."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -25,9 +24,7 @@ from safe_marl.training.replay import ReplayBuffer
 from safe_marl.training.torchrl_replay import TorchRLReplay
 
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-train_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_script)
+import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
 
 
 def transitions(env, m, generator):

@@ -1,6 +1,5 @@
 """Training pipeline: every config option composes, tiny runs of every safety model x algo, resume, determinism."""
 
-import importlib.util
 import json
 import math
 import os
@@ -19,9 +18,7 @@ from safe_marl.training import COLLECTORS, LOGGERS, MetricsSink, Trainer, TrainS
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
-_spec = importlib.util.spec_from_file_location("train_script", ROOT / "scripts" / "train.py")
-train_script = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_script)
+import safe_marl.run as train_script  # the composition root (scripts/train.py runs it)
 
 TINY = [
     "train.epochs=2", "train.steps_per_epoch=200", "train.eval_steps=60", "train.eval_envs=2",
