@@ -86,7 +86,8 @@ def first_episode_cuts(num_envs: int, max_steps: int) -> Tensor:
 
 
 class StepPath:
-    """Steps a :class:`~safe_marl.envs.ReachEnv` batch under a policy, noise and an optional safety layer.
+    """Steps a batched multi-agent env (any that meets :mod:`safe_marl.contract`; the arena's is the fastest) under
+    a policy, noise and an optional safety layer.
 
     Args:
         env: the env (its ``_step``/``_reset`` are driven directly; ``step_tensors``, plain tensors in and out,

@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
+from torchrl.envs import EnvBase
 
 from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step, load_own_state
@@ -16,7 +17,6 @@ from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModul
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
-from safe_marl.envs import ReachEnv
 
 OBSERVATION = (AGENTS, "observation")
 
@@ -44,7 +44,7 @@ class DDPGAgents:
 
     stack = "fused"  # replay: safe_marl.training.replay.ReplayBuffer
 
-    def __init__(self, env: ReachEnv, settings: DDPGSettings):
+    def __init__(self, env: EnvBase, settings: DDPGSettings):
         self.settings, self.n_agents = settings, env.n_agents
         obs_dim = env.full_observation_spec_unbatched[OBSERVATION].shape[-1]
         act_dim = env.full_action_spec_unbatched[ACTION].shape[-1]

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+from torchrl.envs import EnvBase
+
 from safe_marl.algorithms.ddpg import DDPGAgents
 from safe_marl.algorithms.settings import DDPGSettings, TD3Settings
 from safe_marl.algorithms.torchrl_learner import TD3Agents, TorchRLAgents
-from safe_marl.envs import ReachEnv
 
 LOSSES = ("fused", "torchrl")
 
@@ -21,7 +22,7 @@ def check_learner(settings: DDPGSettings, loss: str) -> None:
         TorchRLAgents.check(settings)
 
 
-def build_learner(env: ReachEnv, settings: DDPGSettings, loss: str = "fused") -> DDPGAgents | TorchRLAgents:
+def build_learner(env: EnvBase, settings: DDPGSettings, loss: str = "fused") -> DDPGAgents | TorchRLAgents:
     """``loss="fused"``: :class:`DDPGAgents` (one hand-fused update for every agent, the fast path);
     ``"torchrl"``: :class:`TorchRLAgents` on TorchRL's ``DDPGLoss``, or :class:`TD3Agents` for
     :class:`TD3Settings` (``algo=td3``, which only that path has)."""

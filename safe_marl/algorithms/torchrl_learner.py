@@ -24,13 +24,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import Tensor
+from torchrl.envs import EnvBase
 from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from safe_marl.algorithms.adam import load_own_state
 from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
 from safe_marl.algorithms.nets import Actor, Critic
 from safe_marl.algorithms.settings import DDPGSettings, TD3Settings
-from safe_marl.envs import ReachEnv
 
 OBSERVATION = (AGENTS, "observation")
 VALUE = (AGENTS, "state_action_value")
@@ -63,7 +63,7 @@ class TorchRLAgents:
             raise ValueError(f"loss=torchrl samples TorchRL's replay buffer of joint transitions: algo.replay="
                              f"{settings.replay!r} needs loss=fused; allowed here: 'shared'")
 
-    def __init__(self, env: ReachEnv, settings: DDPGSettings):
+    def __init__(self, env: EnvBase, settings: DDPGSettings):
         self.check(settings)
         self.settings, self.n_agents, s = settings, env.n_agents, settings
         obs_dim = env.full_observation_spec_unbatched[OBSERVATION].shape[-1]
@@ -159,7 +159,7 @@ class TD3Agents(TorchRLAgents):
     _critic_name = "qvalue"
     _keys = MappingProxyType({**LOSS_KEYS, "action": ACTION})  # the replayed action, which the target smoothing noise is shaped like
 
-    def __init__(self, env: ReachEnv, settings: TD3Settings):
+    def __init__(self, env: EnvBase, settings: TD3Settings):
         if not isinstance(settings, TD3Settings):
             raise TypeError(f"TD3Agents needs TD3Settings, got {type(settings).__name__}")
         super().__init__(env, settings)

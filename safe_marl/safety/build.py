@@ -7,6 +7,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl.envs import EnvBase
+
 from safe_marl.contract import SafeEnvSpec, require_action_dim, safe_env_spec
 from safe_marl.envs import ReachEnv
 from safe_marl.safety.analytic import AnalyticSignalModel
@@ -37,7 +39,7 @@ def uniform_bounds(spec: SafeEnvSpec) -> tuple[float, float]:
 
 
 def build_safety_layer(
-    env: ReachEnv,
+    env: EnvBase,
     model: str = "rsgsm",
     solver: str = "closed_form",
     iterations: int = 1,

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import Bounded, Composite
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import RandomPolicy
 
 from safe_marl.contract import metadata
@@ -106,7 +107,7 @@ class PretrainLog:
         return self.quality.metrics() if self.quality is not None else {}
 
 
-def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
+def collect_transitions(env: EnvBase, steps: int) -> TensorDict:
     """``steps`` uniform-random transitions of ``env``, from a reset, on the lean step path.
 
     The actions are uniform in ``[-1, 1]`` whatever the env accepts (with ``clip_actions=false`` the action spec
@@ -138,7 +139,7 @@ def collect_transitions(env: ReachEnv, steps: int) -> TensorDict:
     return TensorDict(data, batch_size=data["state"].shape[:1])
 
 
-def collector_transitions(env: ReachEnv, steps: int) -> TensorDict:
+def collector_transitions(env: EnvBase, steps: int) -> TensorDict:
     """:func:`collect_transitions` through TorchRL's ``Collector`` under a ``RandomPolicy`` uniform in ``[-1, 1]``.
 
     The reference the lean collection is held to (the same data and random streams, tested) and the baseline of
@@ -191,7 +192,7 @@ def _batches(data: TensorDict, settings: PretrainSettings, n_agents: int):
 
 
 def pretrain_constraint_model(
-    model: ConstraintModel, env: ReachEnv, settings: PretrainSettings, progress: bool = True, label: str | None = None
+    model: ConstraintModel, env: EnvBase, settings: PretrainSettings, progress: bool = True, label: str | None = None
 ) -> PretrainLog:
     """Fit ``model`` by Adam on fresh random transitions of ``env`` every epoch (loss: mean of eq. 2.4).
 
@@ -236,7 +237,7 @@ def pretrain_constraint_model(
 
 @torch.no_grad()
 def evaluate_constraint_model(
-    model: ConstraintModel, env: ReachEnv, steps: int, post_step_positions: bool = False
+    model: ConstraintModel, env: EnvBase, steps: int, post_step_positions: bool = False
 ) -> torch.Tensor:
     """Per-signal MSE ``(K,)`` of ``model`` on ``steps`` fresh random transitions of ``env``."""
     model.eval()

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import EnvBase
 
 from safe_marl.algorithms import DDPGAgents, TorchRLAgents
 from safe_marl.diskio import write_json_atomic
-from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
 from safe_marl.training.checkpoint import SETTINGS_FILE, prune_checkpoints, read_checkpoint, save_checkpoint
@@ -83,8 +83,8 @@ class Trainer:
 
     def __init__(
         self,
-        env: ReachEnv,
-        eval_env: ReachEnv,
+        env: EnvBase,
+        eval_env: EnvBase,
         agents: DDPGAgents | TorchRLAgents,
         safety: SafetyLayer | None,
         settings: TrainSettings,
