@@ -37,11 +37,15 @@ class SafetyMetadata:
             constraint model reads); ``None``: not published.
         make_env: ``make_env(num_envs, seed)`` builds a fresh env of the same task, which the constraint-model
             pre-training collects its random transitions from; ``None``: it collects from the env itself.
+        arena_dt: the integration step, for the reach arena only: its kinematics ``x' = x + dt a`` and signal
+            layout have exact gradients, which ``safety.signal_model=analytic`` and the pre-training's quality check
+            use (:mod:`safe_marl.safety.analytic`); ``None`` for every other env.
     """
 
     hard: tuple[bool, ...] = ()
     position_dim: int | None = None
     make_env: Callable[[int, int], object] | None = None
+    arena_dt: float | None = None
 
 
 @dataclass(frozen=True)

@@ -174,7 +174,8 @@ class ReachEnv(FastStepMixin, EnvBase):
         """What the safety layers read beyond the specs (:mod:`safe_marl.contract`): the four safe-box rows of
         each agent are hard, the separation rows are not; the first two state dims are the position."""
         return SafetyMetadata(hard=(True,) * 4 + (False,) * (self.params.n_signals - 4), position_dim=2,
-                              make_env=functools.partial(_data_env, dataclasses.asdict(self.params)))
+                              make_env=functools.partial(_data_env, dataclasses.asdict(self.params)),
+                              arena_dt=self.params.dt)
 
     @property
     def step_count(self) -> Tensor:

@@ -35,7 +35,7 @@ def exact_signal_gradients(positions: Tensor, dt: float) -> tuple[Tensor, Tensor
     Returns:
         ``g`` ``(*batch, N, K, 2)`` and ``g^R`` ``(*batch, N, K, 2 (N - 1))`` with ``K = 4 + 2 (N - 1)``, signal
         order of :class:`~safe_marl.envs.geometry.ArenaGeometry` and rival actions in
-        :func:`~safe_marl.envs.geometry.rival_index` order (columns ``2 j + d`` for rival slot ``j``, axis ``d``).
+        :func:`~safe_marl.contract.rival_index` order (columns ``2 j + d`` for rival slot ``j``, axis ``d``).
     """
     *batch, n, _ = positions.shape
     dev, dtype = positions.device, positions.dtype

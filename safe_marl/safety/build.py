@@ -9,8 +9,7 @@ from pathlib import Path
 
 from torchrl.envs import EnvBase
 
-from safe_marl.contract import SafeEnvSpec, require_action_dim, safe_env_spec
-from safe_marl.envs import ReachEnv
+from safe_marl.contract import SafeEnvSpec, metadata, require_action_dim, safe_env_spec
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint_layer import JointSafetyLayer
 from safe_marl.safety.layer import SafetyLayer
@@ -100,10 +99,10 @@ def build_safety_layer(
     if solver == "exact" and model != "joint":  # its active-set enumeration is written for the plane
         require_action_dim(spec, (2,), "safety.solver='exact'")
     if signal_model == "analytic":
-        if not isinstance(env, ReachEnv):
+        if metadata(env).arena_dt is None:
             raise ValueError(f"safety.signal_model='analytic' is the reach arena's exact linearisation; "
                              f"{type(env).__name__} has none: use safety.signal_model=learned")
-        analytic = AnalyticSignalModel(kind, spec.n_agents, env.params.dt)
+        analytic = AnalyticSignalModel(kind, spec.n_agents, metadata(env).arena_dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
             return JointSafetyLayer(analytic, dedupe=True, low=low, high=high, hard=spec.hard).to(env.device), None
         return SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high).to(env.device), None
@@ -121,8 +120,8 @@ def build_safety_layer(
         load_constraint_model(constraint_model, checkpoint)
     if (checkpoint is None or finetune) and settings.epochs > 0:
         log = pretrain_constraint_model(constraint_model, data_env(env, settings), settings, progress, label)
-        # arena only (until the quality check is the arena's plug-in): it compares with the exact signal gradients
-        if settings.quality_steps > 0 and isinstance(env, ReachEnv):
+        # the arena only: it compares with the exact signal gradients
+        if settings.quality_steps > 0 and metadata(env).arena_dt is not None:
             log.quality = measure_quality(constraint_model, env, settings.quality_steps, seed=settings.seed + 1)
         elif settings.quality_steps > 0:
             print(f"warning: safety.pretrain.quality_steps={settings.quality_steps}: the gradient-quality check "

@@ -156,7 +156,7 @@ class LinearSignalModel(nn.Module):
     """What every signal model shares: ``forward(state) -> (g, g^R | None)`` and the linear prediction from it.
 
     Subclasses set ``kind``, ``n_agents``, ``n_signals``, ``rival_dim`` (``2 (N - 1)`` when the model gives
-    ``g^R``, else 0) and the buffer ``rivals`` (:func:`~safe_marl.envs.geometry.rival_index`).
+    ``g^R``, else 0) and the buffer ``rivals`` (:func:`~safe_marl.contract.rival_index`).
     """
 
     rival_dim: int

@@ -16,7 +16,6 @@ from torchrl.envs.utils import RandomPolicy
 
 from safe_marl.contract import metadata
 from safe_marl.diskio import atomic_file
-from safe_marl.envs import ReachEnv
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.quality import ModelQuality, gradient_quality
@@ -247,20 +246,25 @@ def evaluate_constraint_model(
     return signal_errors(model, data).mean(dim=(0, 1))
 
 
-def measure_quality(model: ConstraintModel, env: ReachEnv, steps: int, seed: int = 0) -> ModelQuality:
+def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int = 0) -> ModelQuality:
     """:func:`~safe_marl.safety.quality.gradient_quality` of ``model`` on ``steps`` fresh random transitions.
 
-    The data come from their own torch env of ``env``'s arena, with as many envs as make each run one episode
+    For the reach arena only (``safety_metadata.arena_dt``, :mod:`safe_marl.contract`). The data come from a fresh
+    env of the task (``safety_metadata.make_env``: the arena's torch twin), with as many envs as make each run one
+    episode
     length (``max_steps``): whole episodes, whatever the pre-training's ``num_envs``. A collection starts from
     a reset, so many envs would only show the first steps after a spawn, where the agents are well apart. The
     global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no later
     random draw of the run.
     """
-    params = dataclasses.asdict(env.params)
-    num_envs = -(-steps // env.params.max_steps)
+    meta = metadata(env)
+    if meta.arena_dt is None or meta.make_env is None:
+        raise ValueError(f"the gradient-quality check needs the reach arena's exact signal gradients, which "
+                         f"{type(env).__name__} does not have")
+    num_envs = -(-steps // env.max_steps)
     with torch.random.fork_rng(devices=[]):
-        data = collect_transitions(ReachEnv(num_envs=num_envs, backend="torch", seed=seed, **params), steps)
-    return gradient_quality(model, data, env.params.dt)
+        data = collect_transitions(meta.make_env(num_envs, seed), steps)
+    return gradient_quality(model, data, meta.arena_dt)
 
 
 def data_env(env, settings: PretrainSettings):
