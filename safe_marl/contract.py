@@ -10,9 +10,10 @@ entries have shape ``(B, N, ...)`` (``B``: the env's batch size, possibly empty)
   the layers project onto, what pre-training samples from) and of ``A``.
 
 Optionally, the env has an attribute ``safety_metadata`` (:class:`SafetyMetadata`): which signal rows are hard
-(the joint projection keeps those first) and how many leading state dims are positions. Nothing else is read.
-:func:`safe_env_spec` reads all of it; :func:`check_safe_env` (also ``safe_marl.envs.check_safe_env``) says, one
-line each, what an env lacks.
+(the joint projection keeps those first), how many leading state dims are positions, a factory of fresh envs for
+pre-training, and (the arena only) its step for the exact signal gradients. Nothing else is read.
+:func:`check_safe_env` (also ``safe_marl.envs.check_safe_env``) reads all of it and says, one line each, what an
+env lacks.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class SafetyMetadata:
 
 @dataclass(frozen=True)
 class SafeEnvSpec:
-    """The sizes and bounds of an env under the contract (:func:`safe_env_spec`).
+    """The sizes and bounds of an env under the contract (:func:`check_safe_env`).
 
     Attributes:
         group: the agents' group key.
@@ -162,26 +163,9 @@ def _problems(env, group: str) -> tuple[list[str], dict]:
     return problems, found
 
 
-def safe_env_spec(env, group: str = GROUP) -> SafeEnvSpec:
-    """Read ``env``'s sizes, action bounds and metadata under the contract.
-
-    Raises:
-        SafeEnvError: the env breaks it; one line per problem (missing key, wrong shape, unbounded action, bad
-            metadata).
-    """
-    problems, found = _problems(env, group)
-    if problems:
-        name = type(env).__name__
-        raise SafeEnvError(f"{name} does not meet the safe env contract (docs/env_contract.md):\n  "
-                           + "\n  ".join(problems))
-    meta, k = found["meta"], found["constraint"]
-    hard = tuple(bool(h) for h in meta.hard) if meta is not None and meta.hard else (False,) * k
-    return SafeEnvSpec(group, found["n_agents"], found["state"], k, found["action"], found["low"], found["high"],
-                       hard, meta.position_dim if meta is not None else None)
-
-
 def check_safe_env(env, group: str = GROUP) -> SafeEnvSpec:
-    """Check that ``env`` publishes what the safety layers read (beside TorchRL's ``check_env_specs``).
+    """Check that ``env`` publishes what the safety layers read (beside TorchRL's ``check_env_specs``), and read
+    its sizes, action bounds and metadata (what :func:`~safe_marl.safety.build_safety_layer` builds from).
 
     Example:
         >>> from safe_marl.envs import ReachEnv, check_safe_env
@@ -193,9 +177,18 @@ def check_safe_env(env, group: str = GROUP) -> SafeEnvSpec:
         The env's :class:`SafeEnvSpec`.
 
     Raises:
-        SafeEnvError: one line per breach of the contract.
+        SafeEnvError: one line per breach of the contract (missing key, wrong shape, unbounded action, bad
+            metadata).
     """
-    return safe_env_spec(env, group)
+    problems, found = _problems(env, group)
+    if problems:
+        name = type(env).__name__
+        raise SafeEnvError(f"{name} does not meet the safe env contract (docs/env_contract.md):\n  "
+                           + "\n  ".join(problems))
+    meta, k = found["meta"], found["constraint"]
+    hard = tuple(bool(h) for h in meta.hard) if meta is not None and meta.hard else (False,) * k
+    return SafeEnvSpec(group, found["n_agents"], found["state"], k, found["action"], found["low"], found["high"],
+                       hard, meta.position_dim if meta is not None else None)
 
 
 def require_action_dim(spec: SafeEnvSpec, allowed: Sequence[int], what: str) -> None:

@@ -115,6 +115,8 @@ class StepPath:
         self.low, self.high = spec.space.low.to(env.device), spec.space.high.to(env.device)
         B, N = env.num_envs, env.n_agents
         self._shape = (B, N, spec.shape[-1])  # A, the action spec's
+        # per-agent done/terminated flags where the env has them (the arena); else each agent takes its env's
+        self._agent_flags = (AGENTS, "done") in env.full_done_spec.keys(True, True)
         self._agents_in = unchecked_tensordict({}, torch.Size((B, N)), env.device)
         self._step_in = unchecked_tensordict({AGENTS: self._agents_in}, env.batch_size, env.device)
         self._reset_in = unchecked_tensordict({}, env.batch_size, env.device)
@@ -204,10 +206,11 @@ class StepPath:
                 action, _, infeasible = self.safety.correct(mu, self.state, self.constraint, check=False,
                                                             multipliers=False)
         agents, done, terminated, _ = self._env_step(action)
-        next_obs, agent_done, agent_terminated = agents["observation"], agents.get("done"), agents.get("terminated")
-        if agent_done is None:  # an env with root flags only: every agent shares its env's
+        next_obs = agents["observation"]
+        if self._agent_flags:
+            agent_done, agent_terminated = agents["done"], agents["terminated"]
+        else:  # an env with root flags only: every agent shares its env's
             agent_done = done.unsqueeze(-2).expand(*self._shape[:2], 1)
-        if agent_terminated is None:
             agent_terminated = terminated.unsqueeze(-2).expand(*self._shape[:2], 1)
         if self._staggering:
             self._t += self._one_step

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from torchrl.envs import EnvBase
 
-from safe_marl.contract import SafeEnvSpec, metadata, require_action_dim, safe_env_spec
+from safe_marl.contract import SafeEnvSpec, check_safe_env, metadata, require_action_dim
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint_layer import JointSafetyLayer
 from safe_marl.safety.layer import SafetyLayer
@@ -94,7 +94,7 @@ def build_safety_layer(
     if model == "none":
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
-    spec = safe_env_spec(env)
+    spec = check_safe_env(env)
     low, high = uniform_bounds(spec)  # the action spec's bounds: what the layers project onto
     if solver == "exact" and model != "joint":  # its active-set enumeration is written for the plane
         require_action_dim(spec, (2,), "safety.solver='exact'")

@@ -14,6 +14,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
 from safe_marl.algorithms import DDPGAgents, TorchRLAgents
+from safe_marl.contract import GROUP as AGENTS
 from safe_marl.diskio import write_json_atomic
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
@@ -27,8 +28,6 @@ from safe_marl.training.settings import VIOLATION_DEPTH, TrainSettings
 from safe_marl.training.threads import UpdateThreads
 from safe_marl.training.timing import PhaseTimes, load_average
 from safe_marl.training.torchrl_replay import TorchRLReplay
-
-AGENTS = "agents"
 
 COLLECTORS = ("sync", "torchrl", "multisync")
 
