@@ -6,7 +6,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-from safe_marl.envs import ReachEnv
+from safe_marl.envs import ReachEnv, check_safe_env
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -16,12 +16,23 @@ def compose_cfg(*overrides):
         return compose(config_name="config", overrides=list(overrides))
 
 
-@pytest.mark.parametrize("option", sorted(p.stem for p in (CONF / "env").glob("*.yaml")))
-@pytest.mark.parametrize("agents", [1, 3])
-def test_every_env_option_instantiates(option, agents):
+# agent counts each env option is run with (VMAS passage has 5 agents; navigation needs a rival to be safe from)
+ENV_AGENTS = {"reach": (1, 3), "vmas_navigation": (2, 3), "vmas_passage": (5,)}
+
+
+def test_every_env_option_is_tested():
+    assert sorted(ENV_AGENTS) == sorted(p.stem for p in (CONF / "env").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("option, agents", [(o, n) for o, counts in ENV_AGENTS.items() for n in counts])
+def test_every_env_option_instantiates_and_meets_the_contract(option, agents):
+    if option.startswith("vmas"):
+        pytest.importorskip("vmas")
     cfg = compose_cfg(f"env={option}", f"agents={agents}")
     env = instantiate(cfg.env)
-    assert isinstance(env, ReachEnv) and env.n_agents == agents
+    assert env.n_agents == agents and check_safe_env(env).n_agents == agents
+    if option == "reach":
+        assert isinstance(env, ReachEnv)
     env.close()
 
 
