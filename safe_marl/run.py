@@ -21,7 +21,7 @@ call leaves an existing run folder exactly as it was.
 import logging
 import shutil
 import sys
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -177,14 +177,17 @@ def check_resume(checkpoint: Checkpoint, settings: dict, epochs: int) -> None:
                           "(raise train.epochs to train on)")
 
 
+# What the constraint model's pre-training met (safe_marl.safety.pretrain.Exposure): its violations and failures,
+# which a comparison charges to the layer
+PRETRAIN_FILE = "pretrain.json"
 # What a run writes into its directory (the logger's folders included): what a replacing run removes first.
-RUN_FILES = (SETTINGS_FILE, METRICS_FILE, METRICS_FILE + ".tmp", "timing.json", "safety_model.pt", "checkpoints",
-             "csv", "tensorboard", "wandb")
+RUN_FILES = (SETTINGS_FILE, METRICS_FILE, METRICS_FILE + ".tmp", "timing.json", "safety_model.pt", PRETRAIN_FILE,
+             "checkpoints", "csv", "tensorboard", "wandb")
 
 
 # The files of a run folder written under a temporary name and renamed (safe_marl.diskio): a temporary one that a
 # killed run left is removed on the next start or resume.
-RENAMED_FILES = (SETTINGS_FILE, METRICS_FILE, "timing.json", "safety_model.pt")
+RENAMED_FILES = (SETTINGS_FILE, METRICS_FILE, "timing.json", "safety_model.pt", PRETRAIN_FILE)
 
 
 def remove_partial_writes(run_dir: Path) -> None:
@@ -305,6 +308,7 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None, context: RunC
                       update_threads=plan.update_threads)
     if pretrain_log is not None:
         trainer.log_pretraining(pretrain_log)
+        write_json_atomic(run_dir / PRETRAIN_FILE, asdict(pretrain_log.exposure))
     try:
         final = trainer.run(resume=plan.checkpoint.directory if plan.checkpoint else None)
     finally:

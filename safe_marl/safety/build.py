@@ -122,7 +122,8 @@ def build_safety_layer(
         log = pretrain_constraint_model(constraint_model, data_env(env, settings), settings, progress, label)
         # the arena only: it compares with the exact signal gradients
         if settings.quality_steps > 0 and metadata(env).arena_dt is not None:
-            log.quality = measure_quality(constraint_model, env, settings.quality_steps, seed=settings.seed + 1)
+            log.quality = measure_quality(constraint_model, env, settings.quality_steps, seed=settings.seed + 1,
+                                          exposure=log.exposure)
         elif settings.quality_steps > 0:
             print(f"warning: safety.pretrain.quality_steps={settings.quality_steps}: the gradient-quality check "
                   f"needs the reach arena's exact signal gradients, which {type(env).__name__} does not have; "

@@ -91,22 +91,54 @@ class PretrainSettings:
 
 
 @dataclass
+class Exposure:
+    """What the random transitions of a pre-training met: the failures and violations it cost, counted like
+    training's (``train/violations_cumulative``, ``train/failures``), so a comparison can charge them to the layer.
+
+    Attributes:
+        env_steps: steps of the env batch times its envs (every collected transition row).
+        agent_steps: ``env_steps * N``.
+        violations: agent-steps with a positive cost (on VMAS: agent-steps in contact).
+        cost: the summed cost.
+        failures: episodes that ended terminated (a hard failure on the arena; a task's own end elsewhere).
+    """
+
+    env_steps: int = 0
+    agent_steps: int = 0
+    violations: int = 0
+    cost: float = 0.0
+    failures: int = 0
+
+    def add(self, cost: torch.Tensor, terminated: torch.Tensor) -> None:
+        """Count a collection: ``cost`` ``(T, B, N, 1)`` and ``terminated`` ``(T, B, 1)``."""
+        self.env_steps += int(terminated.numel())
+        self.agent_steps += int(cost.numel())
+        self.violations += int((cost > 0).sum())
+        self.cost += float(cost.double().sum())
+        self.failures += int(terminated.sum())
+
+
+@dataclass
 class PretrainLog:
     """Per-epoch, per-signal mean squared errors of the linear model: ``train[epoch][k]``, ``eval[epoch][k]``.
 
     ``quality`` compares the trained model with the arena's exact gradients (``None`` where not measured).
+    ``exposure`` counts what every collection of the pre-training met (training and eval data, and the quality
+    check's); the model file does not keep it (it describes the run's data, not the model): the training script
+    writes it to the run's ``pretrain.json``.
     """
 
     train: list[list[float]] = field(default_factory=list)
     eval: list[list[float]] = field(default_factory=list)
     quality: ModelQuality | None = None
+    exposure: Exposure = field(default_factory=Exposure)
 
     def metrics(self) -> dict[str, float]:
         """The quality record ``safety/quality/...`` (empty when not measured); see :meth:`ModelQuality.metrics`."""
         return self.quality.metrics() if self.quality is not None else {}
 
 
-def collect_transitions(env: EnvBase, steps: int) -> TensorDict:
+def collect_transitions(env: EnvBase, steps: int, exposure: Exposure | None = None) -> TensorDict:
     """``steps`` uniform-random transitions of ``env``, from a reset, on the lean step path.
 
     The actions are uniform in ``[-1, 1]`` whatever the env accepts (with ``clip_actions=false`` the action spec
@@ -116,6 +148,10 @@ def collect_transitions(env: EnvBase, steps: int) -> TensorDict:
     (``tests/test_safety_model.py`` holds the two equal), at about a quarter of its per-step cost
     (``python scripts/bench_train.py --step-path``; the code protocol's pre-training steps 300 times per epoch:
     DESIGN §6 row 11).
+
+    Args:
+        env: the data env; steps: transitions to collect (rounded up to whole steps of the env batch).
+        exposure: where given, the collection's violations and failures are added to it.
 
     Returns:
         TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and
@@ -128,10 +164,14 @@ def collect_transitions(env: EnvBase, steps: int) -> TensorDict:
     torch.rand(env.num_envs, env.n_agents, env.full_action_spec[ACTION].shape[-1])
     path.reset()
     columns = {"state": [], "constraint": [], "action": [], "next_constraint": [], "next_state": []}
+    costs, terminated = [], []
     for _ in range(-(-steps // env.num_envs)):
         step = path.step(random=True, explore=False)
         for name, values in columns.items():
             values.append(getattr(step, name))
+        costs.append(step.cost), terminated.append(step.terminated)
+    if exposure is not None:
+        exposure.add(torch.stack(costs), torch.stack(terminated))
     # stacked outside inference mode: plain tensors, which the pre-training's autograd may save
     data = {name: torch.stack(values, dim=1).flatten(0, 1) for name, values in columns.items()}
     data["action"] = data["action"].clamp(-1.0, 1.0)
@@ -210,7 +250,7 @@ def pretrain_constraint_model(
     bar = progress_bar(range(settings.epochs), desc=f"pre-training {label or model.kind}", enabled=progress,
                        leave=False)
     for _ in bar:
-        data = collect_transitions(env, settings.steps_per_epoch)
+        data = collect_transitions(env, settings.steps_per_epoch, log.exposure)
         if settings.post_step_positions:
             data = with_post_step_positions(data)
         sums, batches = torch.zeros(model.n_signals), 0
@@ -228,7 +268,8 @@ def pretrain_constraint_model(
             batches += 1
         log.train.append((sums / batches).tolist())
         log.eval.append(
-            evaluate_constraint_model(model, env, settings.eval_steps, settings.post_step_positions).tolist()
+            evaluate_constraint_model(model, env, settings.eval_steps, settings.post_step_positions,
+                                      log.exposure).tolist()
         )
         bar.set_postfix(eval_mse=f"{max(log.eval[-1]):.2e}")
     return log
@@ -236,17 +277,20 @@ def pretrain_constraint_model(
 
 @torch.no_grad()
 def evaluate_constraint_model(
-    model: ConstraintModel, env: EnvBase, steps: int, post_step_positions: bool = False
+    model: ConstraintModel, env: EnvBase, steps: int, post_step_positions: bool = False,
+    exposure: Exposure | None = None,
 ) -> torch.Tensor:
-    """Per-signal MSE ``(K,)`` of ``model`` on ``steps`` fresh random transitions of ``env``."""
+    """Per-signal MSE ``(K,)`` of ``model`` on ``steps`` fresh random transitions of ``env`` (counted into
+    ``exposure`` where given)."""
     model.eval()
-    data = collect_transitions(env, steps)
+    data = collect_transitions(env, steps, exposure)
     if post_step_positions:
         data = with_post_step_positions(data)
     return signal_errors(model, data).mean(dim=(0, 1))
 
 
-def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int = 0) -> ModelQuality:
+def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int = 0,
+                    exposure: Exposure | None = None) -> ModelQuality:
     """:func:`~safe_marl.safety.quality.gradient_quality` of ``model`` on ``steps`` fresh random transitions.
 
     For the reach arena only (``safety_metadata.arena_dt``, :mod:`safe_marl.contract`). The data come from a fresh
@@ -255,7 +299,7 @@ def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int 
     length (``max_steps``): whole episodes, whatever the pre-training's ``num_envs``. A collection starts from
     a reset, so many envs would only show the first steps after a spawn, where the agents are well apart. The
     global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no later
-    random draw of the run.
+    random draw of the run. Its collection is counted into ``exposure`` where given.
     """
     meta = metadata(env)
     if meta.arena_dt is None or meta.make_env is None:
@@ -263,7 +307,7 @@ def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int 
                          f"{type(env).__name__} does not have")
     num_envs = -(-steps // env.max_steps)
     with torch.random.fork_rng(devices=[]):
-        data = collect_transitions(meta.make_env(num_envs, seed), steps)
+        data = collect_transitions(meta.make_env(num_envs, seed), steps, exposure)
     return gradient_quality(model, data, meta.arena_dt)
 
 
@@ -280,8 +324,8 @@ def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: 
     :class:`~safe_marl.diskio.WriteFailed` and leaves ``path`` as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"config": model.config(), "state_dict": model.state_dict(),
-               "log": dataclasses.asdict(log) if log is not None else None}
+    fit = None if log is None else {k: v for k, v in dataclasses.asdict(log).items() if k != "exposure"}
+    payload = {"config": model.config(), "state_dict": model.state_dict(), "log": fit}
     # a name of its own, created by torch.save with the umask's mode like every other run file (mkstemp makes 0600)
     with atomic_file(path, "the safety model", unique=True,
                      needed=sum(t.numel() * t.element_size() for t in payload["state_dict"].values())) as tmp:
