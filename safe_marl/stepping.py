@@ -80,6 +80,12 @@ class Step:
     ended: bool | None = None  # whether any episode ended (done.any(), known to the path; None: not computed)
 
 
+def _own_method(env, name: str):
+    """``env.name`` where ``env``'s own class defines it, else ``None``: a ``TransformedEnv`` forwards unknown
+    attributes to its base env, whose fast path would step past the transforms."""
+    return getattr(env, name) if hasattr(type(env), name) else None
+
+
 def first_episode_cuts(num_envs: int, max_steps: int) -> Tensor:
     """Step of each env's first episode at which the staggered start truncates it: ``max_steps - floor(b T / B)``."""
     return max_steps - torch.arange(num_envs) * max_steps // num_envs
@@ -120,9 +126,9 @@ class StepPath:
         self._agents_in = unchecked_tensordict({}, torch.Size((B, N)), env.device)
         self._step_in = unchecked_tensordict({AGENTS: self._agents_in}, env.batch_size, env.device)
         self._reset_in = unchecked_tensordict({}, env.batch_size, env.device)
-        # the env's step on plain tensors where it has one (ReachEnv), else its TensorDict ``_step``
-        self._env_step = getattr(env, "step_tensors", None) or self._step_through_tensordict
-        self._env_reset_rows = getattr(env, "reset_rows", None) or self._reset_through_tensordict
+        # the env's step on plain tensors where its own class has one (ReachEnv), else its TensorDict ``_step``
+        self._env_step = _own_method(env, "step_tensors") or self._step_through_tensordict
+        self._env_reset_rows = _own_method(env, "reset_rows") or self._reset_through_tensordict
         # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
         self._two, self._minus_one = (torch.tensor(v, device=env.device) for v in (2.0, -1.0))
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
@@ -175,6 +181,10 @@ class StepPath:
 
     # ------------------------------------------------------------------------------------------------- step
     def _step_through_tensordict(self, action: Tensor) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
+        # the step's input as TorchRL's would hold it: the carried observations beside the action (an env
+        # transform may read them, e.g. safe_marl.safety.SafetyTransform)
+        for key, value in zip(_CARRIED, (self.observation, self.state, self.constraint)):
+            self._agents_in.set(key, value)
         self._agents_in.set("action", action)
         out = self.env._step(self._step_in)
         return (dict(out.get(AGENTS).items()), out.get("done"), out.get("terminated"), out.get("truncated"))

@@ -18,11 +18,12 @@ from safe_marl.safety.pretrain import (
 )
 from safe_marl.safety.quality import ModelQuality, gradient_quality
 from safe_marl.safety.projection import ExactProjection, closed_form_correction, exact_correction
+from safe_marl.safety.transform import SafetyTransform
 
 __all__ = [
     "CHOICES", "SIGNAL_MODELS", "SOLVERS", "AnalyticSignalModel", "ConstraintModel", "ExactProjection", "HeadBank",
     "JointProjection", "JointSafetyLayer", "ModelQuality", "PretrainLog", "PretrainSettings", "SafetyLayer",
-    "build_safety_layer", "closed_form_correction", "collect_transitions", "evaluate_constraint_model",
-    "exact_correction", "exact_signal_gradients", "gradient_quality", "joint_projection", "load_constraint_model",
-    "measure_quality", "pretrain_constraint_model", "save_constraint_model",
+    "SafetyTransform", "build_safety_layer", "closed_form_correction", "collect_transitions",
+    "evaluate_constraint_model", "exact_correction", "exact_signal_gradients", "gradient_quality", "joint_projection",
+    "load_constraint_model", "measure_quality", "pretrain_constraint_model", "save_constraint_model",
 ]
