@@ -52,7 +52,11 @@ SHORT = ("train.epochs=2", "train.steps_per_epoch=600", "train.eval_steps=150", 
          "env.respawn_every=10", "algo.start_steps=80", "algo.update_after=100", "algo.batch_size=32",
          "algo.buffer_size=2000", "train.log_every=100", "safety.pretrain.epochs=1",
          "safety.pretrain.steps_per_epoch=300", "safety.pretrain.eval_steps=100", "safety.pretrain.quality_steps=200")
+# what only the arena has: left out of the golden protocol of a study on another env family
+ARENA_ONLY = ("env.respawn_every=10",)
 VERSIONED = ("torch", "torchrl", "tensordict", "numpy", "pybullet")
+# the simulators of the other env families, versioned in their studies' fingerprints only
+FAMILY_VERSIONED = {"reach": (), "vmas": ("vmas",)}
 DRIVER = ROOT / "scripts" / "golden.py"
 
 
@@ -85,13 +89,15 @@ def golden_runs(study: Study, conf_dir: Path = ROOT / "conf") -> list[GoldenRun]
             if not any(all(r.value(k) == v for k, v in w.items()) for r in runs):
                 raise ValueError(f"study {study.name!r}: golden {w} matches none of its variants")
         runs = chosen
-    return [GoldenRun(f"{study.name}__{r.name}", (*r.overrides, *SHORT)) for r in runs]
+    short = SHORT if study.env_family == "reach" else tuple(o for o in SHORT if o not in ARENA_ONLY)
+    return [GoldenRun(f"{study.name}__{r.name}", (*r.overrides, *short)) for r in runs]
 
 
-def versions() -> dict[str, str]:
-    """The installed versions of the packages that can change a run's numbers (``"absent"`` where missing)."""
+def versions(family: str = "reach") -> dict[str, str]:
+    """The installed versions of the packages that can change a run's numbers (``"absent"`` where missing): the
+    common ones, and the simulator of the env ``family`` (none for the arena, whose PyBullet is common)."""
     out = {}
-    for name in VERSIONED:
+    for name in (*VERSIONED, *FAMILY_VERSIONED[family]):
         try:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
@@ -163,9 +169,9 @@ def measure(studies: Sequence[Study], code_root: Path = ROOT, jobs: int = 2, cos
             got = json.loads(out.strip().splitlines()[-1])
             made["configs"].update(got["configs"])
             made["runs"].update(got["runs"])
-    ver = versions()
     out = {}
     for s in studies:
+        ver = versions(s.env_family)
         digests = {g.name: made["runs"][g.name]["digest"] for g in golden[s.name]}
         settings = _digest({k: made["configs"][k] for k in configs if k.startswith(f"{s.name}__")})
         out[s.name] = {"fingerprint": _digest({"golden": digests, "configs": settings, "versions": ver})[:12],

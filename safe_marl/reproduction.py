@@ -43,6 +43,8 @@ class Study:
         golden: the variants whose golden runs make the study's behaviour fingerprint, each as sweep values it
             takes (``{"agents": "2"}``: every variant with two agents); empty: every variant
             (:mod:`safe_marl.fingerprint`).
+        env_family: ``"reach"`` (the arena) or ``"vmas"``: which env settings the golden runs may shorten, and
+            which simulator's version the fingerprint holds.
     """
 
     name: str
@@ -50,6 +52,7 @@ class Study:
     params: dict[str, str] = field(default_factory=dict)
     reuse: dict[str, dict[str, str]] = field(default_factory=dict)
     golden: tuple[dict[str, str], ...] = ()
+    env_family: str = "reach"
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,7 @@ STUDIES = (
                                          "rsgsm_converged,joint_converged,joint_analytic", "agents": "2"},
           reuse={"thesis_two": {"safety": "none"}}),
     Study("baselines", "baselines", {"agents": "4"}),
+    Study("vmas_navigation", "vmas_navigation", env_family="vmas"),
 )
 
 
@@ -155,7 +156,7 @@ def floor_model(runs: list[RunSpec]) -> dict[str, tuple[int, int, float]]:
                 algo, env = instantiate(cfg.algo), instantiate(cfg.env, num_envs=1)
                 flops = update_flops(DDPGAgents(env, algo), algo.batch_size)
                 bounds = updates_bounds(cfg.train.epochs * cfg.train.steps_per_epoch, algo.update_after,
-                                        env.params.max_steps, algo.updates_per_episode, algo.utd_ratio)
+                                        env.max_steps, algo.updates_per_episode, algo.utd_ratio)
                 pre = cfg.safety.pretrain
                 steps = (cfg.train.epochs * cfg.train.steps_per_epoch, cfg.train.epochs * cfg.train.eval_steps,
                          pre.epochs * (pre.steps_per_epoch + pre.eval_steps) + pre.quality_steps)
