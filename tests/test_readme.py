@@ -18,7 +18,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-PAGES = (README, ROOT / "docs" / "env_contract.md", ROOT / "docs" / "safety_transform.md")
+PAGES = (README, *(ROOT / "docs" / page for page in ("env_contract.md", "safety_transform.md", "torchrl_example.md", "vmas.md")))
 
 # Appended to each script's command line: the same commands, a tiny protocol.
 _TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "train.eval_envs=2",
