@@ -75,3 +75,14 @@ def test_on_a_three_d_env_the_layers_cut_failures_and_the_joint_layer_violations
         assert totals["rsgsm"]["failures"] < totals["none"]["failures"], totals
         assert totals["joint"]["failures"] < totals["none"]["failures"], totals
         assert totals["joint"]["deep"] < 0.1 * totals["none"]["deep"], totals
+
+
+def test_the_torchrl_path_draws_start_actions_of_the_envs_size(tmp_path):
+    """TorchRL's collector and loss on the 3-D env with root done flags only: the start steps' random actions have
+    the env's action size, not the arena's (with ``random_start=direct`` both the policy's start module and the
+    direct one draw them), and each agent's done flag is its env's."""
+    run = tmp_path / "run"
+    made = _train(run, "safety=rsgsm", "agents=2", "collector=torchrl", "loss=torchrl", "algo.random_start=direct",
+                  *TINY[:9], "train.epochs=1", "safety.pretrain.epochs=1", *TINY[10:])
+    assert made.returncode == 0, made.stderr[-3000:]
+    assert _totals(run)["epoch"] == 0

@@ -80,8 +80,8 @@ class DDPGAgents:
         # fused: one C++ kernel for the whole buffer (faster than foreach here; scripts/bench_update.py)
         self.actor_optimiser = torch.optim.Adam([self._online[0]], lr=s.actor_lr, fused=True)
         self.critic_optimiser = torch.optim.Adam([self._online[1]], lr=s.critic_lr, fused=True)
-        self.start = UniformStart(self.actor)
         spec = env.full_action_spec_unbatched[ACTION]
+        self.start = UniformStart(self.actor, spec.shape[-1])
         self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
 
     @property

@@ -32,9 +32,9 @@ class KeyModule(TensorDictModuleBase):
         return tensordict.set(self.out_keys[0], self.module(*(tensordict.get(k) for k in self.in_keys)))
 
 
-def _uniform_like(reference: Tensor, low: float, high: float) -> Tensor:
-    """Uniform actions in ``[low, high]``, ``(*batch, N, 2)`` for a reference ``(*batch, N, f)``."""
-    return uniform_actions((*reference.shape[:-1], 2), low, high - low, reference.device)
+def _uniform_like(reference: Tensor, action_dim: int, low: float, high: float) -> Tensor:
+    """Uniform actions in ``[low, high]``, ``(*batch, N, A)`` for a reference ``(*batch, N, f)``."""
+    return uniform_actions((*reference.shape[:-1], action_dim), low, high - low, reference.device)
 
 
 class GaussianNoise(TensorDictModuleBase):
@@ -42,7 +42,7 @@ class GaussianNoise(TensorDictModuleBase):
     off under ``DETERMINISTIC`` exploration, as TorchRL's ``AdditiveGaussianModule`` with a constant sigma.
 
     Args:
-        std: the noise's standard deviation; low, high: the action bounds ``(2,)``.
+        std: the noise's standard deviation; low, high: the action bounds ``(A,)``.
     """
 
     def __init__(self, std: float, low: Tensor, high: Tensor, action_key=(AGENTS, "action")):
@@ -65,11 +65,15 @@ class UniformStart(TensorDictModuleBase):
     With ``random_start=through_policy`` the random actions still go through the noise and safety modules
     that follow, so exploration is safe from the first step; with ``direct`` a :class:`DirectStart` at the end
     of the policy replaces them.
+
+    Args:
+        actor: the actor module; action_dim: ``A``, each agent's action size (the env's action spec);
+        low, high: the range of the random actions (the tanh actor's, ``[-1, 1]``).
     """
 
-    def __init__(self, actor: TensorDictModuleBase, low: float = -1.0, high: float = 1.0):
+    def __init__(self, actor: TensorDictModuleBase, action_dim: int, low: float = -1.0, high: float = 1.0):
         super().__init__()
-        self.actor, self.low, self.high = actor, low, high
+        self.actor, self.action_dim, self.low, self.high = actor, action_dim, low, high
         self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
         # A buffer, not a bool, so that collectors that copy the policy to workers sync it with the weights.
         self.register_buffer("random", torch.ones((), dtype=torch.bool))
@@ -77,7 +81,7 @@ class UniformStart(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self.random:
             return self.actor(tensordict)
-        action = _uniform_like(tensordict.get(self.in_keys[0]), self.low, self.high)
+        action = _uniform_like(tensordict.get(self.in_keys[0]), self.action_dim, self.low, self.high)
         return tensordict.set(self.out_keys[0], action)
 
 
@@ -93,13 +97,14 @@ class DirectStart(TensorDictModuleBase):
         random: the flag tensor shared with :class:`UniformStart` (one switch for both).
         layer_keys: the out_keys of the safety layer before it (none without a layer).
         reference_key: a ``(*batch, N, f)`` entry that gives the batch shape.
+        action_dim, low, high: as :class:`UniformStart`'s.
     """
 
     def __init__(self, random: Tensor, layer_keys: Sequence = (), reference_key=(AGENTS, "observation"),
-                 low: float = -1.0, high: float = 1.0):
+                 *, action_dim: int, low: float = -1.0, high: float = 1.0):
         super().__init__()
         self.register_buffer("random", random)
-        self.low, self.high = low, high
+        self.action_dim, self.low, self.high = action_dim, low, high
         self.zero_keys = [k for k in layer_keys if k not in (ACTION, PROPOSED)]
         self.proposed = PROPOSED in list(layer_keys)
         self.in_keys = [reference_key]
@@ -108,7 +113,7 @@ class DirectStart(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if not self.random:
             return tensordict
-        action = _uniform_like(tensordict.get(self.in_keys[0]), self.low, self.high)
+        action = _uniform_like(tensordict.get(self.in_keys[0]), self.action_dim, self.low, self.high)
         tensordict.set(ACTION, action)
         if self.proposed:
             tensordict.set(PROPOSED, action)
@@ -127,5 +132,6 @@ def exploration_policy(start: UniformStart, noise: GaussianNoise, safety_layer: 
     modules = [start, noise] + ([safety_layer] if safety_layer is not None else [])
     if random_start == "direct":
         layer_keys = safety_layer.out_keys if safety_layer is not None else ()
-        modules.append(DirectStart(start.random, layer_keys, low=start.low, high=start.high))
+        modules.append(DirectStart(start.random, layer_keys, action_dim=start.action_dim, low=start.low,
+                                   high=start.high))
     return TensorDictSequential(*modules)

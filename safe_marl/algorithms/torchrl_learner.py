@@ -80,7 +80,7 @@ class TorchRLAgents:
         self.target_updater = SoftUpdate(self.loss, eps=s.polyak)
         self.actor_optimiser = torch.optim.Adam(list(self._params("actor")), lr=s.actor_lr)
         self.critic_optimiser = torch.optim.Adam(list(self._params(self._critic_name)), lr=s.critic_lr)
-        self.start = UniformStart(self.actor)
+        self.start = UniformStart(self.actor, spec.shape[-1])
         self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
         self.updates = 0
 

@@ -60,8 +60,12 @@ class CollectorSteps:
         infeasible = batch.get((AGENTS, "safety", "infeasible"), None)
         proposal = batch.get((AGENTS, "action_proposed"), None)
         action = batch.get((AGENTS, "action"))
+        reward, terminated, done = nxt.get((AGENTS, "reward")), nxt.get("terminated"), nxt.get("done")
+        agent_terminated, agent_done = nxt.get((AGENTS, "terminated"), None), nxt.get((AGENTS, "done"), None)
+        if agent_done is None:  # an env with root flags only (VMAS): every agent takes its env's, as StepPath does
+            agent_terminated, agent_done = (flag.unsqueeze(-2).expand(reward.shape) for flag in (terminated, done))
         return Step(batch.get((AGENTS, "observation")), batch.get((AGENTS, "state")),
                     batch.get((AGENTS, "constraint")), action if proposal is None else proposal, action,
-                    nxt.get((AGENTS, "reward")), nxt.get((AGENTS, "cost")), nxt.get((AGENTS, "observation")),
-                    nxt.get("terminated"), nxt.get("done"), nxt.get((AGENTS, "terminated")), nxt.get((AGENTS, "done")),
+                    reward, nxt.get((AGENTS, "cost")), nxt.get((AGENTS, "observation")),
+                    terminated, done, agent_terminated, agent_done,
                     None if infeasible is None else infeasible.squeeze(-1), nxt.get((AGENTS, "constraint")))
