@@ -1,6 +1,6 @@
 """Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
 
-    python scripts/reproduce.py                       # everything: ~470 full-protocol runs, then the five reports
+    python scripts/reproduce.py                       # everything: ~470 full-protocol runs, then the six reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
@@ -104,6 +104,7 @@ REPORTS = (
     Report("report.py", ("joint_two",), "joint_two", None),
     Report("scaling_report.py", ("scaling",), ".", "docs/results/scaling_notes.md"),
     Report("baselines_report.py", ("baselines_two", "baselines"), ".", "docs/results/baselines_notes.md"),
+    Report("vmas_report.py", ("vmas_navigation",), ".", "docs/results/vmas_notes.md"),
 )
 
 
