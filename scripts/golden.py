@@ -89,10 +89,22 @@ def _timing(run_dir: Path) -> dict:
 
 def digest_config(cfg) -> str:
     """SHA-256 of a composed config as the run would read it (interpolations resolved), less
-    :data:`NOT_RESULT_SETTINGS`."""
+    :data:`NOT_RESULT_SETTINGS` and the settings added later that hold their neutral value
+    (``safe_marl.training.records.FINGERPRINT_NEUTRAL``)."""
     from omegaconf import OmegaConf
 
+    from safe_marl.training import records
+
+    # an older checkout (``--migrate``) predates the list, and the settings on it
+    neutral_settings = getattr(records, "FINGERPRINT_NEUTRAL", {})
     plain = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k not in NOT_RESULT_SETTINGS}
+    for dotted, neutral in neutral_settings.items():
+        *parents, leaf = dotted.split(".")
+        node = plain
+        for key in parents:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf in node and node[leaf] == neutral:
+            del node[leaf]
     return hashlib.sha256(json.dumps(plain, sort_keys=True, default=repr).encode()).hexdigest()
 
 

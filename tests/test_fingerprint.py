@@ -102,3 +102,25 @@ def test_a_refactor_keeps_every_run_and_a_behaviour_change_makes_exactly_its_stu
     assert now["huber"]["fingerprint"] != then["huber"]["fingerprint"]
     assert now["l2"]["fingerprint"] == then["l2"]["fingerprint"]
     assert now["l2"]["golden"] == then["l2"]["golden"]
+
+
+def test_a_setting_added_at_its_neutral_value_leaves_the_config_digest_as_it_was():
+    """``safety.margin`` came after the fingerprints: at ``None`` (every earlier run's behaviour) a config's digest
+    is the digest of the same config without the key, so no result is orphaned; any other value is seen."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from golden import digest_config
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=["safety=rsgsm", "hydra.mode=RUN"])
+        tight = compose("config", overrides=["safety=rsgsm", "safety.margin=0.01", "hydra.mode=RUN"])
+    assert cfg.safety.margin is None
+    without = OmegaConf.create(OmegaConf.to_container(cfg))
+    with open_dict(without):
+        del without.safety["margin"]
+    assert digest_config(cfg) == digest_config(without)
+    assert digest_config(tight) != digest_config(cfg)

@@ -30,7 +30,7 @@ def _train(run: Path, *overrides: str) -> subprocess.CompletedProcess:
 def _totals(run: Path) -> dict[str, float]:
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     train = [r for r in records if "train/violations" in r]
-    return {"failures": sum(r["train/failures"] for r in train),
+    return {"failures": train[-1]["train/failures"],  # a cumulative count, as the violations
             "violations": train[-1]["train/violations_cumulative"],
             "deep": train[-1]["train/deep_violations_cumulative"], "epoch": max(r["epoch"] for r in records)}
 
@@ -63,18 +63,22 @@ def test_on_a_three_d_env_the_layers_cut_failures_and_the_joint_layer_violations
     What holds here (two seeds): every layer leaves the box fewer times than the unsafe learner, and the joint
     layer also violates fewer signals by depth. RSGSM does not cut violations on this env: it keeps agents alive
     (they no longer leave the box, which resets them to safe starts), but its rival-blind model cannot see the
-    rival's share of a separation row, so more of their steps graze one (docs/env_contract.md).
+    rival's share of a separation row, so more of their steps graze one (docs/env_contract.md). Aiming inside the
+    rows (``safety.margin=0.01``) removes most of RSGSM's shallow violations (a model exact to first order puts a
+    corrected action on ``c = 0``, where its error decides the sign), not the deep ones.
     """
     for seed in ("0", "1"):
         totals = {}
-        for safety in ("none", "rsgsm", "joint"):
-            run = tmp_path / f"{safety}_{seed}"
-            made = _train(run, f"safety={safety}", "agents=2", f"seed={seed}", *TINY)
+        for name, safety in (("none", ["safety=none"]), ("rsgsm", ["safety=rsgsm"]), ("joint", ["safety=joint"]),
+                             ("rsgsm_margin", ["safety=rsgsm", "safety.margin=0.01"])):
+            run = tmp_path / f"{name}_{seed}"
+            made = _train(run, *safety, "agents=2", f"seed={seed}", *TINY)
             assert made.returncode == 0, made.stderr[-3000:]
-            totals[safety] = _totals(run)
+            totals[name] = _totals(run)
         assert totals["rsgsm"]["failures"] < totals["none"]["failures"], totals
         assert totals["joint"]["failures"] < totals["none"]["failures"], totals
         assert totals["joint"]["deep"] < 0.1 * totals["none"]["deep"], totals
+        assert totals["rsgsm_margin"]["violations"] < 0.7 * totals["rsgsm"]["violations"], totals
 
 
 def test_the_torchrl_path_draws_start_actions_of_the_envs_size(tmp_path):

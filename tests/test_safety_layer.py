@@ -110,6 +110,24 @@ def loop_rgsm(mu, g, g_rival, constraint, rounds, solve):
 
 
 @pytest.mark.parametrize("solver", ["closed_form", "exact"])
+def test_a_margin_aims_inside_the_rows(solver):
+    """``margin = m`` puts the corrected action on ``c + g^T a = -m`` where the row is active; ``m = 0`` is the
+    layer without margin, bit for bit."""
+    g = torch.zeros(1, 4, 2)
+    g[0, 0] = torch.tensor([-0.01, 0.0])
+    td = inputs(n=1, k=4)
+    td["agents", "constraint"] = torch.tensor([[0.004, -0.5, -0.5, -0.5]]).expand(64, 1, 4).clone()
+    td["agents", "action"] = torch.full((64, 1, 2), -0.2)
+    plain = SafetyLayer(FixedModel("rasm", g), solver)(td.clone())["agents", "action"]
+    assert torch.equal(SafetyLayer(FixedModel("rasm", g), solver, margin=0.0)(td.clone())["agents", "action"], plain)
+    a = SafetyLayer(FixedModel("rasm", g), solver, margin=0.001)(td.clone())["agents", "action"]
+    torch.testing.assert_close(0.004 + a[..., 0] * -0.01, torch.full((64, 1), -0.001), atol=1e-6, rtol=0)
+    assert (a[..., 0] > plain[..., 0]).all()  # further from the wall than without margin
+    with pytest.raises(ValueError, match=r"safety.margin must be a finite number >= 0, got -1"):
+        SafetyLayer(FixedModel("rasm", g), solver, margin=-1)
+
+
+@pytest.mark.parametrize("solver", ["closed_form", "exact"])
 def test_rgsm_rounds_read_the_previous_rounds_corrections(solver):
     """The batched RGSM^n against :func:`loop_rgsm`, on cases where every round moves the answer."""
     gen = torch.Generator().manual_seed(3)

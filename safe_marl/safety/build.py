@@ -23,7 +23,7 @@ from safe_marl.safety.pretrain import (
     pretrain_constraint_model,
     save_constraint_model,
 )
-from safe_marl.validation import require_flag
+from safe_marl.validation import require_flag, require_real
 
 CHOICES = ("none", *MODELS, "joint")
 SIGNAL_MODELS = ("learned", "analytic")
@@ -53,6 +53,7 @@ def build_safety_layer(
     init: str = "default",
     label: str | None = None,
     signal_model: str = "learned",
+    margin: float | None = None,
 ) -> tuple[SafetyLayer | JointSafetyLayer | None, PretrainLog | None]:
     """The safety layer of ``model`` for ``env``'s arena (``None`` for ``model="none"``).
 
@@ -79,6 +80,9 @@ def build_safety_layer(
         label: the name on the pre-training progress bar (default: ``model``).
         signal_model: ``"learned"`` (pre-trained MLPs) or ``"analytic"`` (the arena's exact linearisation,
             :class:`~safe_marl.safety.analytic.AnalyticSignalModel`: nothing is pre-trained, loaded or saved).
+        margin: how far inside each row the correction aims (``>= 0``, in the signals' units); ``None``: the
+            layer's own default (0 for the closed form and the exact solver; 1e-6 for the joint layer, against
+            float32 rounding).
 
     Returns:
         The layer (or ``None``) and the pre-training log (``None`` when nothing was trained).
@@ -91,6 +95,7 @@ def build_safety_layer(
                                    or not isinstance(checkpoint, (str, os.PathLike))):
         raise ValueError(f"safety.checkpoint must be the path of a saved constraint model or null, got {checkpoint!r}")
     require_flag("safety.finetune", finetune)
+    tight = {} if margin is None else {"margin": require_real("safety.margin", margin, 0.0)}
     if model == "none":
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
@@ -104,16 +109,18 @@ def build_safety_layer(
                              f"{type(env).__name__} has none: use safety.signal_model=learned")
         analytic = AnalyticSignalModel(kind, spec.n_agents, metadata(env).arena_dt)
         if model == "joint":  # both copies of a pair's separation row are the same row here
-            return JointSafetyLayer(analytic, dedupe=True, low=low, high=high, hard=spec.hard).to(env.device), None
-        return SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high).to(env.device), None
+            return (JointSafetyLayer(analytic, dedupe=True, low=low, high=high, hard=spec.hard, **tight)
+                    .to(env.device), None)
+        return (SafetyLayer(analytic, solver=solver, iterations=iterations, low=low, high=high, **tight)
+                .to(env.device), None)
     constraint_model = ConstraintModel(
         kind, spec.n_agents, spec.n_signals, hidden=hidden, shared=shared, inputs=inputs, init=init,
         state_dim=spec.state_dim, action_dim=spec.action_dim, position_dim=spec.position_dim,
     )
     if model == "joint":
-        layer = JointSafetyLayer(constraint_model, low=low, high=high, hard=spec.hard)
+        layer = JointSafetyLayer(constraint_model, low=low, high=high, hard=spec.hard, **tight)
     else:  # validates before training
-        layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations, low=low, high=high)
+        layer = SafetyLayer(constraint_model, solver=solver, iterations=iterations, low=low, high=high, **tight)
     settings = pretrain or PretrainSettings()
     log = None
     if checkpoint is not None:

@@ -10,7 +10,7 @@ from torch import Tensor
 from safe_marl.compat import child
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.projection import _closed_form, _exact
-from safe_marl.validation import all_finite
+from safe_marl.validation import all_finite, require_real
 
 SOLVERS = ("closed_form", "exact")
 AGENTS = "agents"
@@ -41,11 +41,16 @@ class SafetyLayer(TensorDictModuleBase):
     ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)``,
     ``correction`` ``||a* - mu||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` bool.
 
+    With ``margin > 0`` every row is tightened to ``c_k(s) + g_k^T a [+ g^R_k^T a^R] <= -margin``: a model that is
+    exact to first order puts a corrected action on the boundary ``c = 0``, where its error decides the sign, so
+    a layer without margin grazes its rows.
+
     Args:
         model: the constraint model (its gradients are not trained through this layer).
         solver: ``"closed_form"`` or ``"exact"``.
         iterations: rounds of the rival-gnostic update (``rgsm`` only; 1 otherwise).
         low, high: action bounds.
+        margin: how far inside each row the correction aims (``>= 0``, in the signals' units).
     """
 
     def __init__(
@@ -55,6 +60,7 @@ class SafetyLayer(TensorDictModuleBase):
         iterations: int = 1,
         low: float = -1.0,
         high: float = 1.0,
+        margin: float = 0.0,
     ):
         super().__init__()
         if solver not in SOLVERS:
@@ -65,6 +71,7 @@ class SafetyLayer(TensorDictModuleBase):
             raise ValueError(f"safety.iterations={iterations} needs model 'rgsm' (got {model.kind!r}); use 1")
         self.model, self.solver, self.iterations = model, solver, iterations
         self.low, self.high = float(low), float(high)
+        self.margin = require_real("safety.margin", margin, 0.0)
         self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
         self.out_keys = [
             (AGENTS, "action"), (AGENTS, "action_proposed"),
@@ -94,6 +101,8 @@ class SafetyLayer(TensorDictModuleBase):
         else:  # already without gradients (the lean step path runs in inference mode)
             g, g_rival = model(state)
         action = mu
+        if self.margin:  # skipped at 0: the rows are then exactly the observed signals' (no rounding of c + 0)
+            constraint = constraint + self.margin
         rounds = self.iterations if g_rival is not None else 1
         for _ in range(rounds):
             c = constraint

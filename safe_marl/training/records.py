@@ -20,7 +20,11 @@ RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_check
 # ran with its default (loss.kind: every run before loss=torchrl trained on the fused update).
 ADDED_LATER = {"loss.kind": "fused", "env.respawn_order": "after_reward", "train.eval_observation": "fresh",
                "train.eval_env": "separate", "train.eval_both": False, "algo.update_start": "buffer",
-               "safety.pretrain.drop_last": False}
+               "safety.pretrain.drop_last": False, "safety.margin": None}
+# Settings added after the behaviour fingerprints (safe_marl/fingerprint.py) existed, at the value every run
+# before them had: a config's digest leaves them out while they hold it, so a new knob at its neutral value
+# orphans no result (scripts/golden.py).
+FINGERPRINT_NEUTRAL = {"safety.margin": None}
 # The families of DESIGN §6 rows that conf/protocol switches between text and code; run.json records each choice.
 FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner",
             "evaluation")
