@@ -41,12 +41,15 @@ class SafetyMetadata:
         arena_dt: the integration step, for the reach arena only: its kinematics ``x' = x + dt a`` and signal
             layout have exact gradients, which ``safety.signal_model=analytic`` and the pre-training's quality check
             use (:mod:`safe_marl.safety.analytic`); ``None`` for every other env.
+        random_bounds: ``(low, high)`` of the uniform random actions (the pre-training's data, the start steps),
+            where they differ from the action spec's bounds (:func:`random_action_bounds`); ``None``: the spec's.
     """
 
     hard: tuple[bool, ...] = ()
     position_dim: int | None = None
     make_env: Callable[[int, int], object] | None = None
     arena_dt: float | None = None
+    random_bounds: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,18 @@ def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
     idx = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
     keep = ~torch.eye(n_agents, dtype=torch.bool, device=device)
     return idx[keep].view(n_agents, n_agents - 1)
+
+
+def random_action_bounds(env, group: str = GROUP) -> tuple[Tensor, Tensor]:
+    """``(low, high)`` ``(A,)`` float32 on the env's device: the range of uniform random actions, the env's
+    ``safety_metadata.random_bounds`` where it publishes them (the arena: ``[-1, 1]``, its tanh actor's range,
+    also when its unclipped action spec declares ±1000), else its action spec's bounds."""
+    spec = env.full_action_spec_unbatched[group, "action"]
+    low, high = spec.space.low.reshape(-1, spec.shape[-1])[0], spec.space.high.reshape(-1, spec.shape[-1])[0]
+    chosen = metadata(env).random_bounds
+    if chosen is not None:
+        low, high = torch.full_like(low, chosen[0]), torch.full_like(high, chosen[1])
+    return low.to(env.device, torch.float32), high.to(env.device, torch.float32)
 
 
 def metadata(env) -> SafetyMetadata:

@@ -3,7 +3,7 @@ plain tensors.
 
 Per iteration the batch of ``B`` envs takes one step:
 
-    mu = actor(o)  or  U(-1, 1)              (the thesis's start steps)
+    mu = actor(o)  or  U(low, high)          (the thesis's start steps; [-1, 1] on the arena)
     a~ = clip(mu + sigma * eps, low, high)    (exploration; off in evaluation)
     a  = layer.correct(a~, state, c)          (when there is a safety layer)
     env._step(a); env._reset(done) where an episode ended
@@ -35,6 +35,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from safe_marl.compat import unchecked_tensordict
+from safe_marl.contract import random_action_bounds
 from safe_marl.exploration import gaussian_exploration, uniform_actions
 
 AGENTS = "agents"
@@ -130,7 +131,9 @@ class StepPath:
         self._env_step = _own_method(env, "step_tensors") or self._step_through_tensordict
         self._env_reset_rows = _own_method(env, "reset_rows") or self._reset_through_tensordict
         # 0-dim constants: a Python number in an op is wrapped into a new tensor on every call
-        self._two, self._minus_one = (torch.tensor(v, device=env.device) for v in (2.0, -1.0))
+        # the random actions' range (A,): the env's published one, else its action spec's bounds
+        random_low, random_high = random_action_bounds(env)
+        self._random_low, self._random_span = random_low, random_high - random_low
         self._noise, self._noise_of = torch.tensor(self.noise_std, device=env.device), self.noise_std
         self.observation = self.state = self.constraint = None
         self._t = torch.zeros(B, dtype=torch.long, device=env.device)
@@ -198,8 +201,8 @@ class StepPath:
 
     def _step(self, random: bool, explore: bool) -> Step:
         obs = self.observation
-        if random:  # U(-1, 1), as UniformStart draws it
-            mu = uniform_actions(self._shape, self._minus_one, self._two, obs.device)
+        if random:  # U(low, high) (contract.random_action_bounds), as UniformStart draws it
+            mu = uniform_actions(self._shape, self._random_low, self._random_span, obs.device)
         else:
             mu = self.act(obs)
         direct = random and self.direct_start

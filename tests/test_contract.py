@@ -143,3 +143,26 @@ def test_arena_only_parts_say_what_another_env_lacks(capsys):
                        pretrain=PretrainSettings(epochs=1, steps_per_epoch=100, eval_steps=50, quality_steps=50))
     assert "the gradient-quality check needs the reach arena's exact signal gradients, which ToyReach does not" \
         in capsys.readouterr().err
+
+
+def test_random_actions_come_from_the_action_specs_bounds_or_what_the_env_publishes():
+    """Pre-training's data and the start steps draw uniformly in the spec's bounds (an env bounded in ±0.4), and
+    in the arena's published [-1, 1] where its unclipped spec declares ±1000."""
+    from safe_marl.contract import random_action_bounds
+    from safe_marl.envs import ReachEnv
+    from safe_marl.safety import collect_transitions
+    from safe_marl.stepping import StepPath
+
+    narrow = ToyReach(n_agents=2, action_dim=3, num_envs=16, action_bound=0.4)
+    low, high = random_action_bounds(narrow)
+    assert low.tolist() == pytest.approx([-0.4] * 3) and high.tolist() == pytest.approx([0.4] * 3)
+    torch.manual_seed(0)
+    drawn = collect_transitions(narrow, 800)["action"]
+    assert drawn.abs().max() <= 0.4 and drawn.abs().max() > 0.38 and drawn.shape[-1] == 3
+    path = StepPath(narrow, lambda obs: obs)
+    path.reset()
+    assert path.step(random=True).proposal.abs().max() <= 0.4
+    arena = ReachEnv(n_agents=2, num_envs=8, clip_actions=False)
+    assert arena.full_action_spec["agents", "action"].space.high.max() == 1000
+    assert [t.tolist() for t in random_action_bounds(arena)] == [[-1.0, -1.0], [1.0, 1.0]]
+    assert collect_transitions(arena, 400)["action"].abs().max() <= 1.0

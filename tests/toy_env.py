@@ -1,7 +1,7 @@
 """A small TorchRL multi-agent env that is not the arena: N point masses in ``[0, 1]^A`` reach a target.
 
 It meets the safe env contract (``safe_marl.contract``) with its own sizes: state ``(x, v)`` ``S = 2A``, action
-a velocity ``A`` (any ``A >= 1``, bounded ``[-1, 1]``), signals ``K = 2A + (N - 1)``: the box rows
+a velocity ``A`` (any ``A >= 1``, bounded ``[-action_bound, action_bound]``, default 1), signals ``K = 2A + (N - 1)``: the box rows
 ``margin - x_d`` and ``x_d - (1 - margin)`` per dim, then ``sep - |x_i - x_r|`` per rival (Euclidean). Cost: the
 signals violated. An agent that leaves ``[0, 1]^A`` ends the episode. The keyword ``breaks`` removes or bends
 one part of the contract, for the checker's tests.
@@ -27,13 +27,14 @@ class ToyReach(EnvBase):
 
     def __init__(self, n_agents: int = 2, action_dim: int = 3, num_envs: int = 4, dt: float = 0.05,
                  sep: float = 0.15, margin: float = 0.05, max_steps: int = 40, seed: int | None = 0,
-                 device: str = "cpu", breaks: str | None = None):
+                 device: str = "cpu", breaks: str | None = None, action_bound: float = 1.0):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.n_agents, self.action_dim, self.num_envs = n_agents, action_dim, num_envs
         self.dt, self.sep, self.margin, self.max_steps, self.breaks = dt, sep, margin, max_steps, breaks
         self.n_signals = 2 * action_dim + n_agents - 1
-        self._init = dict(n_agents=n_agents, action_dim=action_dim, dt=dt, sep=sep, margin=margin,
-                          max_steps=max_steps, device=device)
+        self.action_bound = action_bound
+        self._init = dict(action_bound=action_bound, n_agents=n_agents, action_dim=action_dim, dt=dt, sep=sep,
+                          margin=margin, max_steps=max_steps, device=device)
         self.rivals = rival_index(n_agents)
         self._rng = torch.Generator().manual_seed(0 if seed is None else seed)
         B, N, A, K = num_envs, n_agents, action_dim, self.n_signals
@@ -41,7 +42,7 @@ class ToyReach(EnvBase):
         observation = {"observation": Unbounded((B, N, 2 * A + A)), "state": Unbounded((B, N, 2 * A)),
                        "constraint": Unbounded((B, N, K))}
         reward = {"reward": Unbounded((B, N, 1)), "cost": Unbounded((B, N, 1))}
-        action = Bounded(-1.0, 1.0, (B, N, A))
+        action = Bounded(-action_bound, action_bound, (B, N, A))
         if breaks == "missing_state":
             del observation["state"]
         if breaks == "missing_constraint":
@@ -113,7 +114,7 @@ class ToyReach(EnvBase):
 
     def _step(self, tensordict):
         B, N = self.num_envs, self.n_agents
-        a = tensordict["agents", "action"].clamp(-1.0, 1.0)
+        a = tensordict["agents", "action"].clamp(-self.action_bound, self.action_bound)
         self._v, self._x = a, self._x + self.dt * a
         self._t = self._t + 1
         obs = self._observe()

@@ -14,6 +14,7 @@ from safe_marl.algorithms import backprop
 from safe_marl.algorithms.adam import adam_step, load_own_state
 from safe_marl.algorithms.lagrangian import PIDMultiplier
 from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
+from safe_marl.contract import random_action_bounds
 from safe_marl.algorithms.nets import Actor, Critic, actor_forward, from_agent_major, to_agent_major
 from safe_marl.algorithms.settings import DDPGSettings
 from safe_marl.algorithms.update import DISTANCES, critic_inputs, own_action_inputs, polyak_update, td_target
@@ -81,7 +82,7 @@ class DDPGAgents:
         self.actor_optimiser = torch.optim.Adam([self._online[0]], lr=s.actor_lr, fused=True)
         self.critic_optimiser = torch.optim.Adam([self._online[1]], lr=s.critic_lr, fused=True)
         spec = env.full_action_spec_unbatched[ACTION]
-        self.start = UniformStart(self.actor, spec.shape[-1])
+        self.start = UniformStart(self.actor, spec.shape[-1], *random_action_bounds(env))
         self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
 
     @property

@@ -32,7 +32,7 @@ class KeyModule(TensorDictModuleBase):
         return tensordict.set(self.out_keys[0], self.module(*(tensordict.get(k) for k in self.in_keys)))
 
 
-def _uniform_like(reference: Tensor, action_dim: int, low: float, high: float) -> Tensor:
+def _uniform_like(reference: Tensor, action_dim: int, low: float | Tensor, high: float | Tensor) -> Tensor:
     """Uniform actions in ``[low, high]``, ``(*batch, N, A)`` for a reference ``(*batch, N, f)``."""
     return uniform_actions((*reference.shape[:-1], action_dim), low, high - low, reference.device)
 
@@ -68,10 +68,12 @@ class UniformStart(TensorDictModuleBase):
 
     Args:
         actor: the actor module; action_dim: ``A``, each agent's action size (the env's action spec);
-        low, high: the range of the random actions (the tanh actor's, ``[-1, 1]``).
+        low, high: the range of the random actions, scalars or ``(A,)``
+            (:func:`~safe_marl.contract.random_action_bounds`; the arena's: the tanh actor's, ``[-1, 1]``).
     """
 
-    def __init__(self, actor: TensorDictModuleBase, action_dim: int, low: float = -1.0, high: float = 1.0):
+    def __init__(self, actor: TensorDictModuleBase, action_dim: int, low: float | Tensor = -1.0,
+                 high: float | Tensor = 1.0):
         super().__init__()
         self.actor, self.action_dim, self.low, self.high = actor, action_dim, low, high
         self.in_keys, self.out_keys = list(actor.in_keys), list(actor.out_keys)
@@ -101,7 +103,7 @@ class DirectStart(TensorDictModuleBase):
     """
 
     def __init__(self, random: Tensor, layer_keys: Sequence = (), reference_key=(AGENTS, "observation"),
-                 *, action_dim: int, low: float = -1.0, high: float = 1.0):
+                 *, action_dim: int, low: float | Tensor = -1.0, high: float | Tensor = 1.0):
         super().__init__()
         self.register_buffer("random", random)
         self.action_dim, self.low, self.high = action_dim, low, high

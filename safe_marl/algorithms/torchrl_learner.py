@@ -29,6 +29,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, TD3Loss, ValueEstimators
 
 from safe_marl.algorithms.adam import load_own_state
 from safe_marl.algorithms.modules import ACTION, AGENTS, GaussianNoise, KeyModule, UniformStart, exploration_policy
+from safe_marl.contract import random_action_bounds
 from safe_marl.algorithms.nets import Actor, Critic
 from safe_marl.algorithms.settings import DDPGSettings, TD3Settings
 
@@ -80,7 +81,7 @@ class TorchRLAgents:
         self.target_updater = SoftUpdate(self.loss, eps=s.polyak)
         self.actor_optimiser = torch.optim.Adam(list(self._params("actor")), lr=s.actor_lr)
         self.critic_optimiser = torch.optim.Adam(list(self._params(self._critic_name)), lr=s.critic_lr)
-        self.start = UniformStart(self.actor, spec.shape[-1])
+        self.start = UniformStart(self.actor, spec.shape[-1], *random_action_bounds(env))
         self.noise = GaussianNoise(s.noise_std, spec.space.low.to(env.device), spec.space.high.to(env.device))
         self.updates = 0
 

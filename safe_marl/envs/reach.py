@@ -172,10 +172,12 @@ class ReachEnv(FastStepMixin, EnvBase):
     @property
     def safety_metadata(self) -> SafetyMetadata:
         """What the safety layers read beyond the specs (:mod:`safe_marl.contract`): the four safe-box rows of
-        each agent are hard, the separation rows are not; the first two state dims are the position."""
+        each agent are hard, the separation rows are not; the first two state dims are the position; random
+        actions are uniform in ``[-1, 1]`` (the thesis's, the tanh actor's range; an unclipped arena's action
+        spec declares ±1000)."""
         return SafetyMetadata(hard=(True,) * 4 + (False,) * (self.params.n_signals - 4), position_dim=2,
                               make_env=functools.partial(_data_env, dataclasses.asdict(self.params)),
-                              arena_dt=self.params.dt)
+                              arena_dt=self.params.dt, random_bounds=(-1.0, 1.0))
 
     @property
     def step_count(self) -> Tensor:

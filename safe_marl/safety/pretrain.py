@@ -14,7 +14,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import RandomPolicy
 
-from safe_marl.contract import metadata
+from safe_marl.contract import metadata, random_action_bounds
 from safe_marl.diskio import atomic_file
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
@@ -141,9 +141,10 @@ class PretrainLog:
 def collect_transitions(env: EnvBase, steps: int, exposure: Exposure | None = None) -> TensorDict:
     """``steps`` uniform-random transitions of ``env``, from a reset, on the lean step path.
 
-    The actions are uniform in ``[-1, 1]`` whatever the env accepts (with ``clip_actions=false`` the action spec
-    is unbounded, and sampling it would draw normals instead of the thesis's uniform random actions), drawn from
-    torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs reset as a collector resets them.
+    The actions are uniform in the env's random-action range (:func:`~safe_marl.contract.random_action_bounds`:
+    the action spec's bounds, or what the env publishes; the arena's is ``[-1, 1]``, also where its unclipped
+    spec declares ±1000), drawn from torch's global RNG as TorchRL's ``RandomPolicy`` draws them; finished envs
+    reset as a collector resets them.
     The data equal those of :func:`collector_transitions`, TorchRL's collector with that policy
     (``tests/test_safety_model.py`` holds the two equal), at about a quarter of its per-step cost
     (``python scripts/bench_train.py --step-path``; the code protocol's pre-training steps 300 times per epoch:
@@ -174,26 +175,35 @@ def collect_transitions(env: EnvBase, steps: int, exposure: Exposure | None = No
         exposure.add(torch.stack(costs), torch.stack(terminated))
     # stacked outside inference mode: plain tensors, which the pre-training's autograd may save
     data = {name: torch.stack(values, dim=1).flatten(0, 1) for name, values in columns.items()}
-    data["action"] = data["action"].clamp(-1.0, 1.0)
+    data["action"] = data["action"].clamp(*_spec_bounds(env))
     return TensorDict(data, batch_size=data["state"].shape[:1])
 
 
+def _spec_bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """The action spec's bounds ``(A,)``: what the env executes (and clips to)."""
+    space = env.full_action_spec_unbatched[ACTION].space
+    a = env.full_action_spec[ACTION].shape[-1]
+    return space.low.reshape(-1, a)[0].to(env.device), space.high.reshape(-1, a)[0].to(env.device)
+
+
 def collector_transitions(env: EnvBase, steps: int) -> TensorDict:
-    """:func:`collect_transitions` through TorchRL's ``Collector`` under a ``RandomPolicy`` uniform in ``[-1, 1]``.
+    """:func:`collect_transitions` through TorchRL's ``Collector`` under a ``RandomPolicy`` uniform in the env's
+    random-action range.
 
     The reference the lean collection is held to (the same data and random streams, tested) and the baseline of
     its benchmark; the same return value.
     """
     frames = -(-steps // env.num_envs) * env.num_envs  # the collector needs a multiple of the env batch
     shape = env.full_action_spec[ACTION].shape
-    uniform = Composite(agents=Composite(action=Bounded(-1.0, 1.0, shape, device=env.device), shape=shape[:-1]),
-                        shape=env.batch_size)
+    low, high = random_action_bounds(env)
+    uniform = Composite(agents=Composite(action=Bounded(low.expand(shape), high.expand(shape), shape,
+                                                        device=env.device), shape=shape[:-1]), shape=env.batch_size)
     collector = Collector(env, RandomPolicy(uniform), frames_per_batch=frames, total_frames=frames,
                           auto_register_policy_transforms=False)
     batch = next(iter(collector)).reshape(-1)
     collector.shutdown(close_env=False)
     return TensorDict({"state": batch["agents", "state"], "constraint": batch["agents", "constraint"],
-                       "action": batch["agents", "action"].clamp(-1.0, 1.0),
+                       "action": batch["agents", "action"].clamp(*_spec_bounds(env)),
                        "next_constraint": batch["next", "agents", "constraint"],
                        "next_state": batch["next", "agents", "state"]}, batch_size=batch.shape)
 
