@@ -301,3 +301,29 @@ def test_every_safety_config_builds_with_the_analytic_signal_model(option, tmp_p
     feasible = ~out["agents", "safety", "infeasible"].squeeze(-1)
     if layer.solver in ("exact", "joint") and option not in ("rasm", "rsgsm", "rsgsm_exact", "dalal"):
         assert (predicted[feasible] <= 1e-5).all()  # the rows it solved for hold under the exact model
+
+
+@pytest.mark.parametrize("layer_kind", ["closed_form", "exact", "joint"])
+def test_per_dim_action_bounds(layer_kind):
+    """Bounds that differ per dim (here x in [-0.2, 0.2], y in [-1, 1]): far from every row the layers return the
+    proposal clipped dim by dim, and build_safety_layer takes them from an env's action spec."""
+    from safe_marl.safety import JointSafetyLayer
+    from toy_env import ToyReach
+
+    low, high = torch.tensor([-0.2, -1.0]), torch.tensor([0.2, 1.0])
+    td = inputs(n=2, k=6)
+    td["agents", "constraint"] = -torch.ones(64, 2, 6)
+    mu = td["agents", "action"].clone()
+    if layer_kind == "joint":
+        layer = JointSafetyLayer(ConstraintModel("rgsm", 2, 6), low=low, high=high)
+    else:
+        layer = SafetyLayer(ConstraintModel("rsgsm", 2, 6), layer_kind, low=low, high=high)
+    torch.testing.assert_close(layer(td)["agents", "action"], torch.maximum(torch.minimum(mu, high), low))
+    env = ToyReach(n_agents=2, action_dim=2, num_envs=4, action_bound=(0.2, 1.0))
+    built, _ = build_safety_layer(env, model="joint" if layer_kind == "joint" else "rsgsm",
+                                  solver="closed_form" if layer_kind == "joint" else layer_kind, pretrain=TINY,
+                                  progress=False)
+    reset = env.reset()
+    proposal = torch.tensor([0.9, -0.9]).expand(4, 2, 2).clone()
+    action, _, _ = built.correct(proposal, reset["agents", "state"], reset["agents", "constraint"])
+    assert (action[..., 0].abs() <= 0.2 + 1e-6).all() and (action[..., 1].abs() <= 1 + 1e-6).all()

@@ -27,12 +27,13 @@ class ToyReach(EnvBase):
 
     def __init__(self, n_agents: int = 2, action_dim: int = 3, num_envs: int = 4, dt: float = 0.05,
                  sep: float = 0.15, margin: float = 0.05, max_steps: int = 40, seed: int | None = 0,
-                 device: str = "cpu", breaks: str | None = None, action_bound: float = 1.0):
+                 device: str = "cpu", breaks: str | None = None, action_bound: float | tuple[float, ...] = 1.0):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.n_agents, self.action_dim, self.num_envs = n_agents, action_dim, num_envs
         self.dt, self.sep, self.margin, self.max_steps, self.breaks = dt, sep, margin, max_steps, breaks
         self.n_signals = 2 * action_dim + n_agents - 1
-        self.action_bound = action_bound
+        # one bound for every dim, or one per dim
+        self.action_bound = torch.as_tensor(action_bound, dtype=torch.float32).expand(action_dim).clone()
         self._init = dict(action_bound=action_bound, n_agents=n_agents, action_dim=action_dim, dt=dt, sep=sep,
                           margin=margin, max_steps=max_steps, device=device)
         self.rivals = rival_index(n_agents)
@@ -42,7 +43,7 @@ class ToyReach(EnvBase):
         observation = {"observation": Unbounded((B, N, 2 * A + A)), "state": Unbounded((B, N, 2 * A)),
                        "constraint": Unbounded((B, N, K))}
         reward = {"reward": Unbounded((B, N, 1)), "cost": Unbounded((B, N, 1))}
-        action = Bounded(-action_bound, action_bound, (B, N, A))
+        action = Bounded(-self.action_bound.expand(B, N, A), self.action_bound.expand(B, N, A), (B, N, A))
         if breaks == "missing_state":
             del observation["state"]
         if breaks == "missing_constraint":
@@ -114,7 +115,7 @@ class ToyReach(EnvBase):
 
     def _step(self, tensordict):
         B, N = self.num_envs, self.n_agents
-        a = tensordict["agents", "action"].clamp(-self.action_bound, self.action_bound)
+        a = torch.maximum(torch.minimum(tensordict["agents", "action"], self.action_bound), -self.action_bound)
         self._v, self._x = a, self._x + self.dt * a
         self._t = self._t + 1
         obs = self._observe()

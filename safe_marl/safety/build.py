@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from torch import Tensor
 from torchrl.envs import EnvBase
 
 from safe_marl.contract import SafeEnvSpec, check_safe_env, metadata, require_action_dim
@@ -29,12 +30,9 @@ CHOICES = ("none", *MODELS, "joint")
 SIGNAL_MODELS = ("learned", "analytic")
 
 
-def uniform_bounds(spec: SafeEnvSpec) -> tuple[float, float]:
-    """The one ``(low, high)`` of every action dim, which the layers take; per-dim bounds are refused in one line."""
-    if spec.scalar_bounds is None:
-        raise ValueError(f"the safety layers take one (low, high) for every action dim; this env's action spec "
-                         f"declares low {list(spec.low)}, high {list(spec.high)}")
-    return spec.scalar_bounds
+def layer_bounds(spec: SafeEnvSpec) -> tuple[float, float] | tuple[Tensor, Tensor]:
+    """The action spec's bounds as the layers take them: two floats where every dim shares them, else ``(A,)``."""
+    return spec.scalar_bounds or spec.bounds()
 
 
 def build_safety_layer(
@@ -100,7 +98,7 @@ def build_safety_layer(
         return None, None
     kind = "rgsm" if model == "joint" else model  # the joint layer reads g and g^R: rgsm's terms
     spec = check_safe_env(env)
-    low, high = uniform_bounds(spec)  # the action spec's bounds: what the layers project onto
+    low, high = layer_bounds(spec)  # the action spec's bounds: what the layers project onto
     if solver == "exact" and model != "joint":  # its active-set enumeration is written for the plane
         require_action_dim(spec, (2,), "safety.solver='exact'")
     if signal_model == "analytic":

@@ -12,6 +12,7 @@ from safe_marl.contract import rival_index
 from safe_marl.safety.analytic import AnalyticSignalModel
 from safe_marl.safety.joint import HARD_WEIGHT, SOFT_WEIGHT, joint_projection_batch_last
 from safe_marl.safety.layer import SafetyLayer, check_inputs
+from safe_marl.safety.tensors import action_bounds
 
 AGENTS = "agents"
 N_BOX = 4  # the first four signals of every agent are its safe-box rows
@@ -40,7 +41,7 @@ class JointSafetyLayer(TensorDictModuleBase):
     Args:
         model: a signal model whose forward returns ``g`` ``(*B, N, K, 2)`` and ``g^R`` ``(*B, N, K, 2 (N - 1))``
             (``None`` only for one agent).
-        low, high: action bounds.
+        low, high: action bounds: floats (every dim), or ``(A,)`` per dim.
         hard: ``(K,)`` flags of the rows kept first (the env's ``safety_metadata.hard``: the arena's four
             safe-box rows); default: none.
         dedupe: keep one copy of each pair's separation rows (use only when both copies are equal).
@@ -67,7 +68,13 @@ class JointSafetyLayer(TensorDictModuleBase):
         n = model.n_agents
         if n > 1 and not model.uses_rival_actions:
             raise ValueError(f"the joint layer needs a rival-gnostic model (kind 'rgsm'), got {model.kind!r}")
-        self.model, self.low, self.high = model, float(low), float(high)
+        self.model = model
+        low, high = action_bounds(low, high)
+        if isinstance(low, Tensor):  # per-dim (A,): the solver's batch-last rows (N A, 1), agent-major
+            self.register_buffer("low", low.double().repeat(n).view(-1, 1), persistent=False)
+            self.register_buffer("high", high.double().repeat(n).view(-1, 1), persistent=False)
+        else:
+            self.low, self.high = low, high
         self.hard_weight, self.soft_weight, self.margin = float(hard_weight), float(soft_weight), float(margin)
         if not self.margin >= 0:
             raise ValueError(f"margin must be >= 0, got {margin!r}")

@@ -10,6 +10,7 @@ from torch import Tensor
 from safe_marl.compat import child
 from safe_marl.safety.model import ConstraintModel
 from safe_marl.safety.projection import _closed_form, _exact
+from safe_marl.safety.tensors import action_bounds
 from safe_marl.validation import all_finite, require_real
 
 SOLVERS = ("closed_form", "exact")
@@ -49,7 +50,7 @@ class SafetyLayer(TensorDictModuleBase):
         model: the constraint model (its gradients are not trained through this layer).
         solver: ``"closed_form"`` or ``"exact"``.
         iterations: rounds of the rival-gnostic update (``rgsm`` only; 1 otherwise).
-        low, high: action bounds.
+        low, high: action bounds: floats (every dim), or ``(A,)`` per dim.
         margin: how far inside each row the correction aims (``>= 0``, in the signals' units).
     """
 
@@ -70,7 +71,15 @@ class SafetyLayer(TensorDictModuleBase):
         if model.kind != "rgsm" and iterations != 1:
             raise ValueError(f"safety.iterations={iterations} needs model 'rgsm' (got {model.kind!r}); use 1")
         self.model, self.solver, self.iterations = model, solver, iterations
-        self.low, self.high = float(low), float(high)
+        low, high = action_bounds(low, high)
+        if isinstance(low, Tensor):  # per-dim bounds (A,): buffers, so that .to(device) moves them
+            dims = getattr(model, "action_dim", low.numel())
+            if low.numel() != dims:
+                raise ValueError(f"per-dim action bounds of {low.numel()} dims for a model of {dims}-D actions")
+            self.register_buffer("low", low, persistent=False)
+            self.register_buffer("high", high, persistent=False)
+        else:
+            self.low, self.high = low, high
         self.margin = require_real("safety.margin", margin, 0.0)
         self.in_keys = [(AGENTS, "action"), (AGENTS, "state"), (AGENTS, "constraint")]
         self.out_keys = [

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import torch
@@ -28,3 +29,21 @@ def scalar_like(value: float, like: Tensor) -> Tensor | float:
 def _scalar_tensor(value: float, dtype: torch.dtype, device: torch.device) -> Tensor:
     with torch.inference_mode(False):  # a plain tensor, usable in and out of inference mode
         return torch.tensor(value, dtype=dtype, device=device)
+
+
+def action_bounds(low: float | Sequence[float] | Tensor, high: float | Sequence[float] | Tensor
+                  ) -> tuple[float, float] | tuple[Tensor, Tensor]:
+    """A layer's action bounds: two floats where every dim shares them (the solvers' fast path, bitwise what a
+    float bound gave before per-dim bounds), else two ``(A,)`` float32 tensors.
+
+    Raises:
+        ValueError: non-finite bounds, bounds of different sizes, or ``low > high``.
+    """
+    lo, hi = (torch.as_tensor(b, dtype=torch.float32).reshape(-1) for b in (low, high))
+    if lo.shape != hi.shape or not bool(torch.isfinite(lo).all() & torch.isfinite(hi).all()):
+        raise ValueError(f"action bounds must be finite and of one size, got low {lo.tolist()}, high {hi.tolist()}")
+    if bool((lo > hi).any()):
+        raise ValueError(f"action bounds have low > high: {lo.tolist()} vs {hi.tolist()}")
+    if bool((lo == lo[0]).all() & (hi == hi[0]).all()):
+        return float(lo[0]), float(hi[0])
+    return lo, hi
