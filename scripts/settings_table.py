@@ -1,12 +1,14 @@
-"""The README's tables of settings, generated from their one home: the library's defaults and docstrings.
+"""The configuration reference's tables, generated from their one home: the library's defaults and docstrings.
 
-    python scripts/settings_table.py            # rewrite the tables in README.md (between the settings markers)
-    python scripts/settings_table.py --check    # exit 1 if README.md differs from what this writes
+    python scripts/settings_table.py            # rewrite the tables in docs/reference/configuration.md
+    python scripts/settings_table.py --check    # exit 1 if that page differs from what this writes
 
-One table per schema of :mod:`safe_marl.structured_configs` (``algo``, ``train``, ``safety``, ``safety.pretrain``,
-``env``): each setting, its library default (and the value conf/ gives it where that differs, as
-``num_envs: 1``, training 20), and the first sentence of its entry in the class's or function's ``Args:``.
-``tests/test_defaults_home.py`` holds README.md to this output.
+The page gets, between its settings markers: the config groups (``conf/<group>/*.yaml``: the folder is the
+registry) with their default choice; the top-level settings of ``conf/config.yaml`` with its comments; and one
+table per schema of :mod:`safe_marl.structured_configs` (``algo``, ``train``, ``safety``, ``safety.pretrain``,
+``env``): each setting, its library default (and the value conf/ gives it where that differs, as ``num_envs: 1``,
+training 20), and the first sentence of its entry in the class's or function's ``Args:``.
+``tests/test_defaults_home.py`` holds the page to this output and fails when a setting is missing from it.
 """
 
 import argparse
@@ -22,7 +24,8 @@ from omegaconf import OmegaConf
 from safe_marl.structured_configs import REQUIRED, SCHEMAS, config_default, library_defaults, register_configs
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+PAGE = ROOT / "docs" / "reference" / "configuration.md"
+CONF = ROOT / "conf"
 BEGIN, END = "<!-- settings-table: begin (python scripts/settings_table.py) -->", "<!-- settings-table: end -->"
 # The composition the "in training" values come from: a safety layer, so that safety.* holds every setting.
 COMMAND = ["safety=rsgsm"]
@@ -80,16 +83,66 @@ def _parent(schema):
                  and issubclass(schema.source, other.source)), None)
 
 
-def _composed(overrides: list[str]) -> dict:
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        return OmegaConf.to_container(compose(config_name="config", overrides=overrides), resolve=False)
+def _composed(overrides: list[str], hydra: bool = False) -> dict:
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides, return_hydra_config=hydra)
+        return OmegaConf.to_container(cfg, resolve=False)
+
+
+# Groups a user never picks: the library's schemas (structured configs the presets start from).
+INTERNAL_GROUPS = ("schema",)
+
+
+def groups_table() -> str:
+    """One row per config group under conf/: its options (the files) and the choice the default command makes."""
+    choices = _composed([], hydra=True)["hydra"]["runtime"]["choices"]
+    groups = sorted({p.parent.relative_to(CONF).as_posix() for p in CONF.rglob("*.yaml") if p.parent != CONF})
+    rows = ["| group | options | default |", "|---|---|---|"]
+    for group in groups:
+        if group.split("/")[0] in INTERNAL_GROUPS:
+            continue
+        options = ", ".join(sorted(p.stem for p in (CONF / group).glob("*.yaml")))
+        default = f"`{choices[group]}`" if choices.get(group) else f"none: add one with `+{group}=NAME`"
+        rows.append(f"| `{group}=` | {options} | {default} |")
+    return "\n".join(rows)
+
+
+def top_level_comments() -> dict[str, str]:
+    """``{key: its comment}`` of conf/config.yaml's top-level settings (a comment may go on over the next lines)."""
+    comments, key = {}, None
+    for line in (CONF / "config.yaml").read_text().splitlines():
+        setting = re.match(r"^(\w+):[^#]*#\s?(.*)$", line)
+        if setting and setting.group(1) not in ("defaults", "hydra"):
+            key = setting.group(1)
+            comments[key] = setting.group(2).strip()
+        elif key and re.match(r"^\s+#", line):
+            comments[key] += " " + line.split("#", 1)[1].strip()
+        else:
+            key = None
+    return comments
+
+
+def top_level_table() -> str:
+    """The top-level settings (``agents``, ``seed``, ...), their defaults and conf/config.yaml's comment on each."""
+    composed, comments = _composed([]), top_level_comments()
+    rows = ["| setting | default | |", "|---|---|---|"]
+    for key, value in composed.items():
+        if isinstance(value, dict):
+            continue
+        if key not in comments:
+            raise ValueError(f"conf/config.yaml has no comment on the top-level setting {key!r}")
+        text = comments[key].replace("|", "\\|")
+        rows.append(f"| `{key}` | `{'null' if value is None else literal(value)}` | {text} |")
+    return "\n".join(rows)
 
 
 def tables() -> str:
-    """The Markdown of every schema's table (a subclass's lists only the settings it adds)."""
+    """The Markdown of the groups, the top-level settings and every schema's table (a subclass's lists only the
+    settings it adds)."""
     register_configs()
     base = _composed(COMMAND)
-    parts = []
+    parts = ["Config groups (`group=option` on the command line; `conf/<group>/<option>.yaml`):\n\n" + groups_table(),
+             "Top-level settings (`conf/config.yaml`):\n\n" + top_level_table()]
     for schema in sorted(SCHEMAS, key=lambda s: (s.at, _parent(s) is not None)):
         parent = _parent(schema)
         docs = {}
@@ -122,25 +175,25 @@ def _source_name(schema) -> str:
     return " and ".join(names)
 
 
-def readme_with_tables(text: str) -> str:
-    """``text`` (README.md) with the block between the markers replaced by :func:`tables`."""
+def page_with_tables(text: str) -> str:
+    """``text`` (the configuration page) with the block between the markers replaced by :func:`tables`."""
     start, end = text.index(BEGIN) + len(BEGIN), text.index(END)
     return text[:start] + "\n" + tables() + "\n" + text[end:]
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--check", action="store_true", help="exit 1 if README.md is not up to date")
+    parser.add_argument("--check", action="store_true", help=f"exit 1 if {PAGE.relative_to(ROOT)} is not up to date")
     args = parser.parse_args()
-    text = README.read_text()
-    new = readme_with_tables(text)
+    text = PAGE.read_text()
+    new = page_with_tables(text)
     if args.check:
         if new != text:
-            print("README.md's settings tables differ from the library: run python scripts/settings_table.py",
-                  file=sys.stderr)
+            print(f"{PAGE.relative_to(ROOT)}'s settings tables differ from the library: run python "
+                  "scripts/settings_table.py", file=sys.stderr)
             return 1
         return 0
-    README.write_text(new)
+    PAGE.write_text(new)
     return 0
 
 

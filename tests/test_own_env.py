@@ -63,7 +63,7 @@ def test_on_a_three_d_env_the_layers_cut_failures_and_the_joint_layer_violations
     What holds here (two seeds): every layer leaves the box fewer times than the unsafe learner, and the joint
     layer also violates fewer signals by depth. RSGSM does not cut violations on this env: it keeps agents alive
     (they no longer leave the box, which resets them to safe starts), but its rival-blind model cannot see the
-    rival's share of a separation row, so more of their steps graze one (docs/env_contract.md). Aiming inside the
+    rival's share of a separation row, so more of their steps graze one (docs/howto/own_env.md). Aiming inside the
     rows (``safety.margin=0.01``) removes most of RSGSM's shallow violations (a model exact to first order puts a
     corrected action on ``c = 0``, where its error decides the sign), not the deep ones.
     """

@@ -1,8 +1,9 @@
-"""Every code block of README.md and of the docs pages (:data:`PAGES`) runs as written (with tiny protocol
-overrides), so the docs cannot drift.
+"""Every code block of README.md and of every docs page (:data:`PAGES`: ``docs/**/*.md`` but the generated results
+pages) runs as written (with tiny protocol overrides), so the docs cannot drift.
 
-Convention (documented in the README): a block preceded by ``<!-- skip-test: reason -->`` is not run (installs,
-the test suite itself); one preceded by ``<!-- slow-test -->`` runs under ``-m slow``. ``python`` blocks are
+Convention (documented in the README and docs/getting_started.md): a block preceded by
+``<!-- skip-test: reason -->`` is not run (installs, the test suite itself); one preceded by ``<!-- slow-test -->``
+runs under ``-m slow``. ``python`` blocks are
 executed; ``bash`` blocks run each command line, ``python scripts/X.py`` with :data:`TINY` appended and
 ``<placeholder>`` path parts replaced by the newest run folder there, in one scratch directory per block.
 """
@@ -18,7 +19,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
-PAGES = (README, *(ROOT / "docs" / page for page in ("env_contract.md", "safety_transform.md", "torchrl_example.md", "vmas.md")))
+DOCS = ROOT / "docs"
+# Written by scripts (report.py, baselines_report.py, ...) from run folders: their one code block is the
+# regenerate command of a full reproduction (tests/test_docs.py checks that they hold nothing else).
+GENERATED = DOCS / "results"
+PAGES = (README, *sorted(p for p in DOCS.rglob("*.md") if GENERATED not in p.parents))
 
 # Appended to each script's command line: the same commands, a tiny protocol.
 _TRAIN = ["train.epochs=1", "train.steps_per_epoch=40", "train.eval_steps=50", "train.eval_envs=2",
@@ -60,7 +65,7 @@ DOC_BLOCKS = [b for page in PAGES[1:] for b in blocks(page.read_text(), page.rel
 def _param(block):
     marks = [pytest.mark.slow] if block["marker"] == "slow-test" else []
     if block["marker"] == "skip-test":
-        marks.append(pytest.mark.skip(reason=f"README: {block['reason']}"))
+        marks.append(pytest.mark.skip(reason=f"{block['page']}: {block['reason']}"))
     page = "" if block["page"] == "README.md" else block["page"].replace("/", "-") + "-"
     return pytest.param(block, id=f"{page}{block['lang']}-line{block['line']}", marks=marks)
 
@@ -122,7 +127,7 @@ def test_docs_pages_have_only_python_bash_and_shown_output_blocks():
 
 
 def test_the_own_env_config_shown_is_the_one_the_tests_run():
-    page = ROOT / "docs" / "env_contract.md"
+    page = DOCS / "howto" / "own_env.md"
     (shown,) = [b["code"] for b in blocks(page.read_text()) if b["lang"] == "yaml"]
     used = (ROOT / "tests" / "conf_toy" / "env" / "toy.yaml").read_text()
     assert shown.strip() == "\n".join(line for line in used.splitlines() if not line.startswith("#")).strip()
@@ -138,11 +143,16 @@ def test_docstring_examples_run():
 
 
 def test_safety_table_lists_every_preset():
-    """The README's safety table has one row per ``conf/safety/*.yaml``, and nothing else."""
-    text = README.read_text()
+    """The safety layers page's table of presets has one row per ``conf/safety/*.yaml``, and nothing else; the
+    README names the same presets."""
+    presets = sorted(p.stem for p in (ROOT / "conf" / "safety").glob("*.yaml"))
+    text = (DOCS / "concepts" / "safety_layers.md").read_text()
     table = text[text.index("| `safety=` |"):]
     rows = re.findall(r"^\| `([\w-]+)` \|", table.split("\n\n", 1)[0], flags=re.M)
-    assert sorted(rows) == sorted(p.stem for p in (ROOT / "conf" / "safety").glob("*.yaml"))
+    assert sorted(rows) == presets
+    readme = README.read_text()
+    named = readme[readme.index("`safety=` is one of"):].split("(", 1)[0]
+    assert sorted(re.findall(r"`(\w+)`", named)) == presets
 
 
 def test_readme_links_resolve_inside_the_repository():

@@ -17,7 +17,6 @@ env:
   num_envs: 32
   max_steps: 100
 train:
-  epochs: 10
   steps_per_epoch: 30000   # 300k transitions over the 32 envs: about 94 episodes per env
   eval_envs: 16
   eval_steps: 1600         # one 100-step episode per eval env
