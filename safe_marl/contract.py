@@ -75,7 +75,14 @@ class SafeEnvSpec:
     position_dim: int | None = None
 
     def bounds(self, device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
-        """``(low, high)`` as ``(A,)`` float32 tensors on ``device``."""
+        """The per-dim action bounds as tensors.
+
+        Args:
+            device: where the tensors go.
+
+        Returns:
+            ``(low, high)``, each ``(A,)`` float32 on ``device``.
+        """
         return (torch.tensor(self.low, dtype=torch.float32, device=device),
                 torch.tensor(self.high, dtype=torch.float32, device=device))
 
@@ -87,7 +94,19 @@ class SafeEnvSpec:
 
 def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
     """Rivals of each agent in increasing index order (the order of rgsm's rival actions ``a^R`` and of the
-    arena's pair signals): ``(N, N - 1)`` long, row ``i`` lists ``j != i``."""
+    arena's pair signals).
+
+    Example:
+        >>> rival_index(3).tolist()
+        [[1, 2], [0, 2], [0, 1]]
+
+    Args:
+        n_agents: ``N``.
+        device: where the index goes.
+
+    Returns:
+        ``(N, N - 1)`` long: row ``i`` lists every ``j != i`` in increasing order (shape ``(1, 0)`` for one agent).
+    """
     idx = torch.arange(n_agents, device=device).expand(n_agents, n_agents)
     keep = ~torch.eye(n_agents, dtype=torch.bool, device=device)
     return idx[keep].view(n_agents, n_agents - 1)
@@ -96,7 +115,19 @@ def rival_index(n_agents: int, device: torch.device | str = "cpu") -> Tensor:
 def random_action_bounds(env, group: str = GROUP) -> tuple[Tensor, Tensor]:
     """``(low, high)`` ``(A,)`` float32 on the env's device: the range of uniform random actions, the env's
     ``safety_metadata.random_bounds`` where it publishes them (the arena: ``[-1, 1]``, its tanh actor's range,
-    also when its unclipped action spec declares ±1000), else its action spec's bounds."""
+    also when its unclipped action spec declares ±1000), else its action spec's bounds.
+
+    Args:
+        env: a TorchRL env with a bounded ``(group, "action")`` entry in its action spec.
+        group: the agents' group key.
+
+    Returns:
+        ``(low, high)``, each ``(A,)`` float32 on ``env.device``: one agent's bounds (those of the first agent
+            and env where the spec's vary).
+
+    Raises:
+        KeyError: the action spec has no ``(group, "action")``.
+    """
     spec = env.full_action_spec_unbatched[group, "action"]
     low, high = spec.space.low.reshape(-1, spec.shape[-1])[0], spec.space.high.reshape(-1, spec.shape[-1])[0]
     chosen = metadata(env).random_bounds
@@ -106,7 +137,15 @@ def random_action_bounds(env, group: str = GROUP) -> tuple[Tensor, Tensor]:
 
 
 def metadata(env) -> SafetyMetadata:
-    """``env.safety_metadata``, or the empty metadata where the env publishes none."""
+    """``env.safety_metadata``, or the empty metadata where the env publishes none.
+
+    Args:
+        env: any env; an attribute ``safety_metadata`` that is not a :class:`SafetyMetadata` counts as none
+            (:func:`check_safe_env` refuses it).
+
+    Returns:
+        The env's :class:`SafetyMetadata`, else ``SafetyMetadata()`` (no hard row, nothing published).
+    """
     meta = getattr(env, "safety_metadata", None)
     return meta if isinstance(meta, SafetyMetadata) else SafetyMetadata()
 
@@ -188,6 +227,10 @@ def check_safe_env(env, group: str = GROUP) -> SafeEnvSpec:
         >>> spec.n_agents, spec.state_dim, spec.n_signals, spec.action_dim, spec.low, spec.high
         (3, 4, 8, 2, (-1.0, -1.0), (1.0, 1.0))
 
+    Args:
+        env: a TorchRL ``EnvBase`` (any object with the specs is read the same way).
+        group: the agents' group key of the contract's entries.
+
     Returns:
         The env's :class:`SafeEnvSpec`.
 
@@ -207,7 +250,16 @@ def check_safe_env(env, group: str = GROUP) -> SafeEnvSpec:
 
 
 def require_action_dim(spec: SafeEnvSpec, allowed: Sequence[int], what: str) -> None:
-    """Refuse, in one line, a part that works only for some action sizes."""
+    """Refuse, in one line, a part that works only for some action sizes.
+
+    Args:
+        spec: the env's sizes (:func:`check_safe_env`).
+        allowed: the action sizes ``A`` the part works for.
+        what: the part, for the message (``"safety.solver='exact'"``).
+
+    Raises:
+        ValueError: ``spec.action_dim`` is not in ``allowed``.
+    """
     if spec.action_dim not in allowed:
         raise ValueError(f"{what} works for {'/'.join(map(str, allowed))}-D actions; this env's are "
                          f"{spec.action_dim}-D")

@@ -66,6 +66,17 @@ class RunContext:
 
 
 def resolve_device(name: str) -> torch.device:
+    """The torch device that ``device=`` names, checked against the GPUs this machine has.
+
+    Args:
+        name: ``"auto"`` (CUDA where available, else the CPU), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+
+    Returns:
+        The ``torch.device``.
+
+    Raises:
+        ValueError: an unknown name, a CUDA device without a CUDA GPU, or an index past the GPUs there are.
+    """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:
@@ -90,7 +101,18 @@ def resolve_update_threads(value, launcher: dict | None = None) -> UpdateThreads
     that run at once: a joblib multirun's ``hydra.launcher.n_jobs`` (negative counts as joblib reads it, -1 = all
     cores); a submitit job's ``hydra.launcher.cpus_per_task``, and without it 1 for ``submitit_local`` (it starts
     every job of the sweep at once) and the process's CPUs for Slurm (which pins a job to its allocation).
-    ``launcher``: the sweep's launcher settings (:attr:`RunContext.launcher`), ``None`` for a single run."""
+
+    Args:
+        value: ``update_threads``: an integer ``>= 1`` or ``"auto"``.
+        launcher: the sweep's launcher settings (:attr:`RunContext.launcher`), ``None`` for a single run.
+
+    Returns:
+        A fixed :class:`UpdateThreads` for an integer; for ``auto`` an adaptive one whose most is the share
+            (at least 1, at most the usable cores).
+
+    Raises:
+        ValueError: ``value`` is neither ``"auto"`` nor an integer ``>= 1`` (a bool is refused).
+    """
     if value != "auto":
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"update_threads must be 'auto' or an integer >= 1, got {value!r}")
@@ -109,7 +131,17 @@ def resolve_update_threads(value, launcher: dict | None = None) -> UpdateThreads
 
 def choices(cfg: DictConfig, context: RunContext | None = None) -> dict[str, str]:
     """The config group choices (``env``, ``safety``, ``algo``) of this run: the context's, or, composed without a
-    Hydra run (tests, notebooks), named after the settings."""
+    Hydra run (tests, notebooks), named after the settings.
+
+    Args:
+        cfg: the composed config; read only without choices in ``context`` (``algo.centralised``,
+            ``algo.lagrangian``, ``algo.policy_delay``, ``safety.model``).
+        context: the Hydra run's context; its ``choices`` win where set.
+
+    Returns:
+        A copy of the context's choices, else ``{"env": "reach", "safety": <safety.model>, "algo": <algo>}`` with
+            ``algo`` one of ``iddpg``, ``maddpg``, ``iddpg_lag``, ``maddpg_lag`` or ``td3``.
+    """
     if context is not None and context.choices is not None:
         return dict(context.choices)
     algo = ("maddpg" if cfg.algo.centralised else "iddpg") + ("_lag" if cfg.algo.get("lagrangian") else "")
@@ -123,6 +155,17 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
 
     The name is ``env__setting__algo[__protocol]__seed`` (the protocol variant left out for plain ``text``);
     ``wandb_id`` is the resumed run's, so a resumed run continues its wandb run, or a new one.
+
+    Args:
+        cfg: the composed config.
+        settings: every recorded setting (the resolved config as plain containers), stored under ``"config"``.
+        checkpoint: the resume checkpoint, whose recorded ``wandb_id`` is kept; ``None`` for a new run.
+        context: the Hydra run's context: its choices name the run, its overrides are recorded.
+
+    Returns:
+        The ``run.json`` dict: ``name``, ``study``, ``env``, ``safety`` (the setting's name), ``safety_preset``,
+            ``algo``, ``seed``, ``agents``, ``solver``, ``iterations``, ``signal_model``, ``reward``, ``protocol``
+            (a variant per family), ``config``, ``code``, ``wandb_id`` and ``overrides``.
     """
     chosen = choices(cfg, context)
     algo = algo_name(chosen["algo"], cfg.algo.get("lagrangian"), cfg.algo.get("cost_limit"), cfg.algo.get("cost"),
@@ -146,7 +189,23 @@ def run_info(cfg: DictConfig, settings: dict, checkpoint: Checkpoint | None = No
 
 @dataclass
 class Plan:
-    """Everything a run needs, built and checked before anything is written."""
+    """Everything a run needs, built and checked before anything is written (what :func:`prepare` returns).
+
+    Attributes:
+        settings: the training settings (``train``).
+        env: the training env.
+        eval_env: the evaluation env (``train.eval_envs`` envs, seeded ``seed + 1``).
+        algo: the learner's settings (``algo``).
+        build_safety: the instantiated ``safety`` builder, called as ``build_safety(env, ...)`` to pre-train or
+            load the layer.
+        safety: the resumed run's layer (its model is then loaded from the checkpoint), or ``None`` until the
+            layer is pre-trained.
+        checkpoint: the resume checkpoint, or ``None`` for a run from scratch.
+        info: what ``run.json`` records (:func:`run_info`).
+        wandb_mode: the wandb mode the logger will use, or ``None`` for another logger.
+        update_threads: the learner's update threads (:func:`resolve_update_threads`).
+        replaces: ``run_dir`` holds a run that stopped before its first checkpoint: its files are removed first.
+    """
 
     settings: TrainSettings
     env: ReachEnv
@@ -162,7 +221,18 @@ class Plan:
 
 
 def check_resume(checkpoint: Checkpoint, settings: dict, epochs: int) -> None:
-    """A resumed run must match the checkpoint's recorded settings; one line names every mismatch."""
+    """A resumed run must match the checkpoint's recorded settings; one line names every mismatch.
+
+    Args:
+        checkpoint: the resume checkpoint (its recorded ``run.json`` and its state's epoch counter).
+        settings: this run's recorded settings, as :func:`run_info` stores them under ``"config"``.
+        epochs: ``train.epochs`` of this run.
+
+    Raises:
+        ValueError: the checkpoint has no recorded settings, or they differ from ``settings`` (each mismatch
+            as ``key=recorded (now requested)``).
+        RunFinished: the checkpoint has already trained ``epochs`` epochs or more.
+    """
     where = str(checkpoint.directory)
     if checkpoint.settings is None or "config" not in checkpoint.settings:
         raise ValueError(f"resume checkpoint {where!r} has no recorded settings ({SETTINGS_FILE}); it was not "
@@ -192,7 +262,11 @@ RENAMED_FILES = (SETTINGS_FILE, METRICS_FILE, "timing.json", "safety_model.pt", 
 
 def remove_partial_writes(run_dir: Path) -> None:
     """Remove, with a warning each, what writes killed mid-way left in ``run_dir`` (``.run.json.tmp``,
-    ``checkpoints/epoch_003.tmp/``, ...); none of it was read (every reader lists final names only)."""
+    ``checkpoints/epoch_003.tmp/``, ...); none of it was read (every reader lists final names only).
+
+    Args:
+        run_dir: the run folder; the temporary names of :data:`RENAMED_FILES` and partial checkpoints go.
+    """
     remove_stale_tmp(run_dir, RENAMED_FILES)
     remove_partial_checkpoints(run_dir)
 
@@ -200,14 +274,25 @@ def remove_partial_writes(run_dir: Path) -> None:
 def unstarted(path: Path) -> bool:
     """``path`` is a run directory that holds a ``run.json`` but no checkpoint yet (a run killed in pre-training or
     its first epoch): nothing in it can be continued. A checkpoint directory (which holds a copy of run.json) is
-    never one, whatever it lacks."""
+    never one, whatever it lacks.
+
+    Args:
+        path: a folder (a ``resume=`` path or the run folder).
+
+    Returns:
+        ``True`` where ``path`` holds ``run.json``, is no checkpoint directory and has no checkpoint.
+    """
     is_checkpoint = path.parent.name == "checkpoints" or any((path / name).exists() for name in
                                                              (STATE_FILE, SUMS_FILE, "carrier", "buffer"))
     return (path / SETTINGS_FILE).is_file() and not is_checkpoint and not checkpoint_dirs(path)
 
 
 def remove_run_files(run_dir: Path) -> None:
-    """Remove the files a run wrote into ``run_dir`` (:data:`RUN_FILES`), leaving anything else there."""
+    """Remove the files a run wrote into ``run_dir`` (:data:`RUN_FILES`), leaving anything else there.
+
+    Args:
+        run_dir: the run folder; a folder among :data:`RUN_FILES` is removed with its content, a link as a link.
+    """
     for name in RUN_FILES:
         path = run_dir / name
         if path.is_dir() and not path.is_symlink():
@@ -219,7 +304,28 @@ def remove_run_files(run_dir: Path) -> None:
 def prepare(cfg: DictConfig, run_dir: Path, context: RunContext | None = None) -> Plan:
     """The one validation pass: every setting built and checked, the resume checkpoint read and compared.
 
-    Writes nothing, so a failed command leaves ``run_dir`` exactly as it was.
+    Writes nothing, so a failed command leaves ``run_dir`` exactly as it was. It prints a warning to stderr for
+    a setting that is ignored or looks wrong (``train.stagger`` under a TorchRL collector, a ``resume=`` run or a
+    run folder that stopped before its first checkpoint, evaluations shorter than an episode).
+
+    Args:
+        cfg: the composed config.
+        run_dir: the run folder; one that holds another run is refused, one that holds this run's checkpoint
+            (``resume=`` inside it) is continued, one that stopped before its first checkpoint is replaced.
+        context: what the Hydra run knows beyond ``cfg`` (:class:`RunContext`).
+
+    Returns:
+        The :class:`Plan`: settings, envs, learner settings, the safety builder (and the resumed layer), the
+            checkpoint, ``run.json``'s content, the wandb mode and the update threads.
+
+    Raises:
+        ValueError: a bad setting (``train``, threads, seed, device, collector, logger, learner, layer), a
+            ``run_dir`` that already holds another run, or a resume checkpoint that does not match
+            (:func:`check_resume`).
+        FileNotFoundError: ``resume=`` or ``safety.checkpoint`` names no file.
+        hydra.errors.InstantiationException: a part that ``instantiate`` builds (the envs, ``algo``, ``safety``)
+            refused its settings; the refusal (a ``ValueError``) is its cause.
+        RunFinished: the resumed run has already trained every epoch asked for.
     """
     settings = plain_settings(OmegaConf.to_container(cfg, resolve=True))
     train = TrainSettings(**OmegaConf.to_container(cfg.train))
@@ -282,9 +388,17 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None, context: RunC
         name: the logger's run name (default: the run's, ``env__setting__algo[__protocol]__seed``).
         context: what the Hydra run knows beyond ``cfg`` (:class:`RunContext`).
 
+    Returns:
+        ``(final, trainer)``: the last evaluation's metrics (``{"eval/...": value}``, as
+            :meth:`~safe_marl.training.Trainer.run` returns them; empty where no evaluation ran) and the
+            :class:`~safe_marl.training.Trainer` that ran.
+
     Raises:
         ValueError, FileNotFoundError, PermissionError: a bad setting or resume checkpoint, before anything is
-            written; :class:`RunFinished`: the resumed run has trained every epoch asked for.
+            written (a part that Hydra's ``instantiate`` builds raises it as the cause of an
+            ``InstantiationException``: :func:`prepare`).
+        RunFinished: the resumed run has trained every epoch asked for.
+        safe_marl.diskio.WriteFailed: the disk refused a write of the run (full, over quota, failing).
     """
     plan = prepare(cfg, run_dir, context)
     torch.manual_seed(cfg.seed)

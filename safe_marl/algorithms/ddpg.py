@@ -38,8 +38,19 @@ class DDPGAgents:
     matmuls), the update also reads the per-agent cost, and the actor maximises ``Q_i - lambda_i Q^c_i``
     with ``lambda`` from :attr:`multiplier` (stepped by :meth:`update_multipliers` on finished episodes).
 
+    Attributes:
+        actor: the actor as a :class:`~safe_marl.algorithms.modules.KeyModule`
+            (``("agents", "observation") -> ("agents", "action")``).
+        critic: the critic as a ``KeyModule`` (``-> ("agents", "state_action_value")``).
+        actor_target, critic_target: the target networks (no gradients; the polyak step moves them).
+        start: the :class:`~safe_marl.algorithms.modules.UniformStart` in front of the actor.
+        noise: the Gaussian exploration noise, clipped to the action spec's bounds.
+        multiplier: the :class:`~safe_marl.algorithms.lagrangian.PIDMultiplier` of the Lagrangian learner, else
+            ``None``.
+        loss_names: the names of :meth:`update_tensors`' values, in order.
+
     Args:
-        env: the env (for the specs).
+        env: the env (for the specs: ``("agents", "observation")`` and ``("agents", "action")``).
         settings: hyperparameters.
     """
 
@@ -94,16 +105,32 @@ class DDPGAgents:
     # ------------------------------------------------------------------------------------------------ acting
     def policy(self, safety_layer: TensorDictModuleBase | None = None) -> TensorDictSequential:
         """``start/actor -> noise -> safety layer [-> direct start]``: the collector's policy
-        (:func:`~safe_marl.algorithms.modules.exploration_policy`)."""
+        (:func:`~safe_marl.algorithms.modules.exploration_policy`).
+
+        Args:
+            safety_layer: the safety layer to put after the noise, or ``None`` (no correction).
+
+        Returns:
+            A ``TensorDictSequential`` that reads ``("agents", "observation")`` ``(*B, N, obs_dim)`` and writes
+                ``("agents", "action")`` ``(*B, N, act_dim)`` (and the layer's keys). The noise is off under
+                ``DETERMINISTIC`` exploration; the start steps draw uniform actions while ``start.random`` is set.
+        """
         return exploration_policy(self.start, self.noise, safety_layer, self.settings.random_start)
 
     def act(self, observation: Tensor) -> Tensor:
-        """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``, no gradient.
+        """The deterministic actions ``mu_i(o_i)``, no gradient.
 
         The actor's forward on the parameter list kept at construction (the same tensors), without the module's
         per-call attribute lookups, and without a ``no_grad`` context where gradients are off already (the step
         path runs in inference mode): entering one is a sizeable share of the forward at one env
         (``python scripts/bench_micro.py``).
+
+        Args:
+            observation: every agent's observation ``(*B, N, obs_dim)``.
+
+        Returns:
+            The actor's actions ``(*B, N, act_dim)``, in ``[-1, 1]`` (a tanh output): no noise, no clipping, no
+                start-step draw.
         """
         if torch.is_grad_enabled():
             with torch.no_grad():
@@ -113,20 +140,47 @@ class DDPGAgents:
 
     # ------------------------------------------------------------------------------------------------ update
     def update(self, batch: TensorDictBase) -> tuple[Tensor, ...]:
-        """:meth:`update_tensors` on a replay batch ``(M,)`` of the env's keys (the Lagrangian learner's cost
-        under ``("next", "agents", "cost")``)."""
+        """:meth:`update_tensors` on a replay batch of the env's keys.
+
+        Args:
+            batch: a TensorDict ``(M,)`` with ``("agents", "observation")`` and ``("agents", "action")``, and
+                under ``"next"``: ``("agents", "reward")``, ``("agents", "observation")``,
+                ``("agents", "terminated")`` (and ``("agents", "cost")`` for the Lagrangian learner), each
+                ``(M, N, ...)``.
+
+        Returns:
+            The losses of :attr:`loss_names`, ``(N,)`` each (:meth:`update_tensors`).
+        """
         cost = batch.get(("next", AGENTS, "cost")) if self.multiplier is not None else None
         return self.update_tensors(batch.get(OBSERVATION), batch.get(ACTION), batch.get(("next", AGENTS, "reward")),
                                    batch.get(("next", AGENTS, "observation")),
                                    batch.get(("next", AGENTS, "terminated")), cost)
 
     def learn(self, sample: dict[str, Tensor]) -> tuple[Tensor, ...]:
-        """:meth:`update_tensors` on a sample of :class:`~safe_marl.training.replay.ReplayBuffer` (its fields)."""
+        """:meth:`update_tensors` on a sample of :class:`~safe_marl.training.replay.ReplayBuffer`.
+
+        Args:
+            sample: the buffer's fields ``observation``, ``action``, ``reward``, ``next_observation``,
+                ``terminated`` (and ``cost`` for the Lagrangian learner), each ``(M, N, ...)``.
+
+        Returns:
+            The losses of :attr:`loss_names`, ``(N,)`` each (:meth:`update_tensors`).
+        """
         return self.update_tensors(sample["observation"], sample["action"], sample["reward"],
                                    sample["next_observation"], sample["terminated"], sample.get("cost"))
 
     def update_multipliers(self, episode_cost: Tensor) -> Tensor:
-        """One step of every agent's ``lambda`` on the episodes that just ended, ``(E, N)``; returns ``(N,)``."""
+        """One step of every agent's ``lambda`` on the episodes that just ended (:meth:`PIDMultiplier.update`).
+
+        Args:
+            episode_cost: each ended episode's summed cost per agent ``(E, N)``, ``E >= 1``.
+
+        Returns:
+            The new ``lambda`` ``(N,)``.
+
+        Raises:
+            RuntimeError: the learner is not Lagrangian (``algo.lagrangian=false``).
+        """
         if self.multiplier is None:
             raise RuntimeError("update_multipliers needs a Lagrangian learner (algo.lagrangian=true)")
         return self.multiplier.update(episode_cost)
@@ -139,16 +193,24 @@ class DDPGAgents:
         The gradients are those of :func:`~safe_marl.algorithms.update.critic_loss` and
         :func:`~safe_marl.algorithms.update.actor_loss`, computed by :mod:`~safe_marl.algorithms.backprop`.
 
+        Agent ``i``'s rows may come from other transitions than agent ``j``'s (per-agent replay) unless the critic
+        is centralised.
+
         Args:
-            obs, next_obs: ``(M, N, obs_dim)``; action: ``(M, N, act_dim)``; reward: ``(M, N, 1)``;
-                terminated: ``(M, N, 1)`` bool. Agent ``i``'s rows may come from other transitions than agent
-                ``j``'s (per-agent replay) unless the critic is centralised.
+            obs: the observations ``(M, N, obs_dim)``.
+            action: the replayed actions ``(M, N, act_dim)``.
+            reward: the rewards ``(M, N, 1)``.
+            next_obs: the next observations ``(M, N, obs_dim)``.
+            terminated: ``(M, N, 1)`` bool, a terminal next state (no bootstrap).
             cost: ``(M, N, 1)``, the Lagrangian learner's per-agent-step cost (required there, unused else).
 
         Returns:
             the losses of :attr:`loss_names` per agent, ``(N,)`` each: the actor's (on the critic it read;
-            the Lagrangian ``-Q + lambda Q^c``), the critic's, and for the Lagrangian learner the cost critic's
-            loss and its mean ``Q^c`` under the actor.
+                the Lagrangian ``-Q + lambda Q^c``), the critic's, and for the Lagrangian learner the cost critic's
+                loss and its mean ``Q^c`` under the actor.
+
+        Raises:
+            ValueError: the Lagrangian learner got no ``cost``.
         """
         s, critic, actor, heads = self.settings, self._critic_params, self._actor_params, self.heads
         n, m, act_dim = action.shape[1], action.shape[0], action.shape[2]
@@ -203,6 +265,12 @@ class DDPGAgents:
                         "which a copy would split); build another and load_state_dict(agents.state_dict())")
 
     def state_dict(self) -> dict:
+        """The learner's state for a checkpoint: networks, targets, optimisers (and the multiplier).
+
+        Returns:
+            ``{"actor", "critic", "actor_target", "critic_target", "actor_optimiser", "critic_optimiser"}``
+                state dicts, plus ``"multiplier"`` for the Lagrangian learner.
+        """
         state = {"actor": self.actor.module.state_dict(), "critic": self.critic.module.state_dict(),
                  "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
                  "actor_optimiser": self.actor_optimiser.state_dict(),
@@ -212,6 +280,15 @@ class DDPGAgents:
         return state
 
     def load_state_dict(self, state: dict) -> None:
+        """Load a :meth:`state_dict` in place (the optimisers keep pointing at the live weights).
+
+        Args:
+            state: what :meth:`state_dict` returned.
+
+        Raises:
+            ValueError: a state without the fused update's networks (an older version's, or ``loss=torchrl``'s), or
+                a Lagrangian state for a plain learner or the other way round.
+        """
         if "actor" not in state:
             raise ValueError("this checkpoint's learner state predates the fused update (it holds a DDPGLoss "
                              f"state: keys {sorted(state)}); it cannot be resumed by this version")

@@ -32,6 +32,12 @@ class PIDMultiplier:
         init: the integral's start ``I_0`` (lambda before any episode).
         kp, kd: the PID's proportional and derivative gains (0: projected dual ascent).
         device: where ``value`` lives.
+
+    Attributes:
+        value: ``lambda`` ``(N,)``, what the actor's loss reads.
+        integral: the integral term ``I`` ``(N,)``.
+        previous_cost: the last update's mean episode cost ``(N,)`` (the derivative term's), ``None`` before one.
+        updates: the updates so far.
     """
 
     def __init__(self, n_agents: int, cost_limit: float, lr: float, init: float = 0.0, kp: float = 0.0,
@@ -43,7 +49,14 @@ class PIDMultiplier:
         self.updates = 0
 
     def update(self, episode_cost: Tensor) -> Tensor:
-        """One step on the mean cost of the episodes that just ended, ``(E, N)`` (``E >= 1``); returns lambda ``(N,)``."""
+        """One PID step on the mean cost of the episodes that just ended (the module docstring's update).
+
+        Args:
+            episode_cost: each ended episode's summed cost per agent ``(E, N)``, ``E >= 1``.
+
+        Returns:
+            The new ``lambda`` ``(N,)`` (also :attr:`value`), ``>= 0``.
+        """
         cost = episode_cost.float().mean(0)
         error = cost - self.cost_limit
         self.integral = (self.integral + self.lr * error).clamp_(min=0.0)
@@ -58,10 +71,23 @@ class PIDMultiplier:
         return self.value
 
     def state_dict(self) -> dict:
+        """The multiplier's state for a checkpoint.
+
+        Returns:
+            ``{"integral", "value", "updates", "previous_cost"}``, the tensors copied.
+        """
         return {"integral": self.integral.clone(), "value": self.value.clone(), "updates": self.updates,
                 "previous_cost": None if self.previous_cost is None else self.previous_cost.clone()}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`.
+
+        Args:
+            state: what :meth:`state_dict` returned.
+
+        Raises:
+            ValueError: the state is for another number of agents.
+        """
         if state["integral"].shape != self.integral.shape:
             raise ValueError(f"multiplier state for {state['integral'].shape[0]} agent(s) does not fit "
                              f"{self.integral.shape[0]}")

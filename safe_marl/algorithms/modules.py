@@ -22,6 +22,11 @@ class KeyModule(TensorDictModuleBase):
 
     ``TensorDictModule`` passes every output through ``TensorDict.from_any``, which looks for pandas on disk at
     each call (``python scripts/bench_micro.py`` times the two).
+
+    Args:
+        module: the network, called with the tensors of ``in_keys`` in order.
+        in_keys: the keys it reads (e.g. ``[("agents", "observation")]``).
+        out_key: the key its output is written to (e.g. ``("agents", "action")``).
     """
 
     def __init__(self, module: torch.nn.Module, in_keys: list, out_key):
@@ -29,6 +34,7 @@ class KeyModule(TensorDictModuleBase):
         self.module, self.in_keys, self.out_keys = module, list(in_keys), [out_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``module(*tensordict[in_keys])`` under ``out_key``; returns ``tensordict`` (changed in place)."""
         return tensordict.set(self.out_keys[0], self.module(*(tensordict.get(k) for k in self.in_keys)))
 
 
@@ -42,7 +48,9 @@ class GaussianNoise(TensorDictModuleBase):
     off under ``DETERMINISTIC`` exploration, as TorchRL's ``AdditiveGaussianModule`` with a constant sigma.
 
     Args:
-        std: the noise's standard deviation; low, high: the action bounds ``(A,)``.
+        std: the noise's standard deviation.
+        low, high: the action bounds ``(A,)``.
+        action_key: the key of the action it perturbs in place.
     """
 
     def __init__(self, std: float, low: Tensor, high: Tensor, action_key=(AGENTS, "action")):
@@ -53,6 +61,7 @@ class GaussianNoise(TensorDictModuleBase):
         self.register_buffer("high", high.clone())
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Add the clipped noise to the action in place, under ``RANDOM`` (or unset) exploration only."""
         if exploration_type() in (ExplorationType.RANDOM, None):
             key = self.out_keys[0]
             tensordict.set(key, gaussian_exploration(tensordict.get(key), self.std, self.low, self.high))
@@ -66,8 +75,12 @@ class UniformStart(TensorDictModuleBase):
     that follow, so exploration is safe from the first step; with ``direct`` a :class:`DirectStart` at the end
     of the policy replaces them.
 
+    Attributes:
+        random: a 0-dim bool buffer, the start-step switch: set at construction, and while the start steps last.
+
     Args:
-        actor: the actor module; action_dim: ``A``, each agent's action size (the env's action spec);
+        actor: the actor module (its ``in_keys`` and ``out_keys`` become this module's).
+        action_dim: ``A``, each agent's action size (the env's action spec).
         low, high: the range of the random actions, scalars or ``(A,)``
             (:func:`~safe_marl.contract.random_action_bounds`; the arena's: the tanh actor's, ``[-1, 1]``).
     """
@@ -81,6 +94,7 @@ class UniformStart(TensorDictModuleBase):
         self.register_buffer("random", torch.ones((), dtype=torch.bool))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The actor's action, or while ``random`` a uniform ``(*B, N, A)`` draw under its out key."""
         if not self.random:
             return self.actor(tensordict)
         action = _uniform_like(tensordict.get(self.in_keys[0]), self.action_dim, self.low, self.high)
@@ -113,6 +127,8 @@ class DirectStart(TensorDictModuleBase):
         self.out_keys = [ACTION, *([PROPOSED] if self.proposed else []), *self.zero_keys]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """While ``random``: a uniform ``(*B, N, A)`` action, as the proposal too, and zeros for the layer's
+        other outputs; else ``tensordict`` as it is."""
         if not self.random:
             return tensordict
         action = _uniform_like(tensordict.get(self.in_keys[0]), self.action_dim, self.low, self.high)

@@ -72,13 +72,22 @@ class AgentLinear(nn.Module):
 
     @classmethod
     def of(cls, weight: Tensor, bias: Tensor) -> AgentLinear:
-        """The layer with these initial ``weight (N, in, out)`` and ``bias (N, 1, out)`` (no random draw)."""
+        """The layer with these initial values (no random draw).
+
+        Args:
+            weight: ``(N, in_dim, out_dim)``, the layer's weight (wrapped, not copied).
+            bias: ``(N, 1, out_dim)``, its bias.
+
+        Returns:
+            The ``AgentLinear``.
+        """
         layer = cls.__new__(cls)
         nn.Module.__init__(layer)
         layer.weight, layer.bias = nn.Parameter(weight), nn.Parameter(bias)
         return layer
 
     def forward(self, x: Tensor) -> Tensor:
+        """Agent ``i``'s layer on its rows: ``x`` ``(N, M, in_dim)`` -> ``(N, M, out_dim)``."""
         return torch.baddbmm(self.bias, x, self.weight)
 
 
@@ -148,17 +157,30 @@ class Actor(nn.Module):
         self.layers = nn.ModuleList(_mlp(n_agents, [obs_dim, *hidden, act_dim], init))
 
     def flat_params(self) -> list[Tensor]:
-        """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`actor_forward` reads."""
+        """The parameters as a list.
+
+        Returns:
+            ``[w_0, b_0, w_1, b_1, ...]`` (weights ``(N, in, out)``, biases ``(N, 1, out)``), the order
+                :func:`actor_forward` reads.
+        """
         return _flat(self.layers)
 
     def share_buffer_(self, buffer: Tensor | None = None) -> Tensor:
         """Make the parameters views of one flat buffer (returned; ``buffer`` to adopt another one's values).
 
         One tensor per network lets Adam and the polyak step run one kernel each. Call it after ``.to()``.
+
+        Args:
+            buffer: a flat tensor of the parameters' total size whose values the parameters take (e.g. another
+                network's buffer, for a target), or ``None``: a new buffer holding the current values.
+
+        Returns:
+            The flat buffer, 1-D, the parameters in :meth:`flat_params` order.
         """
         return _share_buffer(self.layers, buffer)
 
     def forward(self, observation: Tensor) -> Tensor:
+        """Every agent's action: ``observation`` ``(*batch, N, obs_dim)`` -> ``(*batch, N, act_dim)`` in ``[-1, 1]``."""
         out = actor_forward(self.flat_params(), to_agent_major(observation))
         return from_agent_major(out, observation.shape[:-2])
 
@@ -219,27 +241,60 @@ class Critic(nn.Module):
                           for layer in _mlp(n_agents, [obs_hidden + act_hidden, *hidden, 1], init)]
 
     def flat_params(self) -> list[Tensor]:
-        """``[w_0, b_0, w_1, b_1, ...]``, the order :func:`critic_forward` reads."""
+        """The parameters as a list.
+
+        Returns:
+            ``[w_0, b_0, w_1, b_1, ...]`` (the fused branch layer first), the order :func:`critic_forward` reads.
+        """
         return _flat([self.branches, *self.head])
 
     def share_buffer_(self, buffer: Tensor | None = None) -> Tensor:
-        """As :meth:`Actor.share_buffer_`."""
+        """As :meth:`Actor.share_buffer_`.
+
+        Args:
+            buffer: a flat tensor whose values the parameters take, or ``None`` (a new one).
+
+        Returns:
+            The flat buffer, 1-D.
+        """
         return _share_buffer([self.branches, *self.head], buffer)
 
     def branch_weights(self) -> tuple[Tensor, Tensor]:
-        """The observation branch's ``(N, obs_in, obs_hidden)`` and the action branch's ``(N, act_in, act_hidden)``."""
+        """The two branch weights, as views of the fused layer's diagonal blocks.
+
+        Returns:
+            The observation branch's ``(H N, obs_in, obs_hidden)`` and the action branch's
+                ``(H N, act_in, act_hidden)`` (``H = heads``).
+        """
         w = self.branches.weight
         return w[:, : self.obs_in, : self.obs_hidden], w[:, self.obs_in:, self.obs_hidden:]
 
     def inputs(self, observation: Tensor, action: Tensor) -> Tensor:
-        """``(*batch, N, obs_dim), (*batch, N, act_dim) -> (H N, M, obs_in + act_in)`` for :func:`critic_forward`."""
+        """The agent-major input rows of :func:`critic_forward`.
+
+        Args:
+            observation: ``(*batch, N, obs_dim)``.
+            action: ``(*batch, N, act_dim)``.
+
+        Returns:
+            ``(H N, M, obs_in + act_in)`` with ``M = prod(*batch)``: each agent's own ``[o_i, a_i]``, or with
+                ``centralised`` every agent's observations then actions, the same for every head.
+        """
         if self.centralised:
             joint = torch.cat((observation.flatten(-2), action.flatten(-2)), dim=-1)
             return joint.reshape(1, -1, self.obs_in + self.act_in).expand(self.heads * self.n_agents, -1, -1)
         return tile_heads(to_agent_major(torch.cat((observation, action), dim=-1)), self.heads)
 
     def forward(self, observation: Tensor, action: Tensor) -> Tensor:
-        """``(*batch, N, H)``: head ``h`` of agent ``i`` in ``[..., i, h]``."""
+        """Every agent's Q-values.
+
+        Args:
+            observation: ``(*batch, N, obs_dim)``.
+            action: ``(*batch, N, act_dim)``.
+
+        Returns:
+            ``(*batch, N, H)``: head ``h`` of agent ``i`` in ``[..., i, h]``.
+        """
         out = critic_forward(self.flat_params(), self.inputs(observation, action), self.block_mask)
         if self.heads > 1:  # (H N, M, 1) -> (N, M, H)
             out = out.view(self.heads, self.n_agents, -1).permute(1, 2, 0)

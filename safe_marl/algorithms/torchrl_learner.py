@@ -45,9 +45,20 @@ class TorchRLAgents:
     The same settings as :class:`~safe_marl.algorithms.DDPGAgents` (``update_order``, ``loss_function``, ``polyak``
     ...); the networks are drawn in the same order, so the same seed starts both learners from the same weights.
 
+    Attributes:
+        actor, critic: the group's networks, each in a :class:`~safe_marl.algorithms.modules.KeyModule`.
+        loss: the TorchRL loss (``DDPGLoss``; ``TD3Loss`` for :class:`TD3Agents`), with the group's keys.
+        target_updater: TorchRL's ``SoftUpdate`` of the loss's targets (``eps = polyak``).
+        start: the :class:`~safe_marl.algorithms.modules.UniformStart` in front of the actor.
+        noise: the Gaussian exploration noise, clipped to the action spec's bounds.
+        updates: the updates run so far (TD3 steps its actor on every ``policy_delay``-th).
+
     Args:
         env: the env (for the specs).
         settings: hyperparameters (``lagrangian`` and ``replay=per_agent`` are the fused update's only).
+
+    Raises:
+        ValueError: settings that only the fused update has (:meth:`check`).
     """
 
     loss_names = ("actor_loss", "critic_loss")
@@ -56,7 +67,14 @@ class TorchRLAgents:
 
     @staticmethod
     def check(settings: DDPGSettings) -> None:
-        """Refuse the settings that only the fused update has, in one line."""
+        """Refuse the settings that only the fused update has, in one line.
+
+        Args:
+            settings: the learner's settings.
+
+        Raises:
+            ValueError: ``lagrangian=true``, or a ``replay`` other than ``"shared"``.
+        """
         if settings.lagrangian:
             raise ValueError("loss=torchrl has no Lagrangian learner (algo.lagrangian=true): its cost critic lives in "
                              "the fused update; use loss=fused")
@@ -99,17 +117,41 @@ class TorchRLAgents:
 
     # ------------------------------------------------------------------------------------------------ acting
     def policy(self, safety_layer: TensorDictModuleBase | None = None) -> TensorDictSequential:
-        """``start/actor -> noise -> safety layer [-> direct start]``, as :meth:`DDPGAgents.policy`."""
+        """``start/actor -> noise -> safety layer [-> direct start]``, as :meth:`DDPGAgents.policy`.
+
+        Args:
+            safety_layer: the safety layer to put after the noise, or ``None``.
+
+        Returns:
+            The collector's policy, a ``TensorDictSequential``
+                (:func:`~safe_marl.algorithms.modules.exploration_policy`).
+        """
         return exploration_policy(self.start, self.noise, safety_layer, self.settings.random_start)
 
     @torch.no_grad()
     def act(self, observation: Tensor) -> Tensor:
-        """The deterministic actions ``mu_i(o_i)``: ``(B, N, obs_dim) -> (B, N, act_dim)``."""
+        """The deterministic actions ``mu_i(o_i)``, no gradient.
+
+        Args:
+            observation: every agent's observation ``(*B, N, obs_dim)``.
+
+        Returns:
+            The actor's actions ``(*B, N, act_dim)`` in ``[-1, 1]``: no noise, no start-step draw.
+        """
         return self.actor.module(observation)
 
     # ------------------------------------------------------------------------------------------------ update
     def learn(self, batch: TensorDictBase) -> tuple[Tensor, ...]:
-        """One update from a TorchRL replay sample ``(M,)`` of the env's keys; the per-agent losses ``(N,)``."""
+        """One update from a TorchRL replay sample: critic and actor steps in ``update_order``, then the targets.
+
+        Args:
+            batch: a TensorDict ``(M,)`` of the env's keys (``("agents", "observation")``, ``("agents", "action")``
+                and ``"next"``'s reward, observation, done and terminated, each ``(M, N, ...)``).
+
+        Returns:
+            ``(actor_loss, critic_loss)``, ``(N,)`` each, each agent's batch mean. The actor's is NaN on an update
+                that does not step it (TD3 between its delayed steps), and the targets then stay.
+        """
         step_actor = self._actor_step()
         value = self._critic_loss(batch)
         if self.settings.update_order == "critic_first":  # the actor loss then reads the updated critic
@@ -138,11 +180,24 @@ class TorchRLAgents:
 
     # ------------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Tensors and plain containers only (a checkpoint loads with ``weights_only=True``)."""
+        """The learner's state for a checkpoint: tensors and plain containers only (it loads with
+        ``weights_only=True``).
+
+        Returns:
+            ``{"loss": ..., "actor_optimiser": ..., "critic_optimiser": ..., "updates": int}``.
+        """
         return {"loss": self.loss.state_dict(), "actor_optimiser": self.actor_optimiser.state_dict(),
                 "critic_optimiser": self.critic_optimiser.state_dict(), "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
+        """Load a :meth:`state_dict` in place (the optimisers keep the live parameters).
+
+        Args:
+            state: what :meth:`state_dict` returned.
+
+        Raises:
+            ValueError: a state of the fused update (``loss=fused``).
+        """
         if "loss" not in state:
             raise ValueError(f"this checkpoint's learner is the fused update's (keys {sorted(state)}); this run "
                              "trains with loss=torchrl")
@@ -155,7 +210,19 @@ class TorchRLAgents:
 class TD3Agents(TorchRLAgents):
     """TD3 (Fujimoto et al. 2018) on TorchRL's ``TD3Loss``: twin critics per agent (the minimum of their targets),
     target policy smoothing (``clip(N(0, policy_noise), ±noise_clip)`` on the target action) and the actor and
-    targets stepped every ``policy_delay`` updates. The critic loss is the sum of the twins' losses."""
+    targets stepped every ``policy_delay`` updates. The critic loss is the sum of the twins' losses.
+
+    Everything else is :class:`TorchRLAgents`'s; :meth:`TorchRLAgents.learn` returns NaN for the actor's loss on
+    the updates that do not step it.
+
+    Args:
+        env: the env (for the specs; the smoothed target action is clipped to its action spec's bounds).
+        settings: :class:`~safe_marl.algorithms.TD3Settings` (``policy_delay``, ``policy_noise``, ``noise_clip``).
+
+    Raises:
+        TypeError: ``settings`` is not a ``TD3Settings``.
+        ValueError: settings that only the fused update has (:meth:`TorchRLAgents.check`).
+    """
 
     _critic_name = "qvalue"
     _keys = MappingProxyType({**LOSS_KEYS, "action": ACTION})  # the replayed action, which the target smoothing noise is shaped like

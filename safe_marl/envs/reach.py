@@ -72,6 +72,11 @@ class ReachEnv(FastStepMixin, EnvBase):
         render_size: ``(height, width)`` of :meth:`render` images, positive integers.
         **arena: any other field of :class:`~safe_marl.envs.params.ArenaParams` (``dt``, ``safe_box``,
             ``reward``, ``clip_actions``, ...), whose defaults live there.
+
+    Raises:
+        ValueError: an unknown arena field or a bad value of one (:class:`~safe_marl.envs.params.ArenaParams`);
+            a bad ``render_size``, ``seed`` or ``num_envs``; an unknown ``backend`` or ``render_mode``; the
+            ``pybullet`` backend on another device than the CPU.
     """
 
     batch_locked = True
@@ -191,23 +196,41 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._s.clock.clone()
 
     def set_episode_steps(self, steps: Tensor) -> None:
-        """Set the episode-length counters ``(B,)`` (truncation at ``max_steps``) and leave the respawn clock and
+        """Set the episode-length counters (truncation at ``max_steps``) and leave the respawn clock and
         everything else as it is: the original code evaluated on its training env and then went on counting the
-        interrupted training episode's length on its own counter (DESIGN §6 row 21)."""
+        interrupted training episode's length on its own counter (DESIGN §6 row 21).
+
+        Args:
+            steps: ``(B,)`` non-negative integers (a tensor or anything ``torch.as_tensor`` reads), e.g. a
+                :attr:`step_count` read before.
+
+        Raises:
+            ValueError: ``steps`` is not ``B`` non-negative integers.
+        """
         steps = torch.as_tensor(steps, device=self.device)
         if steps.shape != (self.num_envs,) or steps.is_floating_point() or bool((steps < 0).any()):
             raise ValueError(f"episode steps must be {self.num_envs} non-negative integers, got {steps.tolist()}")
         self._s.steps = steps.to(torch.long).clone()
 
     def factory(self, **overrides) -> functools.partial:
-        """A picklable constructor of this env (e.g. for collectors that build envs in worker processes)."""
+        """A picklable constructor of this env (e.g. for collectors that build envs in worker processes).
+
+        Args:
+            **overrides: constructor arguments that replace this env's (``num_envs=``, ``seed=``, an arena field).
+
+        Returns:
+            ``functools.partial(ReachEnv, **kwargs)``: this env's constructor arguments with ``overrides``;
+                calling it builds a fresh env (its state is not copied).
+        """
         return functools.partial(ReachEnv, **{**self._init_kwargs, **overrides})
 
     def arena_state(self) -> dict[str, Tensor]:
         """Everything that fixes the env's future given the actions (for checkpoints): a dict of copies.
 
-        ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)``, ``steps`` and ``clock`` ``(B,)`` and the generator
-        state ``rng``.
+        Returns:
+            ``pos``, ``vel``, ``target``, ``seen`` ``(B, N, 2)`` (``target`` repeated per agent, ``seen`` its noisy
+                observation), ``steps`` and ``clock`` ``(B,)`` long, and ``rng``, the generator's state (a uint8
+                tensor).
         """
         s = self._s
         state = {name: getattr(s, name).clone() for name in _ArenaState.FIELDS}
@@ -215,7 +238,15 @@ class ReachEnv(FastStepMixin, EnvBase):
         return state
 
     def load_arena_state(self, state: dict[str, Tensor]) -> None:
-        """Restore a state from :meth:`arena_state` (bodies are moved too on the PyBullet backend)."""
+        """Restore a state from :meth:`arena_state` (bodies are moved too on the PyBullet backend).
+
+        Args:
+            state: what :meth:`arena_state` returned, for the same ``num_envs`` and ``n_agents``; a state without
+                ``clock`` (an older checkpoint's) takes ``steps`` for it.
+
+        Raises:
+            ValueError: other keys, or an entry of another shape, than this env's :meth:`arena_state`.
+        """
         expected = self.arena_state()
         if "clock" not in state and "steps" in state:  # a checkpoint from before the clock had its own field
             state = {**state, "clock": state["steps"]}
@@ -273,15 +304,18 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._pack(*self._outputs(constraint, observation, state, no, no, None, None))
 
     def reset_rows(self, done: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """:meth:`_reset` of the envs where ``done`` ``(B, 1)`` is set, giving their outputs only.
+        """:meth:`_reset` of the envs where ``done`` is set, giving their outputs only.
 
         For the fast paths (:meth:`step_and_maybe_reset`, the lean step path), which merge the reset envs' rows
         into what they carry. At thousands of envs a reset of every row, merged by ``torch.where``, took twice the
         step, mostly sorting spawns that were thrown away (``python scripts/bench_env.py``).
 
+        Args:
+            done: ``(B, 1)`` bool (or ``(B,)``), the envs to reset.
+
         Returns:
             the reset envs' indices ``(R,)`` and their ``("agents", ...)`` ``observation``, ``state`` and
-            ``constraint`` ``(R, N, ...)``: the rows of :meth:`_reset`'s output (its flags are all false).
+                ``constraint`` ``(R, N, ...)``: the rows of :meth:`_reset`'s output (its flags are all false).
         """
         rows, s = self._reset_state(done.view(-1)), self._s
         constraint, _, _, observation, state = self._geometry.measure(
@@ -324,10 +358,21 @@ class ReachEnv(FastStepMixin, EnvBase):
         return self._pack(*self.step_tensors(tensordict.get(ACTION, None)))
 
     def step_tensors(self, action: Tensor | None) -> tuple[dict[str, Tensor], Tensor, Tensor, Tensor]:
-        """:meth:`_step` on plain tensors: ``action`` ``(B, N, 2)`` -> (agent entries, done, terminated, truncated).
+        """:meth:`_step` on plain tensors: one step of every env, for callers that read tensors (the lean step
+        path) and need no TensorDict.
 
-        The agent entries are the ``("agents", ...)`` keys of :meth:`_step`'s output, the flags its root
-        ``(B, 1)`` ones; for callers that read tensors (the lean step path) and need no TensorDict.
+        Args:
+            action: ``(B, N, 2)`` float32 velocities (clipped to ``[-1, 1]`` unless ``clip_actions=False``).
+
+        Returns:
+            ``(agents, done, terminated, truncated)``: ``agents`` maps ``observation`` ``(B, N, obs_dim)``,
+                ``state`` ``(B, N, 4)``, ``constraint`` ``(B, N, K)``, ``reward`` and ``cost`` ``(B, N, 1)``,
+                ``done`` and ``terminated`` ``(B, N, 1)`` (expanded views of the root flags: read them, do not write)
+                to tensors, the keys of :meth:`_step`'s ``("agents", ...)``; the root flags are ``(B, 1)`` bool.
+
+        Raises:
+            ValueError: a missing action, or one not float32, of another shape or not finite; the env is then
+                left as it was.
         """
         s = self._s
         # Every check runs before the state changes, so a bad action leaves the env as it was.
@@ -441,12 +486,23 @@ class ReachEnv(FastStepMixin, EnvBase):
 
     # ----------------------------------------------------------------------------------------- rendering
     def render(self, env_index: int = 0) -> np.ndarray:
-        """RGB ``uint8`` image ``(H, W, 3)`` of env ``env_index`` (PyBullet camera or a torch top-down view)."""
+        """An image of one env (PyBullet camera or a torch top-down view).
+
+        Args:
+            env_index: which env of the batch, ``0 <= env_index < B``.
+
+        Returns:
+            RGB ``uint8`` array ``(H, W, 3)``, ``(H, W)`` being ``render_size``.
+
+        Raises:
+            ValueError: ``env_index`` outside ``[0, B - 1]``.
+        """
         if not 0 <= env_index < self.num_envs:
             raise ValueError(f"env_index must be in [0, {self.num_envs - 1}], got {env_index}")
         return self._arena.render(self._s.pos.cpu(), self._s.target[:, 0].cpu(), env_index)
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the backend (PyBullet's connection) and the env (TorchRL's ``close``)."""
         if getattr(self, "_arena", None) is not None:
             self._arena.close()
         super().close(raise_if_closed=raise_if_closed)

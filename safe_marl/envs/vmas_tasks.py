@@ -138,6 +138,7 @@ class VmasSafetySignals(Transform):
 
     @property
     def n_signals(self) -> int:
+        """``K``: one row per rival, plus one where the task has obstacles."""
         n = self.parent.base_env.n_agents
         return n - 1 + (1 if self._has_obstacles() else 0)
 
@@ -197,6 +198,14 @@ class VmasSafetySignals(Transform):
         return self._write(next_tensordict, cost=True)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Declare ``(group, "state")`` ``(B, N, S)`` and ``(group, "constraint")`` ``(B, N, K)`` (in place).
+
+        Args:
+            observation_spec: VMAS's observation spec.
+
+        Returns:
+            ``observation_spec`` with the two entries.
+        """
         agents = observation_spec[self.group]
         batch, n = agents.shape[:-1], agents.shape[-1]
         s = 4 + (2 if self._has_obstacles() else 0)
@@ -205,11 +214,13 @@ class VmasSafetySignals(Transform):
         return observation_spec
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        """Declare ``(group, "cost")`` ``(B, N, 1)`` in ``reward_spec`` (in place) and return it."""
         agents = reward_spec[self.group]
         agents["cost"] = Unbounded((*agents.shape, 1), device=agents.device)
         return reward_spec
 
     def transform_done_spec(self, done_spec: Composite) -> Composite:
+        """Declare the root ``truncated`` ``(B, 1)`` bool in ``done_spec`` (in place) and return it."""
         done = done_spec["done"]
         done_spec["truncated"] = Categorical(2, shape=done.shape, dtype=torch.bool, device=done.device)
         return done_spec
@@ -234,6 +245,12 @@ class SafeVmasEnv(TransformedEnv):
         device: torch device of the simulation.
         margin, lookahead, contact: see :class:`VmasSafetySignals`.
         scenario_kwargs: further keyword arguments of the VMAS scenario.
+
+    Raises:
+        ImportError: VMAS is not installed (the ``vmas`` extra).
+        ValueError: an unknown scenario; a bad ``num_envs``, ``max_steps``, ``seed``, ``margin``, ``lookahead``
+            or ``contact``; an agent count the task does not take; a task with no safety signal (one agent and
+            no obstacle) or an obstacle shape other than a sphere or a box.
     """
 
     def __init__(self, scenario: str = "navigation", n_agents: int | None = 4, num_envs: int = 32,
@@ -269,23 +286,38 @@ class SafeVmasEnv(TransformedEnv):
 
     @property
     def max_steps(self) -> int:
+        """The episode length at which the transform truncates."""
         return self._max_steps
 
     @property
     def n_agents(self) -> int:
+        """``N``, the task's agents."""
         return self.base_env.n_agents
 
     @property
     def num_envs(self) -> int:
+        """``B``, the envs VMAS simulates side by side."""
         return self.base_env.num_envs
 
     @property
     def safety_metadata(self) -> SafetyMetadata:
+        """What the safety layers read beyond the specs: the obstacle row (where there is one) is hard, the pair
+        rows are not; the first two state dims are the position; :meth:`make_env` builds the pre-training's
+        data env."""
         k = self.transform.n_signals
         obstacle = k > self.n_agents - 1
         return SafetyMetadata(hard=(False,) * (self.n_agents - 1) + ((True,) if obstacle else ()), position_dim=2,
                               make_env=self.make_env)
 
     def make_env(self, num_envs: int, seed: int) -> SafeVmasEnv:
-        """A fresh env of the same task (what the constraint-model pre-training collects from)."""
+        """A fresh env of the same task (what the constraint-model pre-training collects from).
+
+        Args:
+            num_envs: ``B`` of the new env.
+            seed: its VMAS seed.
+
+        Returns:
+            A ``SafeVmasEnv`` with this one's scenario, agents, episode length, device, signal settings and
+                scenario arguments.
+        """
         return SafeVmasEnv(num_envs=num_envs, seed=seed, **self._init)

@@ -34,8 +34,8 @@ def exact_signal_gradients(positions: Tensor, dt: float) -> tuple[Tensor, Tensor
 
     Returns:
         ``g`` ``(*batch, N, K, 2)`` and ``g^R`` ``(*batch, N, K, 2 (N - 1))`` with ``K = 4 + 2 (N - 1)``, signal
-        order of :class:`~safe_marl.envs.geometry.ArenaGeometry` and rival actions in
-        :func:`~safe_marl.contract.rival_index` order (columns ``2 j + d`` for rival slot ``j``, axis ``d``).
+            order of :class:`~safe_marl.envs.geometry.ArenaGeometry` and rival actions in
+            :func:`~safe_marl.contract.rival_index` order (columns ``2 j + d`` for rival slot ``j``, axis ``d``).
     """
     *batch, n, _ = positions.shape
     dev, dtype = positions.device, positions.dtype
@@ -71,6 +71,9 @@ class AnalyticSignalModel(LinearSignalModel):
         kind: ``"rasm"``, ``"rsgsm"`` or ``"rgsm"``.
         n_agents: ``N``.
         dt: the arena's integration step.
+
+    Raises:
+        ValueError: an unknown ``kind``.
     """
 
     def __init__(self, kind: str, n_agents: int, dt: float):
@@ -83,10 +86,17 @@ class AnalyticSignalModel(LinearSignalModel):
         self.register_buffer("rivals", rival_index(n_agents), persistent=False)
 
     def forward(self, state: Tensor) -> tuple[Tensor, Tensor | None]:
-        """``g`` ``(*batch, N, K, 2)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, 2 (N - 1))``.
+        """The arena's exact signal gradients at ``state``.
 
         Args:
             state: all agents' states ``(*batch, N, 4)``; only the positions ``state[..., :2]`` are used.
+
+        Returns:
+            ``g`` ``(*batch, N, K, 2)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, 2 (N - 1))``, else
+                ``None``.
+
+        Raises:
+            ValueError: ``state`` is not ``(*batch, N, 4)``.
         """
         if state.shape[-2:] != (self.n_agents, ARENA_STATE):
             raise ValueError(f"states must have shape (*batch, {self.n_agents}, {ARENA_STATE}), got {tuple(state.shape)}")
@@ -94,5 +104,9 @@ class AnalyticSignalModel(LinearSignalModel):
         return g, (g_rival if self.uses_rival_actions else None)
 
     def config(self) -> dict:
-        """What a checkpoint must match (the analytic model has no weights; recorded for resume checks)."""
+        """What a checkpoint must match (the analytic model has no weights; recorded for resume checks).
+
+        Returns:
+            ``{"kind", "n_agents", "n_signals", "signal_model": "analytic"}``.
+        """
         return {"kind": self.kind, "n_agents": self.n_agents, "n_signals": self.n_signals, "signal_model": "analytic"}

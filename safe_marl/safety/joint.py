@@ -3,11 +3,11 @@
 With the joint action ``a`` ``(*batch, n)`` (``n = 2N``), rows ``r_k(a) = c_k + G_k a`` ``(*batch, m)`` and bounds
 ``low <= a <= high``, the **hard problem** is
 
-    ``a* = argmin_a ||a - mu||^2 / 2   s.t.   r_k(a) <= 0 (k = 1..m),   low <= a <= high``.
+    a* = argmin_a ||a - mu||^2 / 2   s.t.   r_k(a) <= 0 (k = 1..m),   low <= a <= high.
 
 When it is infeasible, the **soft problem** (always feasible, strictly convex, a unique solution) is solved instead:
 
-    ``a_soft = argmin_{low <= a <= high} ||a - mu||^2 / 2 + sum_k (w_k / 2) (max(0, r_k(a)) / |G_k|)^2``
+    a_soft = argmin_{low <= a <= high} ||a - mu||^2 / 2 + sum_k (w_k / 2) (max(0, r_k(a)) / |G_k|)^2
 
 with ``w_k = hard_weight`` for the priority rows (the box signals, whose violation is a hard failure) and
 ``soft_weight`` for the others (``hard_weight / soft_weight = 1e4``: the box rows win any conflict). Dividing by
@@ -152,7 +152,7 @@ def joint_projection(
 
     Returns:
         :class:`JointProjection`: ``action (*batch, n)``, ``multiplier (*batch, m)``, ``feasible (*batch,)``.
-        The work runs batch-last (:func:`joint_projection_batch_last`); this wrapper transposes in and out.
+            The work runs batch-last (:func:`joint_projection_batch_last`); this wrapper transposes in and out.
     """
     if g.dim() < 2 or mu.shape != g.shape[:-2] + g.shape[-1:] or c.shape != g.shape[:-1]:
         raise ValueError(

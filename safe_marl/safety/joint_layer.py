@@ -24,7 +24,7 @@ class JointSafetyLayer(TensorDictModuleBase):
     With ``g, g^R = model(s)`` (a rival-gnostic model: ``rgsm``'s heads, or the analytic model) and the observed
     signals ``c(s)``, every agent's every signal is a row in the joint action ``a = (a_1, ..., a_N)``:
 
-        ``c_{i,k}(s) + g_{i,k}^T a_i + g^R_{i,k}^T a^R_i <= 0``
+        c_{i,k}(s) + g_{i,k}^T a_i + g^R_{i,k}^T a^R_i <= 0
 
     and the layer solves ``min sum_i ||a_i - mu_i||^2 / 2`` over these rows and ``low <= a <= high``
     (:func:`~safe_marl.safety.joint.joint_projection`, on rows built batch-last). A pair's separation signal is a
@@ -34,12 +34,13 @@ class JointSafetyLayer(TensorDictModuleBase):
     infeasible.
 
     Reads and writes the keys of :class:`~safe_marl.safety.layer.SafetyLayer`: ``("agents", "action")``
-    ``(*B, N, 2)`` (corrected), ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``:
-    ``multiplier`` ``(*B, N, K)`` (each row's multiplier, shared by both copies of a deduplicated row),
-    ``correction`` ``||a*_i - mu_i||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` (the env's, per agent).
+    ``(*B, N, A)`` (corrected; the arena: ``A = 2``), ``("agents", "action_proposed")``, and
+    ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)`` (each row's multiplier, shared by both copies of a
+    deduplicated row), ``correction`` ``||a*_i - mu_i||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` (the
+    env's, per agent).
 
     Args:
-        model: a signal model whose forward returns ``g`` ``(*B, N, K, 2)`` and ``g^R`` ``(*B, N, K, 2 (N - 1))``
+        model: a signal model whose forward returns ``g`` ``(*B, N, K, A)`` and ``g^R`` ``(*B, N, K, A (N - 1))``
             (``None`` only for one agent).
         low, high: action bounds: floats (every dim), or ``(A,)`` per dim.
         hard: ``(K,)`` flags of the rows kept first (the env's ``safety_metadata.hard``: the arena's four
@@ -48,6 +49,10 @@ class JointSafetyLayer(TensorDictModuleBase):
         hard_weight, soft_weight: soft-problem weights of the box and the separation rows.
         margin: every row is tightened to ``<= -margin``, so that the float32 rounding of the executed step
             (about 1e-8) does not leave a signal the model predicts at 0 slightly positive.
+
+    Raises:
+        ValueError: a model that gives no rival gradients for ``N > 1`` (``rasm``, ``rsgsm``); non-finite bounds
+            or ``low > high``; a negative ``margin``; ``hard`` of another length than ``K``.
     """
 
     solver = "joint"
@@ -131,7 +136,20 @@ class JointSafetyLayer(TensorDictModuleBase):
         ]
 
     def rows(self, g: Tensor, g_rival: Tensor | None, constraint: Tensor) -> tuple[Tensor, Tensor]:
-        """Joint rows ``G`` ``(*B, m, 2N)`` and ``c`` ``(*B, m)`` from per-agent gradients and signals."""
+        """Joint rows ``G`` and ``c`` from per-agent gradients and signals, batch-first.
+
+        Row ``(i, k)`` holds agent ``i``'s own gradient in its own columns and ``g^R`` in its rivals'; the joint
+        action is agent-major (agent ``j``'s dims at ``j A .. j A + A - 1``). Only the kept rows are returned
+        (``m = N K``, fewer with ``dedupe``).
+
+        Args:
+            g: own-action gradients ``(*B, N, K, A)``.
+            g_rival: rival-action gradients ``(*B, N, K, A (N - 1))`` in rival order, or ``None`` (one agent).
+            constraint: the observed signals ``(*B, N, K)``.
+
+        Returns:
+            ``(G, c)``: ``G`` ``(*B, m, N A)`` and ``c`` ``(*B, m)``.
+        """
         *batch, n, k, d = g.shape
         cols = g.unsqueeze(-2)
         if g_rival is not None:
@@ -141,8 +159,20 @@ class JointSafetyLayer(TensorDictModuleBase):
         return big, constraint.reshape(*batch, n * k).index_select(-1, self.keep)
 
     def analytic_rows(self, state: Tensor, constraint: Tensor) -> tuple[Tensor, Tensor]:
-        """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``, batch-last:
-        ``G`` ``(m, 2N, P)`` and ``c`` ``(m, P)`` with ``P = prod(*B)``."""
+        """:meth:`rows` of the analytic model straight from the positions ``state[..., :2]``, batch-last.
+
+        Every row is the fixed ``±dt`` pattern of the arena's layout (box rows, then ``x``/``y`` rows per rival),
+        times ``sign(x_i[d] - x_r[d])`` on the separation rows; the ``(N K, 2N)`` gradients are never built.
+        Only for an :class:`~safe_marl.safety.analytic.AnalyticSignalModel` layer (the buffers it reads are built
+        for that model only).
+
+        Args:
+            state: the arena's states ``(*B, N, 4)``, rows ``(x, v)``.
+            constraint: the observed signals ``(*B, N, K)``.
+
+        Returns:
+            ``(G, c)``: ``G`` ``(m, 2N, P)`` and ``c`` ``(m, P)``, with ``P = prod(*B)`` problems along the last dim.
+        """
         flat = state.reshape(-1, state.shape[-2] * state.shape[-1]).T  # (4N, P), agent j's axis d at 4 j + d
         delta = flat.index_select(0, self.sep_own) - flat.index_select(0, self.sep_rival)  # (S, P)
         sign = torch.where(delta == 0, self.sep_tie.unsqueeze(-1), torch.sign(delta))
@@ -159,13 +189,23 @@ class JointSafetyLayer(TensorDictModuleBase):
         """The batched correction behind :meth:`forward`.
 
         Args:
-            mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+            mu: the proposed actions ``(*B, N, A)``.
+            state: the agents' states ``(*B, N, S)``, what the model reads (the analytic model: the arena's
+                ``(*B, N, 4)``).
+            constraint: the observed signals ``c(s)`` ``(*B, N, K)``.
             check: raise on non-finite inputs (``False``: as :meth:`SafetyLayer.correct`).
             multipliers: accepted for :meth:`SafetyLayer.correct`'s signature; the joint solver's multipliers
                 come with its solution, so they are returned either way.
 
         Returns:
-            actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
+            ``(action, multiplier, infeasible)``: the corrected actions ``(*B, N, A)`` inside the bounds, each
+                row's multiplier ``(*B, N, K)`` (both copies of a deduplicated row get the kept one's), and ``(*B, N)``
+                bool, the same for every agent of an env: the hard problem had no solution and the soft one was
+                returned.
+
+        Raises:
+            ValueError: with ``check``, a non-finite ``mu``, ``state`` or ``constraint`` (or, from the learned
+                model, non-finite rows or states of another shape).
         """
         if check:
             check_inputs(mu, state, constraint)

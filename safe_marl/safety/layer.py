@@ -18,7 +18,16 @@ AGENTS = "agents"
 
 
 def check_inputs(mu: Tensor, state: Tensor, constraint: Tensor) -> None:
-    """Raise ``ValueError`` naming the first non-finite input of a safety layer."""
+    """Raise ``ValueError`` naming the first non-finite input of a safety layer.
+
+    Args:
+        mu: the proposals ``(*B, N, A)``.
+        state: the states ``(*B, N, S)``.
+        constraint: the signals ``(*B, N, K)``.
+
+    Raises:
+        ValueError: one of them holds a NaN or an infinity (the first such is named).
+    """
     for name, x in (("action", mu), ("state", state), ("constraint", constraint)):
         if not all_finite(x):
             raise ValueError(f"safety layer got a non-finite ('agents', {name!r}); inputs must be finite")
@@ -29,7 +38,7 @@ class SafetyLayer(TensorDictModuleBase):
 
     With ``g, g^R = model(s)`` and the observed signals ``c(s)``, every agent solves
 
-        ``a* = argmin_a ||a - mu||^2 / 2   s.t.   c_k(s) + g_k^T a [+ g^R_k^T a^R] <= 0  for all k``
+        a* = argmin_a ||a - mu||^2 / 2   s.t.   c_k(s) + g_k^T a [+ g^R_k^T a^R] <= 0  for all k
 
     ``closed_form`` (thesis eq. 2.8-2.9) keeps only the most violated constraint; its result is clipped to the
     action bounds (the env clips anyway, so the stored action is the executed one). ``exact`` solves the QP
@@ -37,9 +46,9 @@ class SafetyLayer(TensorDictModuleBase):
     infeasible. For ``rgsm`` the rivals' actions ``a^R`` start as their (clipped) proposals and ``iterations``
     simultaneous rounds re-correct every agent given the rivals' current corrected actions.
 
-    Reads ``("agents", "action")`` ``(*B, N, 2)``, ``("agents", "state")`` ``(*B, N, 4)`` and
-    ``("agents", "constraint")`` ``(*B, N, K)``; writes the corrected ``("agents", "action")``, the proposal
-    ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)``,
+    Reads ``("agents", "action")`` ``(*B, N, A)``, ``("agents", "state")`` ``(*B, N, S)`` (the arena: ``A = 2``,
+    ``S = 4``) and ``("agents", "constraint")`` ``(*B, N, K)``; writes the corrected ``("agents", "action")``, the
+    proposal ``("agents", "action_proposed")``, and ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)``,
     ``correction`` ``||a* - mu||`` ``(*B, N, 1)`` and ``infeasible`` ``(*B, N, 1)`` bool.
 
     With ``margin > 0`` every row is tightened to ``c_k(s) + g_k^T a [+ g^R_k^T a^R] <= -margin``: a model that is
@@ -52,6 +61,11 @@ class SafetyLayer(TensorDictModuleBase):
         iterations: rounds of the rival-gnostic update (``rgsm`` only; 1 otherwise).
         low, high: action bounds: floats (every dim), or ``(A,)`` per dim.
         margin: how far inside each row the correction aims (``>= 0``, in the signals' units).
+
+    Raises:
+        ValueError: an unknown ``solver``; ``iterations`` not an integer ``>= 1``, or ``> 1`` for a model other
+            than ``rgsm``; non-finite bounds, ``low > high``, or per-dim bounds of another size than the model's
+            ``A``; a negative or non-finite ``margin``.
     """
 
     def __init__(
@@ -92,14 +106,23 @@ class SafetyLayer(TensorDictModuleBase):
         """The batched correction behind :meth:`forward`.
 
         Args:
-            mu: proposals ``(*B, N, 2)``; state: ``(*B, N, 4)``; constraint: ``(*B, N, K)``.
+            mu: the proposed actions ``(*B, N, A)``.
+            state: the agents' states ``(*B, N, S)``, what the model reads.
+            constraint: the observed signals ``c(s)`` ``(*B, N, K)``.
             check: raise on non-finite inputs; ``False`` skips the check for callers whose inputs are an env's
                 outputs and whose env checks the corrected action (the lean step path).
             multipliers: ``False`` returns ``None`` for the multipliers of the closed form (for callers that
                 drop them; the exact solver's come with its solution anyway).
 
         Returns:
-            actions ``(*B, N, 2)``, multipliers ``(*B, N, K)``, infeasible ``(*B, N)`` bool.
+            ``(action, multiplier, infeasible)``: the corrected actions ``(*B, N, A)`` inside the bounds, the
+                rows' multipliers ``(*B, N, K)`` (``None`` for the closed form with ``multipliers=False``), and
+                ``(*B, N)`` bool, where the exact solver found no action meeting every row (always ``False`` for the
+                closed form).
+
+        Raises:
+            ValueError: with ``check``, a non-finite ``mu``, ``state`` or ``constraint``; from the model, states
+                of another shape than ``(*B, N, S)``.
         """
         if check:
             check_inputs(mu, state, constraint)
@@ -130,6 +153,20 @@ class SafetyLayer(TensorDictModuleBase):
         return result.action, result.multiplier, ~result.feasible
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Correct ``tensordict``'s proposal in place (:meth:`correct`, inputs checked).
+
+        Args:
+            tensordict: holds ``("agents", "action")`` ``(*B, N, A)``, ``("agents", "state")`` and
+                ``("agents", "constraint")``.
+
+        Returns:
+            The same tensordict with the corrected ``("agents", "action")``, ``("agents", "action_proposed")``
+                and ``("agents", "safety", ...)``: ``multiplier`` ``(*B, N, K)``, ``correction`` ``(*B, N, 1)``,
+                ``infeasible`` ``(*B, N, 1)`` bool.
+
+        Raises:
+            ValueError: a non-finite input (:meth:`correct`).
+        """
         mu = tensordict.get((AGENTS, "action"))
         action, multiplier, infeasible = self.correct(
             mu, tensordict.get((AGENTS, "state")), tensordict.get((AGENTS, "constraint"))

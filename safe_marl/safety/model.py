@@ -47,6 +47,9 @@ class HeadBank(nn.Module):
         n_groups: ``G`` independent copies of the bank (1 = shared by all agents, N = one per agent).
         last_init: half-width of the last layer's uniform initialisation.
         init: ``"default"`` or ``"thesis_code"``.
+
+    Raises:
+        ValueError: an unknown ``init``, or ``hidden`` not a sequence of positive integers.
     """
 
     def __init__(
@@ -91,7 +94,14 @@ class HeadBank(nn.Module):
         return self.flat(z).view(z.shape[0], z.shape[1], self.n_heads, -1)
 
     def flat(self, z: Tensor) -> Tensor:
-        """:meth:`forward` with the heads' outputs side by side: ``(G, M, in_dim) -> (G, M, H out_dim)``."""
+        """:meth:`forward` with the heads' outputs side by side (no reshape: what the constraint model reads).
+
+        Args:
+            z: ``(G, M, in_dim)`` rows of each group.
+
+        Returns:
+            ``(G, M, H out_dim)``: head ``h``'s output in columns ``h out_dim .. (h + 1) out_dim - 1``.
+        """
         (weight, bias), *rest = self._matrices()
         x = torch.bmm(z, weight).add_(bias)
         for weight, bias in rest:
@@ -163,6 +173,7 @@ class LinearSignalModel(nn.Module):
 
     @property
     def uses_rival_actions(self) -> bool:
+        """Whether the model gives rival-action gradients ``g^R`` (``rgsm`` with more than one agent)."""
         return self.rival_dim > 0
 
     def rival_actions(self, action: Tensor) -> Tensor:
@@ -175,7 +186,12 @@ class LinearSignalModel(nn.Module):
         """Next-step signals under the linear model: ``c(s) + g^T a [+ g^R^T a^R]`` -> ``(*batch, N, K)``.
 
         Args:
-            state: ``(*batch, N, S)``; constraint: ``c(s)`` ``(*batch, N, K)``; action: ``(*batch, N, A)``.
+            state: the agents' states ``(*batch, N, S)``.
+            constraint: the observed signals ``c(s)`` ``(*batch, N, K)``.
+            action: the agents' actions ``(*batch, N, A)``.
+
+        Returns:
+            The predicted ``c(s')`` ``(*batch, N, K)``.
         """
         g, g_rival = self(state)
         pred = constraint + (g @ action.unsqueeze(-1)).squeeze(-1)
@@ -204,6 +220,10 @@ class ConstraintModel(LinearSignalModel):
         action_dim: ``A``, each agent's action size (the env's action spec; the arena's: 2).
         position_dim: the leading state dims that ``inputs="positions"`` keeps (default: half the state, the
             position of an ``(x, v)`` state).
+
+    Raises:
+        ValueError: an unknown ``kind``, ``inputs`` or ``init``; ``n_agents``, ``n_signals``, ``state_dim`` or
+            ``action_dim`` below 1; ``position_dim`` outside ``1..state_dim``; a bad ``hidden``.
     """
 
     def __init__(
@@ -245,7 +265,19 @@ class ConstraintModel(LinearSignalModel):
                              persistent=False)
 
     def inputs(self, state: Tensor) -> Tensor:
-        """Model input ``z`` from all agents' states ``(*batch, N, S)`` -> ``(*batch, N, in_dim)``."""
+        """Model input ``z`` of every agent from all agents' states.
+
+        With ``inputs="positions"`` each state is first cut to its leading dims: ``S'`` is ``position_dim``
+        there, else ``S``.
+
+        Args:
+            state: all agents' states ``(*batch, N, S)``.
+
+        Returns:
+            ``(*batch, N, in_dim)``: agent ``i``'s own ``S'`` dims for ``rasm`` (``in_dim = S'``); for ``rsgsm``
+                and ``rgsm`` its own followed by its rivals' in :func:`~safe_marl.contract.rival_index` order
+                (``in_dim = N S'``).
+        """
         if self.input_kind == "positions":
             state = state[..., :self.position_dim]
         if self.kind == "rasm":
@@ -271,7 +303,10 @@ class ConstraintModel(LinearSignalModel):
 
         Returns:
             ``g`` ``(*batch, N, K, A)`` and, for ``rgsm`` with rivals, ``g^R`` ``(*batch, N, K, A (N - 1))``
-            (rival actions in rival order), else ``None``.
+                (rival actions in rival order), else ``None``.
+
+        Raises:
+            ValueError: ``state`` is not ``(*batch, N, S)`` for this model's ``N`` and ``S``.
         """
         if state.shape[-2:] != (self.n_agents, self.state_dim):
             raise ValueError(
@@ -283,6 +318,10 @@ class ConstraintModel(LinearSignalModel):
         return out[..., :self.action_dim], out[..., self.action_dim:]
 
     def config(self) -> dict:
-        """What a checkpoint must match to be loaded into this model."""
+        """What a checkpoint must match to be loaded into this model.
+
+        Returns:
+            ``{"kind", "n_agents", "n_signals", "hidden", "shared", "inputs"}`` as plain values.
+        """
         return {"kind": self.kind, "n_agents": self.n_agents, "n_signals": self.n_signals,
                 "hidden": list(self.hidden), "shared": self.shared, "inputs": self.input_kind}

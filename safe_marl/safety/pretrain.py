@@ -122,10 +122,16 @@ class Exposure:
 class PretrainLog:
     """Per-epoch, per-signal mean squared errors of the linear model: ``train[epoch][k]``, ``eval[epoch][k]``.
 
-    ``quality`` compares the trained model with the arena's exact gradients (``None`` where not measured).
-    ``exposure`` counts what every collection of the pre-training met (training and eval data, and the quality
-    check's); the model file does not keep it (it describes the run's data, not the model): the training script
+    The model file does not keep ``exposure`` (it describes the run's data, not the model): the training script
     writes it to the run's ``pretrain.json``.
+
+    Attributes:
+        train: per epoch, the mean over its Adam steps of each signal's batch MSE (``K`` floats an epoch).
+        eval: per epoch, each signal's MSE on fresh random transitions after it (``K`` floats an epoch).
+        quality: the trained model against the arena's exact gradients (:class:`ModelQuality`), ``None`` where
+            not measured.
+        exposure: what every collection of the pre-training met (training and eval data, and the quality
+            check's): :class:`Exposure`.
     """
 
     train: list[list[float]] = field(default_factory=list)
@@ -134,7 +140,11 @@ class PretrainLog:
     exposure: Exposure = field(default_factory=Exposure)
 
     def metrics(self) -> dict[str, float]:
-        """The quality record ``safety/quality/...`` (empty when not measured); see :meth:`ModelQuality.metrics`."""
+        """The quality record ``safety/quality/...`` (empty when not measured); see :meth:`ModelQuality.metrics`.
+
+        Returns:
+            ``{"safety/quality/<field>/signal_<k>": value, ...}``, or ``{}`` without :attr:`quality`.
+        """
         return self.quality.metrics() if self.quality is not None else {}
 
 
@@ -151,13 +161,16 @@ def collect_transitions(env: EnvBase, steps: int, exposure: Exposure | None = No
     DESIGN §6 row 11).
 
     Args:
-        env: the data env; steps: transitions to collect (rounded up to whole steps of the env batch).
+        env: the data env (batched over ``num_envs``; reset first).
+        steps: transitions to collect, rounded up to whole steps of the env batch: ``ceil(steps / num_envs)``
+            steps of every env.
         exposure: where given, the collection's violations and failures are added to it.
 
     Returns:
-        TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, 4)``, ``constraint`` and
-        ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)`` (as executed, i.e. clipped), ``T >= steps``,
-        env-major (each env's steps in time order; one env: plain time order).
+        TensorDict of batch ``(T,)`` with ``state`` and ``next_state`` ``(T, N, S)``, ``constraint`` and
+            ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, A)`` (as executed, i.e. clipped to the spec's
+            bounds); ``T = ceil(steps / num_envs) num_envs >= steps``, env-major (each env's steps in time order; one
+            env: plain time order). The arena: ``S = 4``, ``A = 2``.
     """
     path = StepPath(env, _no_policy)
     # TorchRL's collector runs its policy once when it is built (to learn its output keys), which draws one
@@ -290,8 +303,21 @@ def evaluate_constraint_model(
     model: ConstraintModel, env: EnvBase, steps: int, post_step_positions: bool = False,
     exposure: Exposure | None = None,
 ) -> torch.Tensor:
-    """Per-signal MSE ``(K,)`` of ``model`` on ``steps`` fresh random transitions of ``env`` (counted into
-    ``exposure`` where given)."""
+    """Per-signal MSE of ``model``'s next-signal prediction on fresh random transitions of ``env``.
+
+    Puts ``model`` in eval mode (and leaves it there); runs without gradients.
+
+    Args:
+        model: the constraint model.
+        env: the data env (:func:`collect_transitions` resets it).
+        steps: transitions to collect (:func:`collect_transitions`).
+        post_step_positions: measure on states that hold the next state's positions (DESIGN §6 row 8), as the
+            pre-training with that switch trains.
+        exposure: where given, the collection is counted into it.
+
+    Returns:
+        ``(K,)``: each signal's squared error, averaged over transitions and agents.
+    """
     model.eval()
     data = collect_transitions(env, steps, exposure)
     if post_step_positions:
@@ -310,6 +336,19 @@ def measure_quality(model: ConstraintModel, env: EnvBase, steps: int, seed: int 
     a reset, so many envs would only show the first steps after a spawn, where the agents are well apart. The
     global torch RNG (the random policy draws from it) is restored afterwards, so measuring changes no later
     random draw of the run. Its collection is counted into ``exposure`` where given.
+
+    Args:
+        model: the constraint model to measure.
+        env: the run's env; only its ``safety_metadata`` and ``max_steps`` are read.
+        steps: fresh transitions to measure on, over ``ceil(steps / max_steps)`` envs.
+        seed: the seed of the fresh env.
+        exposure: where given, the collection is counted into it.
+
+    Returns:
+        The :class:`ModelQuality` per signal (:func:`~safe_marl.safety.quality.gradient_quality`).
+
+    Raises:
+        ValueError: ``env`` publishes no ``arena_dt`` or no ``make_env`` (not the reach arena).
     """
     meta = metadata(env)
     if meta.arena_dt is None or meta.make_env is None:
@@ -330,8 +369,23 @@ def data_env(env, settings: PretrainSettings):
 
 
 def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: PretrainLog | None = None) -> Path:
-    """Write ``model`` (config, weights, pre-training log) atomically to ``path`` (a disk that refuses it raises
-    :class:`~safe_marl.diskio.WriteFailed` and leaves ``path`` as it was)."""
+    """Write ``model`` (config, weights, pre-training log) atomically to ``path``.
+
+    The file is a ``torch.save`` dict ``{"config", "state_dict", "log"}`` that :func:`load_constraint_model` reads;
+    the log keeps ``train``, ``eval`` and ``quality``, not the exposure. Missing parent folders are made.
+
+    Args:
+        model: the constraint model.
+        path: the file to write (replaced in one rename where it exists).
+        log: the pre-training log to keep beside the weights, or ``None``.
+
+    Returns:
+        ``path`` as a ``Path``.
+
+    Raises:
+        safe_marl.diskio.WriteFailed: the disk refused the write (full, over quota, failing); ``path`` is left
+            as it was.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fit = None if log is None else {k: v for k, v in dataclasses.asdict(log).items() if k != "exposure"}
@@ -346,9 +400,20 @@ def save_constraint_model(model: ConstraintModel, path: str | os.PathLike, log: 
 def load_constraint_model(model: ConstraintModel, path: str | os.PathLike) -> PretrainLog | None:
     """Load weights saved by :func:`save_constraint_model` into ``model`` (safely, ``weights_only=True``).
 
+    A file from before ``safety.inputs`` is read as ``inputs="state"``.
+
+    Args:
+        model: the constraint model to load into, in place; its :meth:`~ConstraintModel.config` must match the
+            file's.
+        path: the file.
+
+    Returns:
+        The pre-training log saved with the weights (its ``exposure`` empty), or ``None`` where none was saved.
+
     Raises:
         FileNotFoundError: no file at ``path``.
-        ValueError: the file is not a constraint-model checkpoint, or was made for another model/agent count.
+        ValueError: the file is not a constraint-model checkpoint, or was made for another model/agent count,
+            or for other state or action sizes.
     """
     path = Path(path)
     if not path.is_file():

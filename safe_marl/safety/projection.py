@@ -58,7 +58,7 @@ def closed_form_correction(mu: Tensor, g: Tensor, c: Tensor, eps: float = 1e-8) 
 
     Returns:
         ``(action (*batch, d), multiplier (*batch, K))``; the multiplier holds
-        ``lambda_{k*}`` at ``k*`` and zeros elsewhere.
+            ``lambda_{k*}`` at ``k*`` and zeros elsewhere.
     """
     _validate(mu, g, c)
     return _closed_form(mu, g, c, eps)
@@ -210,7 +210,7 @@ def exact_correction(
 
     Returns:
         :class:`ExactProjection` with ``action (*batch, 2)``, ``multiplier (*batch, K)``
-        (signal-constraint multipliers) and ``feasible (*batch,)``.
+            (signal-constraint multipliers) and ``feasible (*batch,)``.
     """
     _validate(mu, g, c)
     return _exact(mu, g, c, low, high, tol)

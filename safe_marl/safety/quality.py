@@ -46,7 +46,21 @@ PREFIX = "safety/quality"
 class ModelQuality:
     """Per-signal quality of a constraint model, each field a list over the ``K`` signals (see the module doc).
 
-    ``rival_*`` are ``None`` for models without rival gradients.
+    Attributes:
+        kind: the model's kind (``rasm``, ``rsgsm``, ``rgsm``).
+        sign_accuracy: share of the nonzero exact gradient components whose sign the model gets right.
+        cosine: mean ``cos(g, g*)`` over the agent-steps where ``g*`` is nonzero.
+        relative_error: mean ``||g - g*|| / ||g*||`` over the same agent-steps. Each of the three is NaN for a
+            signal whose ``g*`` is zero on every agent-step.
+        mse: the model's MSE of the next-step signal prediction.
+        exact_mse: the exact linearisation's MSE.
+        best_mse: the MSE of the exact linearisation with only the terms this kind uses.
+        zero_mse: the MSE of predicting ``c(s') = c(s)``.
+        identifiable: whether each head's ``g*`` is a function of the model's input.
+        converged: identifiable and ``sign_accuracy >= 0.99`` and ``cosine >= 0.95``.
+        rival_sign_accuracy: ``sign_accuracy`` of the rival part ``g^R`` alone (NaN on box rows); ``None`` for
+            models without rival gradients.
+        rival_cosine: ``cosine`` of the rival part alone, as ``rival_sign_accuracy``.
     """
 
     kind: str
@@ -64,12 +78,17 @@ class ModelQuality:
 
     @property
     def unconverged(self) -> list[int]:
-        """Identifiable heads that did not converge."""
+        """The indices ``k`` of the identifiable heads that did not converge."""
         return [k for k, (i, c) in enumerate(zip(self.identifiable, self.converged)) if i and not c]
 
     def metrics(self) -> dict[str, float]:
-        """``safety/quality/<field>/signal_<k>`` for every defined number, ``safety/quality/converged/signal_<k>``
-        (1 or 0) for identifiable heads, and ``safety/quality/unconverged_heads`` (their count)."""
+        """The quality as one metrics record.
+
+        Returns:
+            ``safety/quality/<field>/signal_<k>`` for every defined (not NaN) number,
+                ``safety/quality/converged/signal_<k>`` (1 or 0) for identifiable heads, and
+                ``safety/quality/unconverged_heads`` (their count), as floats.
+        """
         out: dict[str, float] = {}
         for f in fields(self):
             values = getattr(self, f.name)
@@ -107,6 +126,10 @@ def gradient_quality(model: ConstraintModel, data: TensorDictBase, dt: float) ->
         data: TensorDict ``(T,)`` from :func:`~safe_marl.safety.pretrain.collect_transitions`: ``state``
             ``(T, N, 4)``, ``constraint`` and ``next_constraint`` ``(T, N, K)``, ``action`` ``(T, N, 2)``.
         dt: the arena's integration step.
+
+    Returns:
+        The per-signal :class:`ModelQuality`. The model is evaluated without gradients, in eval mode, and left in
+            the mode it had.
     """
     state, c, c_next, action = data["state"], data["constraint"], data["next_constraint"], data["action"]
 

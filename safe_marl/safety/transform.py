@@ -49,6 +49,12 @@ class SafetyTransform(Transform):
             ``K`` (and ``S``, ``A`` where it has them) must match the env's specs, which is checked (one-line
             ``ValueError``) when the ``TransformedEnv`` first builds its specs, at the latest at its first reset.
 
+    Raises:
+        ValueError: ``layer`` is neither a ``SafetyLayer`` nor a ``JointSafetyLayer``; later, when the specs are
+            built, a layer whose sizes do not fit the env, or an env that breaks the contract
+            (:class:`~safe_marl.contract.SafeEnvError`); at a step, an input without the action, state or
+            constraint.
+
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from safe_marl.envs import ReachEnv
@@ -73,7 +79,20 @@ class SafetyTransform(Transform):
     @classmethod
     def from_env(cls, env: EnvBase, model: str = "rsgsm", **build_kwargs) -> SafetyTransform:
         """The transform of :func:`~safe_marl.safety.build_safety_layer` ``(env, model, **build_kwargs)``'s layer
-        (its pre-training log is dropped: call ``build_safety_layer`` for it)."""
+        (its pre-training log is dropped: call ``build_safety_layer`` for it).
+
+        Args:
+            env: the env to build the layer for (the base env the transform will wrap).
+            model: ``"rasm"``, ``"rsgsm"``, ``"rgsm"`` or ``"joint"``.
+            **build_kwargs: any other argument of ``build_safety_layer`` (``solver``, ``pretrain``, ``checkpoint``,
+                ...).
+
+        Returns:
+            A ``SafetyTransform`` of the built layer (its model pre-trained or loaded).
+
+        Raises:
+            ValueError: ``model="none"`` (no layer), or a setting ``build_safety_layer`` refuses.
+        """
         if model == "none":
             raise ValueError("SafetyTransform.from_env needs a safety model; model='none' builds no layer")
         layer, _ = build_safety_layer(env, model=model, **build_kwargs)
@@ -136,10 +155,23 @@ class SafetyTransform(Transform):
         )
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add the ``("agents", "executed")`` node to the parent's observation spec (checked and built afresh).
+
+        Args:
+            observation_spec: the parent env's observation spec, changed in place.
+
+        Returns:
+            ``observation_spec`` with ``("agents", "executed", "action" | "correction" | "infeasible")``
+                ``(*B, N, A)``, ``(*B, N, 1)`` and ``(*B, N, 1)`` bool.
+
+        Raises:
+            ValueError: the layer does not fit the env's sizes, or the env breaks the contract.
+        """
         self.__dict__.pop("_executed", None)  # the parent's specs may have changed since the last build
         observation_spec[EXECUTED] = self._executed_spec().clone()
         return observation_spec
 
     def empty_cache(self) -> None:
+        """Drop the built spec of the written keys with TorchRL's cached specs (rebuilt on the next use)."""
         self.__dict__.pop("_executed", None)
         super().empty_cache()

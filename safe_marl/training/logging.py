@@ -44,6 +44,14 @@ def make_logger(
             tensorboard's hparams (flattened to ``a.b.c`` keys).
         tags: wandb tags.
         run_id: the wandb run id; the same id continues the same wandb run (``resume="allow"``).
+
+    Returns:
+        TorchRL's ``CSVLogger`` (under ``run_dir/csv``), ``TensorboardLogger`` (``run_dir/tensorboard``) or
+            ``WandbLogger`` (``run_dir/wandb``), or ``None`` for ``"none"``.
+
+    Raises:
+        ValueError: an unknown ``kind`` or wandb ``mode``, or ``"tensorboard"`` without the tensorboard package
+            (:func:`check_logger`).
     """
     mode = check_logger(kind, mode)
     run_dir = Path(run_dir)
@@ -170,6 +178,16 @@ class MetricsSink:
         self._file = LineFile(self.path, "the metrics", append=append)
 
     def log(self, metrics: dict[str, float], step: int, epoch: int) -> None:
+        """Write one record: a line of the metrics file, and the same scalars to the logger in one call.
+
+        Args:
+            metrics: ``{name: value}``; ``None`` and non-finite values are left out (JSON has no NaN).
+            step: the record's ``step`` (the frames so far; the logger's step).
+            epoch: the record's ``epoch`` (``-1`` for the pre-training's).
+
+        Raises:
+            safe_marl.diskio.WriteFailed: the disk refused the line (it is cut back off), or the logger's write.
+        """
         clean = {k: float(v) for k, v in metrics.items() if v is not None and math.isfinite(float(v))}
         self._file.write(json.dumps({"step": int(step), "epoch": int(epoch), **clean}) + "\n")
         if self.logger is not None and clean:
@@ -181,11 +199,20 @@ class MetricsSink:
         """Nothing to do: every record is on disk when :meth:`log` returns (kept for the sinks' interface)."""
 
     def restore(self, records_file: str | os.PathLike) -> None:
-        """Start with the records of an earlier run (a resumed run keeps the whole history in its file)."""
+        """Start with the records of an earlier run (a resumed run keeps the whole history in its file).
+
+        Args:
+            records_file: a metrics file (a checkpoint's copy), appended as it is.
+
+        Raises:
+            FileNotFoundError: no file at ``records_file``.
+            safe_marl.diskio.WriteFailed: the disk refused the write.
+        """
         with open(records_file, encoding="utf-8") as f:
             self._file.write(f.read())
 
     def close(self) -> None:
+        """Close the metrics file, and finish the logger's run where it has one (wandb)."""
         self._file.close()
         experiment = getattr(self.logger, "experiment", None)
         if experiment is not None and hasattr(experiment, "finish"):
@@ -193,7 +220,17 @@ class MetricsSink:
 
 
 def read_metrics(run_dir: str | os.PathLike) -> list[dict]:
-    """The records of a run's metrics file, in order."""
+    """The records of a run's metrics file, in order.
+
+    Args:
+        run_dir: the run's directory (or a checkpoint's: it holds a copy of the file).
+
+    Returns:
+        One dict per line of ``run_dir/metrics.jsonl``: ``{"step": int, "epoch": int, "<name>": float, ...}``.
+
+    Raises:
+        FileNotFoundError: ``run_dir`` has no metrics file.
+    """
     path = Path(run_dir) / METRICS_FILE
     with open(path, encoding="utf-8") as f:
         return [json.loads(line) for line in f if line.strip()]

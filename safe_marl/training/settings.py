@@ -71,7 +71,14 @@ class TrainSettings:
 
     def check_eval_env(self, collector: str) -> None:
         """Refuse ``eval_env="training"`` where it cannot run: it evaluates on the training env itself, which only
-        the lean step path (``collector="sync"``) steps in this process."""
+        the lean step path (``collector="sync"``) steps in this process.
+
+        Args:
+            collector: the trainer's collector, ``"sync"``, ``"torchrl"`` or ``"multisync"``.
+
+        Raises:
+            ValueError: ``eval_env="training"`` with another collector than ``"sync"``.
+        """
         if self.eval_env == "training" and collector != "sync":
             raise ValueError(f"train.eval_env='training' evaluates on the training env of the lean step path: it "
                              f"needs collector=sync, not collector={collector!r}")

@@ -78,6 +78,11 @@ class Trainer:
         update_threads: torch CPU threads for the learner's updates (their batched matmuls are the one part
             that more threads speed up; the rest runs on the caller's thread count): a fixed count, or an
             :class:`UpdateThreads` that chooses between 1 and its ``most`` by measurement.
+
+    Raises:
+        ValueError: an unknown ``collector``; ``train.eval_env="training"`` with another collector than
+            ``"sync"`` or on an env without ``set_episode_steps``; ``train.store_post_step_positions`` on an env
+            without ``observation_position_index`` (both: the reach arena's).
     """
 
     def __init__(
@@ -251,7 +256,11 @@ class Trainer:
 
     def log_pretraining(self, log: PretrainLog) -> None:
         """Per-signal pre-training losses, one record per pre-training epoch (``epoch = -1``), then the model's
-        quality against the exact gradients (``safety/quality/...``) when it was measured."""
+        quality against the exact gradients (``safety/quality/...``) when it was measured.
+
+        Args:
+            log: the pre-training log of the layer's constraint model.
+        """
         for e, (train, ev) in enumerate(zip(log.train, log.eval)):
             rec = {f"safety/pretrain/train_loss/signal_{k}": v for k, v in enumerate(train)}
             rec.update({f"safety/pretrain/eval_loss/signal_{k}": v for k, v in enumerate(ev)})
@@ -261,7 +270,27 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------------ run
     def run(self, resume: str | Path | None = None) -> dict[str, float]:
-        """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics."""
+        """Train to the end (from a checkpoint if ``resume``); return the last evaluation's metrics.
+
+        Every ``log_every`` frames a record goes to the sink; after each epoch an evaluation (the last one only
+        with ``eval_after_last``) and, every ``checkpoint_every`` epochs and after the last, a checkpoint; at the
+        end ``timing.json``.
+
+        Args:
+            resume: a checkpoint directory, or a run directory (its newest readable checkpoint), to continue
+                from; ``None`` starts at epoch 0.
+
+        Returns:
+            The last evaluation's metrics (``eval/episode_reward/agent_<i>``, ...; with ``eval_both`` the second
+                evaluation's too), or ``{}`` where none ran (every epoch already trained, or the only one with
+                ``eval_after_last=false``).
+
+        Raises:
+            FileNotFoundError: ``resume`` is no checkpoint.
+            ValueError: an unreadable checkpoint, one made for another agent count or safety model, or a
+                resume under the ``multisync`` collector (its in-flight steps are not saved).
+            safe_marl.diskio.WriteFailed: the disk refused a metrics record, checkpoint or ``timing.json``.
+        """
         run_start, started_at, iterations, load_at_start = time.perf_counter(), time.time(), 0, load_average()
         updates_before = self.counters["updates"]
         s, hp, times = self.settings, self.agents.settings, self.times
