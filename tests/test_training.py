@@ -52,7 +52,8 @@ GROUPS = {group: sorted(p.stem for p in (CONF / group).glob("*.yaml"))
 @pytest.mark.parametrize("group, option", [(g, o) for g, opts in GROUPS.items() for o in opts])
 def test_every_config_option_composes_and_instantiates(group, option, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
-    cfg = compose_cfg(f"{group}={option}", "agents=1" if option == "dalal" else "agents=2")
+    agents = {"dalal": 1, "vmas_passage": 5}.get(option, 2)  # Dalal's layer is one agent's; VMAS passage has 5
+    cfg = compose_cfg(f"{group}={option}", f"agents={agents}")
     if group == "algo":
         assert isinstance(instantiate(cfg.algo), DDPGSettings)
     elif group == "logger":
