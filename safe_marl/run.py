@@ -399,6 +399,22 @@ def train(cfg: DictConfig, run_dir: Path, name: str | None = None, context: RunC
             ``InstantiationException``: :func:`prepare`).
         RunFinished: the resumed run has trained every epoch asked for.
         safe_marl.diskio.WriteFailed: the disk refused a write of the run (full, over quota, failing).
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from hydra import compose, initialize_config_dir
+        >>> import safe_marl
+        >>> from safe_marl.run import train
+        >>> conf = Path(safe_marl.__file__).resolve().parents[1] / "conf"
+        >>> tiny = ["train.epochs=1", "train.steps_per_epoch=200", "train.eval_steps=50", "train.eval_envs=2",
+        ...         "env.num_envs=4", "env.max_steps=25", "algo.start_steps=50", "algo.update_after=60",
+        ...         "algo.batch_size=16", "logger=none", "progress=false"]
+        >>> with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        ...     cfg = compose("config", overrides=["safety=none", *tiny])
+        >>> final, trainer = train(cfg, Path(tempfile.mkdtemp()) / "run")
+        >>> sorted(k for k in final if k.startswith("eval/episode_reward"))
+        ['eval/episode_reward/agent_0', 'eval/episode_reward/agent_1']
     """
     plan = prepare(cfg, run_dir, context)
     torch.manual_seed(cfg.seed)

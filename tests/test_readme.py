@@ -133,12 +133,15 @@ def test_the_own_env_config_shown_is_the_one_the_tests_run():
     assert shown.strip() == "\n".join(line for line in used.splitlines() if not line.startswith("#")).strip()
 
 
-def test_docstring_examples_run():
+@pytest.mark.parametrize("module", ["safe_marl.contract", "safe_marl.envs.reach", "safe_marl.safety.build",
+                                    "safe_marl.safety.transform", "safe_marl.run"])
+def test_docstring_examples_run(module):
+    """The examples in the docstrings the API reference shows: the contract's checker, the env, the layer builder
+    (the joint layer), the env transform and the run entry point."""
     import doctest
+    import importlib
 
-    import safe_marl.contract
-
-    result = doctest.testmod(safe_marl.contract, optionflags=doctest.ELLIPSIS)
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
     assert result.attempted >= 1 and result.failed == 0
 
 

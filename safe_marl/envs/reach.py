@@ -55,6 +55,13 @@ class ReachEnv(FastStepMixin, EnvBase):
     ``reset(positions=..., target=...)`` starts the reset envs from given agent centres ``(B, N, 2)`` or
     ``(N, 2)`` and target ``(B, 2)`` or ``(2,)`` instead of random ones.
 
+    Example:
+        >>> from safe_marl.envs import ReachEnv
+        >>> env = ReachEnv(n_agents=3, num_envs=8, backend="torch", seed=0)
+        >>> data = env.rollout(5)
+        >>> data["agents", "state"].shape, data["agents", "constraint"].shape, data["next", "agents", "cost"].shape
+        (torch.Size([8, 5, 3, 4]), torch.Size([8, 5, 3, 8]), torch.Size([8, 5, 3, 1]))
+
     Attributes:
         params: the :class:`~safe_marl.envs.params.ArenaParams`.
         observation_position_index: ``(2N,)`` long, the observation dims that hold agent positions (own ``x, y``

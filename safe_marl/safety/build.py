@@ -84,6 +84,21 @@ def build_safety_layer(
 
     Returns:
         The layer (or ``None``) and the pre-training log (``None`` when nothing was trained).
+
+    Example:
+        >>> import torch
+        >>> from safe_marl.envs import ReachEnv
+        >>> from safe_marl.safety import PretrainSettings, build_safety_layer
+        >>> env = ReachEnv(n_agents=2, num_envs=4, seed=0)
+        >>> tiny = PretrainSettings(epochs=1, steps_per_epoch=200, eval_steps=20, num_envs=20, quality_steps=0)
+        >>> layer, log = build_safety_layer(env, model="joint", pretrain=tiny, progress=False)
+        >>> td = env.reset()
+        >>> mu = torch.ones(4, 2, 2)  # every agent heads for the corner (1, 1)
+        >>> action, multiplier, infeasible = layer.correct(mu, td["agents", "state"], td["agents", "constraint"])
+        >>> action.shape, multiplier.shape, infeasible.shape, len(log.eval)
+        (torch.Size([4, 2, 2]), torch.Size([4, 2, 6]), torch.Size([4, 2]), 1)
+        >>> bool((action.abs() <= 1).all())
+        True
     """
     if model not in CHOICES:
         raise ValueError(f"unknown safety model {model!r}; allowed: {', '.join(map(repr, CHOICES))}")
