@@ -128,12 +128,23 @@ def random_action_bounds(env, group: str = GROUP) -> tuple[Tensor, Tensor]:
     Raises:
         KeyError: the action spec has no ``(group, "action")``.
     """
-    spec = env.full_action_spec_unbatched[group, "action"]
-    low, high = spec.space.low.reshape(-1, spec.shape[-1])[0], spec.space.high.reshape(-1, spec.shape[-1])[0]
+    low, high = spec_action_bounds(env, group)
     chosen = metadata(env).random_bounds
     if chosen is not None:
         low, high = torch.full_like(low, chosen[0]), torch.full_like(high, chosen[1])
     return low.to(env.device, torch.float32), high.to(env.device, torch.float32)
+
+
+def spec_action_bounds(env, group: str = GROUP) -> tuple[Tensor, Tensor]:
+    """One agent's action bounds ``(A,)`` as the action spec declares them (what the env executes and clips to),
+    in the spec's dtype on ``env.device`` (those of the first agent and env where the spec's vary).
+
+    Raises:
+        KeyError: the action spec has no ``(group, "action")``.
+    """
+    spec = env.full_action_spec_unbatched[group, "action"]
+    a = spec.shape[-1]
+    return spec.space.low.reshape(-1, a)[0].to(env.device), spec.space.high.reshape(-1, a)[0].to(env.device)
 
 
 def metadata(env) -> SafetyMetadata:

@@ -81,6 +81,12 @@ class Step:
     ended: bool | None = None  # whether any episode ended (done.any(), known to the path; None: not computed)
 
 
+def per_agent(flag: Tensor, n_agents: int) -> Tensor:
+    """An env's root flag ``(*B, 1)`` as every agent's, ``(*B, N, 1)``: an expanded view (read it, do not write
+    into it), for envs whose done spec has root flags only."""
+    return flag.unsqueeze(-2).expand(*flag.shape[:-1], n_agents, 1)
+
+
 def _own_method(env, name: str):
     """``env.name`` where ``env``'s own class defines it, else ``None``: a ``TransformedEnv`` forwards unknown
     attributes to its base env, whose fast path would step past the transforms."""
@@ -223,8 +229,7 @@ class StepPath:
         if self._agent_flags:
             agent_done, agent_terminated = agents["done"], agents["terminated"]
         else:  # an env with root flags only: every agent shares its env's
-            agent_done = done.unsqueeze(-2).expand(*self._shape[:2], 1)
-            agent_terminated = terminated.unsqueeze(-2).expand(*self._shape[:2], 1)
+            agent_done, agent_terminated = per_agent(done, self._shape[1]), per_agent(terminated, self._shape[1])
         if self._staggering:
             self._t += self._one_step
             cut = self._t >= self._cut

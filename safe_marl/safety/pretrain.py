@@ -14,7 +14,7 @@ from torchrl.data import Bounded, Composite
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import RandomPolicy
 
-from safe_marl.contract import metadata, random_action_bounds
+from safe_marl.contract import metadata, random_action_bounds, spec_action_bounds
 from safe_marl.diskio import atomic_file
 from safe_marl.progress import progress_bar
 from safe_marl.safety.model import ConstraintModel
@@ -188,15 +188,8 @@ def collect_transitions(env: EnvBase, steps: int, exposure: Exposure | None = No
         exposure.add(torch.stack(costs), torch.stack(terminated))
     # stacked outside inference mode: plain tensors, which the pre-training's autograd may save
     data = {name: torch.stack(values, dim=1).flatten(0, 1) for name, values in columns.items()}
-    data["action"] = data["action"].clamp(*_spec_bounds(env))
+    data["action"] = data["action"].clamp(*spec_action_bounds(env))
     return TensorDict(data, batch_size=data["state"].shape[:1])
-
-
-def _spec_bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor]:
-    """The action spec's bounds ``(A,)``: what the env executes (and clips to)."""
-    space = env.full_action_spec_unbatched[ACTION].space
-    a = env.full_action_spec[ACTION].shape[-1]
-    return space.low.reshape(-1, a)[0].to(env.device), space.high.reshape(-1, a)[0].to(env.device)
 
 
 def collector_transitions(env: EnvBase, steps: int) -> TensorDict:
@@ -216,7 +209,7 @@ def collector_transitions(env: EnvBase, steps: int) -> TensorDict:
     batch = next(iter(collector)).reshape(-1)
     collector.shutdown(close_env=False)
     return TensorDict({"state": batch["agents", "state"], "constraint": batch["agents", "constraint"],
-                       "action": batch["agents", "action"].clamp(*_spec_bounds(env)),
+                       "action": batch["agents", "action"].clamp(*spec_action_bounds(env)),
                        "next_constraint": batch["next", "agents", "constraint"],
                        "next_state": batch["next", "agents", "state"]}, batch_size=batch.shape)
 

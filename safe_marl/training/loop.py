@@ -14,7 +14,7 @@ from torch import Tensor
 from torchrl.collectors import Collector
 
 from safe_marl.compat import collector_carrier, load_collector_carrier
-from safe_marl.stepping import AGENTS, Step, StepPath, first_episode_cuts
+from safe_marl.stepping import AGENTS, Step, StepPath, first_episode_cuts, per_agent
 
 __all__ = ["CollectorSteps", "Step", "StepPath", "actor_of", "first_episode_cuts", "updater_of"]
 
@@ -63,7 +63,7 @@ class CollectorSteps:
         reward, terminated, done = nxt.get((AGENTS, "reward")), nxt.get("terminated"), nxt.get("done")
         agent_terminated, agent_done = nxt.get((AGENTS, "terminated"), None), nxt.get((AGENTS, "done"), None)
         if agent_done is None:  # an env with root flags only (VMAS): every agent takes its env's, as StepPath does
-            agent_terminated, agent_done = (flag.unsqueeze(-2).expand(reward.shape) for flag in (terminated, done))
+            agent_terminated, agent_done = per_agent(terminated, reward.shape[-2]), per_agent(done, reward.shape[-2])
         return Step(batch.get((AGENTS, "observation")), batch.get((AGENTS, "state")),
                     batch.get((AGENTS, "constraint")), action if proposal is None else proposal, action,
                     reward, nxt.get((AGENTS, "cost")), nxt.get((AGENTS, "observation")),
