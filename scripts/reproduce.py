@@ -84,6 +84,8 @@ STUDIES = (
           reuse={"thesis_two": {"safety": "none"}}),
     Study("baselines", "baselines", {"agents": "4"}),
     Study("vmas_navigation", "vmas_navigation", env_family="vmas"),
+    # the fair Lagrangian baseline (issue 32): the horizon probe on tuning seeds
+    Study("baselines_probe", "baselines_probe"),
 )
 
 

@@ -223,7 +223,7 @@ def _written() -> dict[str, list]:
 def _every_option() -> list[list[str]]:
     lines = [[]]
     for group in sorted({str(p.parent.relative_to(CONF)) for p in FILES if p.parent != CONF}):
-        added = "+" if group.split("/")[0] in ("experiment", "baseline", "ablation", "vmas") else ""
+        added = "+" if group.split("/")[0] in ("experiment", "baseline", "ablation", "vmas", "base_learner") else ""
         lines += [[f"{added}{group}={p.stem}"] for p in sorted((CONF / group).glob("*.yaml"))]
     return lines
 

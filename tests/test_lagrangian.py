@@ -71,6 +71,33 @@ def test_multiplier_state_round_trips():
     assert torch.equal(a.update(c), b.update(c)) and a.updates == b.updates == 2
 
 
+def test_lambda_on_a_cadence_steps_every_m_transitions_on_a_moving_window_after_the_warmup():
+    lam = PIDMultiplier(1, cost_limit=0.0, lr=1.0, every=100, window=3, warmup=250)
+    none, one = torch.zeros(0, 1), lambda c: torch.tensor([[c]])  # noqa: E731
+    stepped = []
+    for t, episodes in enumerate([one(3.0), none, one(6.0), none, one(9.0), one(12.0), none, none, none]):
+        stepped.append(lam.observe(episodes, 50))  # 50 transitions per iteration: frames 50, 100, ..., 450
+    # the warm-up holds lambda until frame 250; then steps at 300 and 400 only, whatever ended in between
+    assert stepped == [False, False, False, False, False, True, False, True, False]
+    # each step reads the mean of the last 3 episodes: (6 + 9 + 12) / 3 = 9, twice
+    assert float(lam.value[0]) == 18.0 and lam.updates == 2
+    # without a cadence: a step whenever episodes ended, on those episodes only (the default schedule)
+    plain = PIDMultiplier(1, cost_limit=0.0, lr=1.0)
+    assert [plain.observe(e, 50) for e in (one(2.0), none, one(4.0))] == [True, False, True]
+    assert float(plain.value[0]) == 6.0
+
+
+def test_a_cadenced_multiplier_resumes_mid_window():
+    a = PIDMultiplier(2, 1.0, lr=0.5, every=3, window=2)
+    for c in (4.0, 0.0, 2.0):
+        a.observe(torch.tensor([[c, c + 1]]), 2)
+    b = PIDMultiplier(2, 1.0, lr=0.5, every=3, window=2)
+    b.load_state_dict(a.state_dict())
+    for c in (5.0, 1.0, 7.0):
+        e = torch.tensor([[c, 2 * c]])
+        assert a.observe(e, 2) == b.observe(e, 2) and torch.equal(a.value, b.value)
+
+
 # ---------------------------------------------------------------------------------------------- the update
 @pytest.mark.parametrize("centralised", [False, True])
 def test_lambda_fixed_at_zero_is_plain_ddpg_bit_for_bit(centralised):
@@ -107,26 +134,31 @@ def test_cost_critic_td_target_matches_a_hand_computation(centralised):
     torch.testing.assert_close(got[n:].transpose(0, 1), cost + 0.9 * alive * q_next[..., 1:])
 
 
-@pytest.mark.parametrize("centralised", [False, True])
-def test_lagrangian_gradients_equal_autograd_on_the_loss_definitions(centralised):
-    """The fused update's gradients are autograd's: critic loss over both heads, actor on -Q + lambda Q^c."""
-    env, a = make(centralised=centralised, lagrangian=True, lambda_init=0.7)
+@pytest.mark.parametrize("centralised, normalise, cost_loss", [(False, False, None), (True, False, None),
+                                                                (False, True, "l2"), (True, True, "l2")])
+def test_lagrangian_gradients_equal_autograd_on_the_loss_definitions(centralised, normalise, cost_loss):
+    """The fused update's gradients are autograd's: critic loss over both heads (the cost heads under their own
+    loss), actor on -Q + lambda Q^c (divided by 1 + lambda)."""
+    extra = {"lambda_normalise": normalise, "cost_loss_function": cost_loss}
+    env, a = make(centralised=centralised, lagrangian=True, lambda_init=0.7, **extra)
     a.multiplier.value = torch.tensor([0.7, 2.5])  # lambda differs per agent
     obs, action, reward, next_obs, terminated, cost = batch(env, seed=17)
     got = a.update_tensors(obs, action, reward * 4, next_obs, terminated, cost)
-    _, b = make(centralised=centralised, lagrangian=True)
+    _, b = make(centralised=centralised, lagrangian=True, **extra)
     critic = [p.detach().clone().requires_grad_() for p in b._critic_params]
     target = td_target(b.actor_target.flat_params(), b.critic_target.flat_params(),
                        torch.cat((reward * 4, cost), 1), next_obs, terminated.repeat(1, 2, 1), b._gamma,
                        centralised, heads=2)
-    value = critic_loss(critic, b.critic.module.block_mask, obs, action, target, "smooth_l1", centralised, heads=2)
+    value = critic_loss(critic, b.critic.module.block_mask, obs, action, target, "smooth_l1", centralised, heads=2,
+                        cost_loss_function=cost_loss)
     torch.testing.assert_close(got[1], value[:2].detach())
     torch.testing.assert_close(got[2], value[2:].detach())
     for mine, ref in zip(a._critic_grads, torch.autograd.grad(value.sum(), critic)):
         torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-7)
     actor = [p.detach().clone().requires_grad_() for p in b._actor_params]
     updated = [p.detach() for p in a._critic_params]  # critic_first: the actor reads the stepped critic
-    objective = actor_loss(actor, updated, obs, action, centralised, multiplier=torch.tensor([0.7, 2.5]))
+    objective = actor_loss(actor, updated, obs, action, centralised, multiplier=torch.tensor([0.7, 2.5]),
+                           normalise=normalise)
     torch.testing.assert_close(got[0], objective.detach())
     for mine, ref in zip(a._actor_grads, torch.autograd.grad(objective.sum(), actor)):
         torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-7)
@@ -164,10 +196,16 @@ def test_replay_stores_the_cost_only_when_asked():
 def test_settings_refuse_bad_lagrangian_values():
     with pytest.raises(ValueError, match="algo.cost_limit must be a finite number >= 0, got -1"):
         DDPGSettings(lagrangian=True, cost_limit=-1)
-    with pytest.raises(ValueError, match="unknown algo.cost 'depth'; allowed: 'violations', 'failure'"):
+    with pytest.raises(ValueError, match="unknown algo.cost 'depth'; allowed: 'violations', 'indicator', 'failure'"):
         DDPGSettings(cost="depth")
     with pytest.raises(ValueError, match="algo.cost_gamma must be a finite number in"):
         DDPGSettings(cost_gamma=1.0)
+    with pytest.raises(ValueError, match="unknown algo.cost_loss_function 'huber'; allowed: 'l2', 'smooth_l1'"):
+        DDPGSettings(cost_loss_function="huber")
+    with pytest.raises(ValueError, match="algo.lambda_every must be an integer >= 1, got 0"):
+        DDPGSettings(lambda_every=0)
+    with pytest.raises(ValueError, match="algo.failure_cost must be a finite number >= 0, got -1"):
+        DDPGSettings(failure_cost=-1)
 
 
 # -------------------------------------------------------------------------------------------- the trainer
@@ -209,6 +247,19 @@ def test_failure_cost_charges_the_hard_failures(tmp_path):
     assert all(0.0 <= r["train/episode_cost/agent_0"] <= 1.0 for r in train)
 
 
+def test_indicator_cost_and_failure_charge(tmp_path):
+    """The indicator cost is 0/1 per agent-step; the failure charge adds to it on a failure's step only."""
+    trainer, records = tiny_run(tmp_path / "plain", "algo=iddpg_lag", "algo.cost=indicator")
+    cost = trainer.buffer.data["cost"][: len(trainer.buffer)]
+    assert set(cost.unique().tolist()) == {0.0, 1.0}
+    trainer, _ = tiny_run(tmp_path / "charged", "algo=iddpg_lag", "algo.cost=indicator", "algo.failure_cost=50")
+    data, size = trainer.buffer.data, len(trainer.buffer)
+    failed = data["terminated"][:size]
+    assert failed.any()
+    torch.testing.assert_close(data["cost"][:size][failed] >= 50, torch.ones(int(failed.sum()), dtype=torch.bool))
+    assert bool((data["cost"][:size][~failed] <= 1).all())
+
+
 def test_algo_presets_name_their_limit():
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=["algo=maddpg_lag", "algo.cost_limit=1"])
@@ -216,3 +267,26 @@ def test_algo_presets_name_their_limit():
     assert settings.lagrangian and settings.centralised and settings.cost_limit == 1.0
     info = train_script.run_info(cfg, {})
     assert info["algo"] == "maddpg_lag-d1" and "__maddpg_lag-d1__" in info["name"]
+
+
+def test_cost_units_and_the_noisy_evaluation_leave_training_as_it_was(tmp_path):
+    """train.cost_units logs every episode's cost as a count and an indicator sum; train.eval_noisy evaluates with
+    the training noise on a forked RNG, so the training records are the same with or without either."""
+    over = ["algo=iddpg_lag", "algo.noise_std=0.3"]
+    _, plain = tiny_run(tmp_path / "plain", *over)
+    _, both = tiny_run(tmp_path / "both", *over, "train.cost_units=true", "train.eval_noisy=true")
+    train = lambda records: [{k: v for k, v in r.items() if k.startswith("train/") and "episode_cost_" not in k}  # noqa
+                             for r in records if any(k.startswith("train/") for k in r)]
+    assert train(plain) == train(both)
+    ended = [r for r in both if "train/episode_cost_count/agent_0" in r]
+    assert ended
+    for r in ended:
+        for i in range(2):
+            count, indicator = r[f"train/episode_cost_count/agent_{i}"], r[f"train/episode_cost_indicator/agent_{i}"]
+            # an agent-step with any violated signal has at least one: indicator <= count, <= the episode's steps
+            assert 0 <= indicator <= count and indicator <= 25
+            assert r[f"train/episode_cost/agent_{i}"] == count  # the learner's own cost is the count here
+    evals = [r for r in both if "eval/episode_reward/agent_0" in r]
+    assert evals and all("eval_noisy/episode_reward/agent_0" in r and "eval/episode_cost_indicator/agent_1" in r
+                         and r["eval/episodes"] >= 2 for r in evals)
+    assert any(r["eval_noisy/episode_reward/agent_0"] != r["eval/episode_reward/agent_0"] for r in evals)

@@ -36,7 +36,8 @@ class DDPGAgents:
 
     ``lagrangian``: the critic holds two heads per agent (reward and cost, one stacked network: the same
     matmuls), the update also reads the per-agent cost, and the actor maximises ``Q_i - lambda_i Q^c_i``
-    with ``lambda`` from :attr:`multiplier` (stepped by :meth:`update_multipliers` on finished episodes).
+    (divided by ``1 + lambda_i`` under ``lambda_normalise``) with ``lambda`` from :attr:`multiplier` (stepped by
+    :meth:`observe_costs` on finished episodes).
 
     Attributes:
         actor: the actor as a :class:`~safe_marl.algorithms.modules.KeyModule`
@@ -68,7 +69,8 @@ class DDPGAgents:
         # (actor, critic) for plain DDPG; the Lagrangian learner adds its cost critic's loss and mean Q^c
         self.loss_names = ("actor_loss", "critic_loss") + (("cost_critic_loss", "cost_value") if s.lagrangian else ())
         self.multiplier = (PIDMultiplier(env.n_agents, s.cost_limit, s.lambda_lr, s.lambda_init, s.lambda_kp,
-                                         s.lambda_kd, device=env.device) if s.lagrangian else None)
+                                         s.lambda_kd, s.lambda_every, s.lambda_window, s.lambda_warmup,
+                                         device=env.device) if s.lagrangian else None)
         n = env.n_agents  # the reward critics' discount, then the cost critics'
         self._gamma = (s.gamma if not s.lagrangian else
                        torch.tensor([s.gamma] * n + [s.cost_gamma] * n, device=env.device).view(2 * n, 1, 1))
@@ -169,21 +171,23 @@ class DDPGAgents:
         return self.update_tensors(sample["observation"], sample["action"], sample["reward"],
                                    sample["next_observation"], sample["terminated"], sample.get("cost"))
 
-    def update_multipliers(self, episode_cost: Tensor) -> Tensor:
-        """One step of every agent's ``lambda`` on the episodes that just ended (:meth:`PIDMultiplier.update`).
+    def observe_costs(self, episode_cost: Tensor, frames: int) -> bool:
+        """Count an iteration's transitions and finished episodes for every agent's ``lambda``, which steps when
+        due (:meth:`PIDMultiplier.observe`).
 
         Args:
-            episode_cost: each ended episode's summed cost per agent ``(E, N)``, ``E >= 1``.
+            episode_cost: each episode that ended in the iteration, its summed cost per agent ``(E, N)``, ``E >= 0``.
+            frames: the iteration's transitions.
 
         Returns:
-            The new ``lambda`` ``(N,)``.
+            Whether ``lambda`` stepped.
 
         Raises:
             RuntimeError: the learner is not Lagrangian (``algo.lagrangian=false``).
         """
         if self.multiplier is None:
-            raise RuntimeError("update_multipliers needs a Lagrangian learner (algo.lagrangian=true)")
-        return self.multiplier.update(episode_cost)
+            raise RuntimeError("observe_costs needs a Lagrangian learner (algo.lagrangian=true)")
+        return self.multiplier.observe(episode_cost, frames)
 
     @torch.no_grad()
     def update_tensors(self, obs: Tensor, action: Tensor, reward: Tensor, next_obs: Tensor,
@@ -224,9 +228,13 @@ class DDPGAgents:
         acts = backprop.forward(critic, critic_inputs(obs, action.transpose(0, 1), s.centralised, heads),
                                 tanh_out=False)
         q = acts[-1]
-        value = DISTANCES[s.loss_function](q, target, reduction="none").mean((1, 2))
-        dq = q - target
-        dq = dq.clamp_(-1.0, 1.0).div_(m) if s.loss_function == "smooth_l1" else dq.mul_(2.0 / m)
+        if heads == 1 or s.cost_loss == s.loss_function:
+            value, dq = _critic_loss_and_grad(q, target, s.loss_function)
+        else:  # the cost critics' rows under their own loss
+            (value, dq), (cost_loss, cost_dq) = (_critic_loss_and_grad(q[rows], target[rows], loss)
+                                                 for rows, loss in ((slice(n), s.loss_function),
+                                                                    (slice(n, None), s.cost_loss)))
+            value, dq = torch.cat((value, cost_loss)), torch.cat((dq, cost_dq))
         backprop.backward(critic, acts, dq, out=self._critic_grads)
         self._critic_grads[0].mul_(self._block_mask)  # the two branches stay separate
         if s.update_order == "critic_first":
@@ -239,12 +247,18 @@ class DDPGAgents:
         if heads == 1:
             actor_value = critic_acts[-1].mean((1, 2)).neg_()
             dq = torch.full_like(critic_acts[-1], -1.0 / m)
-        else:  # J_i = mean_batch(-Q_i + lambda_i Q^c_i): the cost rows' gradient is lambda_i / m
+        else:  # J_i = mean_batch(-Q_i + lambda_i Q^c_i) [/ (1 + lambda_i)]: the rows' gradients are -1/m, lambda_i/m
             lam = self.multiplier.value
             q_mean = critic_acts[-1].mean((1, 2))
             actor_value, cost_value = lam * q_mean[n:] - q_mean[:n], q_mean[n:]
-            dq = torch.cat((torch.full((n, m, 1), -1.0 / m, device=mu.device),
-                            (lam / m).view(n, 1, 1).expand(n, m, 1)))
+            if s.lambda_normalise:
+                scale = (1.0 + lam).reciprocal()
+                actor_value = actor_value * scale
+                rows = torch.cat((-scale, lam * scale)) / m  # (2 N,)
+                dq = rows.view(2 * n, 1, 1).expand(2 * n, m, 1)
+            else:
+                dq = torch.cat((torch.full((n, m, 1), -1.0 / m, device=mu.device),
+                                (lam / m).view(n, 1, 1).expand(n, m, 1)))
         da = backprop.backward(critic, critic_acts, dq, input_rows=slice(self._obs_in, None))
         if heads > 1:  # each agent's action gradient through both of its heads
             da = da[:n] + da[n:]
@@ -305,6 +319,14 @@ class DDPGAgents:
             self.multiplier.load_state_dict(state["multiplier"])
         load_own_state(self.actor_optimiser, state["actor_optimiser"])
         load_own_state(self.critic_optimiser, state["critic_optimiser"])
+
+
+def _critic_loss_and_grad(q: Tensor, target: Tensor, loss_function: str) -> tuple[Tensor, Tensor]:
+    """``(L, dL/dq)`` of ``L_i = mean_batch loss(q_i, y_i)``: values ``(R,)`` and gradient ``(R, M, 1)``."""
+    m = q.shape[1]
+    value = DISTANCES[loss_function](q, target, reduction="none").mean((1, 2))
+    dq = q - target
+    return value, dq.clamp_(-1.0, 1.0).div_(m) if loss_function == "smooth_l1" else dq.mul_(2.0 / m)
 
 
 def _views(buffer: Tensor, like: list[Tensor]) -> list[Tensor]:

@@ -13,7 +13,7 @@ LOSSES = ("l2", "smooth_l1")
 UPDATE_ORDERS = ("critic_first", "simultaneous")
 RANDOM_STARTS = ("through_policy", "direct")
 REPLAYS = ("shared", "per_agent")
-COSTS = ("violations", "failure")
+COSTS = ("violations", "indicator", "failure")
 UPDATE_STARTS = ("buffer", "step_index")
 
 
@@ -60,15 +60,28 @@ class DDPGSettings:
             actor maximises ``Q_i - lambda_i Q^c_i``, with ``lambda_i >= 0`` from
             :class:`~safe_marl.algorithms.lagrangian.PIDMultiplier` on the finished episodes' costs.
         cost: the per-agent-step cost: ``violations`` (the env's ``("agents", "cost")``, the number of violated
-            safety signals) or ``failure`` (1 on the step of a hard failure; failures end the episode for every
+            safety signals), ``indicator`` (1 where that count is above 0: Safety-Gymnasium's per-step
+            convention) or ``failure`` (1 on the step of a hard failure; failures end the episode for every
             agent, so each agent is charged for it).
+        failure_cost: a terminal cost added to each agent's cost on the step of a hard failure (0: none). The
+            cost critic bootstraps 0 after a failure, and an episode cut short accrues no more cost, so without
+            it ending an episode early looks cheap to the cost critic and to the episode budget alike.
         cost_gamma: the cost critic's discount.
+        cost_loss_function: the cost critic's loss (``l2`` or ``smooth_l1``); ``None``: the reward critic's
+            ``loss_function``. Smooth L1's unit threshold clips the gradient of cost targets far above 1.
         cost_limit: ``d``, the episode cost that the multiplier holds each agent to (``>= 0``; the default is 2.5%
             of a 300-step episode, Safety Gym's 25 per 1000 steps).
-        lambda_lr: the dual ascent step ``k_i`` (lambda per unit of episode cost above ``d``, per finished
-            episode batch).
+        lambda_lr: the dual ascent step ``k_i`` (lambda per unit of episode cost above ``d``, per step of lambda).
         lambda_init: lambda before any episode.
         lambda_kp, lambda_kd: PID-Lagrangian gains (Stooke et al. 2020; 0 and 0: plain projected dual ascent).
+        lambda_normalise: the actor minimises ``(-Q_i + lambda_i Q^c_i) / (1 + lambda_i)`` (OmniSafe's and
+            Stooke et al.'s scaling: the actor's step size stays bounded however large lambda grows) instead of
+            ``-Q_i + lambda_i Q^c_i``.
+        lambda_every: lambda steps once every this many collected transitions, on the episodes of its window;
+            ``None``: after every iteration in which an episode ended, on those episodes.
+        lambda_window: the step's input is the mean episode cost of the last this many finished episodes (a
+            moving window); ``None``: the episodes that ended since lambda's last step.
+        lambda_warmup: lambda stays at ``lambda_init`` for the first this many transitions.
     """
 
     centralised: bool = False
@@ -95,28 +108,40 @@ class DDPGSettings:
     replay: str = "shared"
     lagrangian: bool = False
     cost: str = "violations"
+    failure_cost: float = 0.0
     cost_gamma: float = 0.99
+    cost_loss_function: str | None = None
     cost_limit: float = 7.5
     lambda_lr: float = 1e-3
     lambda_init: float = 0.0
     lambda_kp: float = 0.0
     lambda_kd: float = 0.0
+    lambda_normalise: bool = False
+    lambda_every: int | None = None
+    lambda_window: int | None = None
+    lambda_warmup: int = 0
 
     def __post_init__(self) -> None:
         set_ = lambda name, value: object.__setattr__(self, name, value)  # frozen dataclass
         require_flag("algo.centralised", self.centralised)
         require_flag("algo.lagrangian", self.lagrangian)
+        require_flag("algo.lambda_normalise", self.lambda_normalise)
         for name in ("actor_hidden", "critic_hidden"):
             set_(name, require_sizes(f"algo.{name}", getattr(self, name)))
         for name, minimum in (("critic_obs_hidden", 1), ("critic_act_hidden", 1), ("batch_size", 1),
                               ("buffer_size", 1), ("updates_per_episode", 1), ("start_steps", 0),
-                              ("update_after", 0)):
+                              ("update_after", 0), ("lambda_warmup", 0)):
             require_int(f"algo.{name}", getattr(self, name), minimum)
         if self.buffer_size < self.update_after:
             raise ValueError(f"algo.buffer_size={self.buffer_size} must be >= algo.update_after={self.update_after}: "
                              "updates start once the buffer holds update_after transitions, which it never would")
         if self.utd_ratio is not None:
             require_positive("algo.utd_ratio", self.utd_ratio)
+        for name in ("lambda_every", "lambda_window"):
+            if getattr(self, name) is not None:
+                require_int(f"algo.{name}", getattr(self, name), 1)
+        if self.cost_loss_function is not None:
+            _choice("cost_loss_function", self.cost_loss_function, LOSSES)
         for name, allowed in (("loss_function", LOSSES), ("update_order", UPDATE_ORDERS), ("init", INITS),
                               ("random_start", RANDOM_STARTS), ("replay", REPLAYS), ("cost", COSTS),
                               ("update_start", UPDATE_STARTS)):
@@ -125,7 +150,7 @@ class DDPGSettings:
             require_lr(f"algo.{name}", getattr(self, name))
         for name in ("gamma", "polyak", "cost_gamma"):
             require_real(f"algo.{name}", getattr(self, name), 0.0, 1.0, high_open=True)
-        for name in ("cost_limit", "lambda_lr", "lambda_init", "lambda_kp", "lambda_kd"):
+        for name in ("cost_limit", "lambda_lr", "lambda_init", "lambda_kp", "lambda_kd", "failure_cost"):
             require_real(f"algo.{name}", getattr(self, name), 0.0)
         # actions lie in [-1, 1]; a far larger std (unclipped, env.clip_actions=false) overflows the critic's loss
         require_at_most("algo.noise_std", require_real("algo.noise_std", self.noise_std, 0.0), 1.0,
@@ -133,6 +158,11 @@ class DDPGSettings:
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")
+
+    @property
+    def cost_loss(self) -> str:
+        """The cost critic's loss: ``cost_loss_function``, or the reward critic's where that is ``None``."""
+        return self.cost_loss_function or self.loss_function
 
     @property
     def updates_from(self) -> int:

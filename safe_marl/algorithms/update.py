@@ -14,7 +14,8 @@ Here ``x`` is ``o_i`` (independent) or every agent's observation (centralised).
 The Lagrangian learner stacks a cost critic ``Q^c_i`` under each reward critic (``heads=2``, see
 :class:`~safe_marl.algorithms.nets.Critic`): its rows are the reward rows repeated, its TD target
 ``y^c_i = c_i + gamma_c (1 - d_i) Q^c'_i(x', mu'(o'))`` and loss as above (values ``(2 N,)``: reward critics
-first), and the actor maximises ``Q_i - lambda_i Q^c_i``. Independent learners never mix
+first; the cost critics may have their own loss), and the actor maximises ``Q_i - lambda_i Q^c_i``, or
+``(Q_i - lambda_i Q^c_i) / (1 + lambda_i)`` (``normalise``). Independent learners never mix
 agents' rows, so each agent's row may come from another transition (per-agent replay); the centralised critic
 reads a joint transition.
 
@@ -91,21 +92,26 @@ def td_target(actor_target: Sequence[Tensor], critic_target: Sequence[Tensor], r
 
 
 def critic_loss(critic: Sequence[Tensor], block_mask: Tensor, obs: Tensor, action: Tensor, target: Tensor,
-                loss_function: str, centralised: bool, heads: int = 1) -> Tensor:
+                loss_function: str, centralised: bool, heads: int = 1, cost_loss_function: str | None = None) -> Tensor:
     """``L_i = mean_batch loss(Q_i(x, a), y_i)`` ``(H N,)``; ``target`` ``(H N, M, 1)`` from :func:`td_target`.
 
-    ``block_mask``: the critic's (see :class:`~safe_marl.algorithms.nets.Critic`).
+    ``block_mask``: the critic's (see :class:`~safe_marl.algorithms.nets.Critic`). ``cost_loss_function``: the
+    cost heads' loss (rows ``N:``), ``None`` for ``loss_function``.
     """
     q = critic_forward(critic, critic_inputs(obs, action.transpose(0, 1), centralised, heads), block_mask)
-    return DISTANCES[loss_function](q, target, reduction="none").mean((1, 2))
+    if heads == 1 or cost_loss_function in (None, loss_function):
+        return DISTANCES[loss_function](q, target, reduction="none").mean((1, 2))
+    n = q.shape[0] // heads
+    return torch.cat([DISTANCES[loss](q[rows], target[rows], reduction="none").mean((1, 2))
+                      for rows, loss in ((slice(n), loss_function), (slice(n, None), cost_loss_function))])
 
 
 def actor_loss(actor: Sequence[Tensor], critic_frozen: Sequence[Tensor], obs: Tensor, action: Tensor,
-               centralised: bool, multiplier: Tensor | None = None) -> Tensor:
+               centralised: bool, multiplier: Tensor | None = None, normalise: bool = False) -> Tensor:
     """``J_i = -mean_batch Q_i(x, a_{-i}, mu_i(o_i))`` ``(N,)``; ``action`` ``(M, N, act_dim)`` gives the rivals'.
 
     With ``multiplier`` ``lambda (N,)`` the critic is the two-head one and
-    ``J_i = mean_batch (-Q_i + lambda_i Q^c_i)``.
+    ``J_i = mean_batch (-Q_i + lambda_i Q^c_i)``, divided by ``1 + lambda_i`` if ``normalise``.
     """
     mu = actor_forward(actor, obs.transpose(0, 1))
     heads = 1 if multiplier is None else 2
@@ -113,7 +119,8 @@ def actor_loss(actor: Sequence[Tensor], critic_frozen: Sequence[Tensor], obs: Te
     if multiplier is None:
         return q.neg()
     n = mu.shape[0]
-    return multiplier * q[n:] - q[:n]
+    objective = multiplier * q[n:] - q[:n]
+    return objective / (1.0 + multiplier) if normalise else objective
 
 
 @torch.no_grad()

@@ -62,3 +62,42 @@ class EpisodeTracker:
         self.returns, self.lengths = state["returns"].clone(), state["lengths"].clone()
         if self.extra is not None:  # a checkpoint from before the extra was tracked: its episodes start at 0
             self.extra = state["extra"].clone() if "extra" in state else torch.zeros_like(self.returns)
+
+
+class CostUnits:
+    """Every episode's cost in the two units of safe RL, whatever a learner's own cost: ``count``, the violated
+    signals summed over the episode (the env's ``("agents", "cost")``), and ``indicator``, the agent-steps with
+    any violated signal (Safety-Gymnasium's 0/1 per step).
+
+    Args:
+        num_envs: ``B``; n_agents: ``N``; device: where the running sums live.
+    """
+
+    def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu"):
+        self.n_agents = n_agents
+        self.tracker = EpisodeTracker(num_envs, 2 * n_agents, device)  # its "returns" are the two sums per agent
+
+    def step(self, step) -> Tensor:
+        """Add one :class:`~safe_marl.stepping.Step` (its ``cost`` ``(B, N, 1)`` and ``done`` ``(B, 1)``).
+
+        Returns:
+            The episodes that ended: ``(E, N, 2)``, the count then the indicator sum.
+        """
+        cost = step.cost.squeeze(-1)
+        per_step = torch.stack((cost, (cost > 0).to(cost.dtype)), -1).flatten(1)  # (B, 2 N): agent-major pairs
+        sums, _, _ = self.tracker.step(per_step, step.done.squeeze(-1), any_done=step.ended)
+        return sums.view(-1, self.n_agents, 2)
+
+    @staticmethod
+    def metrics(sums: Tensor, prefix: str) -> dict[str, float]:
+        """``<prefix>/episode_cost_count/agent_i`` and ``<prefix>/episode_cost_indicator/agent_i``: the mean over
+        the episodes ``sums`` ``(E, N, 2)``, ``E >= 1``."""
+        means = sums.mean(0)
+        return {f"{prefix}/episode_cost_{unit}/agent_{i}": means[i, u].item()
+                for u, unit in enumerate(("count", "indicator")) for i in range(means.shape[0])}
+
+    def state_dict(self) -> dict[str, Tensor]:
+        return self.tracker.state_dict()
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        self.tracker.load_state_dict(state)

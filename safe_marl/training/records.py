@@ -13,6 +13,10 @@ from pathlib import Path
 
 from safe_marl import diskio
 
+# The Lagrangian baseline's switches and the study's logging (issue 32), at the value every run before them had.
+ISSUE_32_SETTINGS = {"algo.failure_cost": 0.0, "algo.cost_loss_function": None, "algo.lambda_normalise": False,
+                     "algo.lambda_every": None, "algo.lambda_window": None, "algo.lambda_warmup": 0,
+                     "train.eval_noisy": False, "train.cost_units": False}
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
                      "threads", "update_threads", "progress", "logger", "study", "resume")
@@ -20,11 +24,11 @@ RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_check
 # ran with its default (loss.kind: every run before loss=torchrl trained on the fused update).
 ADDED_LATER = {"loss.kind": "fused", "env.respawn_order": "after_reward", "train.eval_observation": "fresh",
                "train.eval_env": "separate", "train.eval_both": False, "algo.update_start": "buffer",
-               "safety.pretrain.drop_last": False, "safety.margin": None}
+               "safety.pretrain.drop_last": False, "safety.margin": None, **ISSUE_32_SETTINGS}
 # Settings added after the behaviour fingerprints (safe_marl/fingerprint.py) existed, at the value every run
 # before them had: a config's digest leaves them out while they hold it, so a new knob at its neutral value
 # orphans no result (scripts/golden.py).
-FINGERPRINT_NEUTRAL = {"safety.margin": None}
+FINGERPRINT_NEUTRAL = {"safety.margin": None, **ISSUE_32_SETTINGS}
 # The families of DESIGN §6 rows that conf/protocol switches between text and code; run.json records each choice.
 FAMILIES = ("reward", "clipping", "geometry", "observation", "stored_observation", "init", "safety_model", "learner",
             "evaluation")

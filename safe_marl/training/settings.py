@@ -44,6 +44,12 @@ class TrainSettings:
         eval_both: also evaluate under the other ``eval_observation`` after each evaluation, logged as
             ``eval_<semantics>/...`` (``eval_fresh/...``), on the separate eval env with the same seed: one run
             then measures both semantics without changing its training.
+        eval_noisy: also evaluate with the training's exploration noise after each evaluation, logged as
+            ``eval_noisy/...``, on the separate eval env with the same seed (the noise draws on a forked RNG:
+            training goes on as without it).
+        cost_units: also log every finished episode's cost in both units, whatever the learner's own cost:
+            ``episode_cost_count`` (violated signals summed over the episode) and ``episode_cost_indicator``
+            (agent-steps with any violated signal), in training and in every evaluation.
     """
 
     epochs: int = 10
@@ -59,12 +65,15 @@ class TrainSettings:
     eval_observation: str = "fresh"
     eval_env: str = "separate"
     eval_both: bool = False
+    eval_noisy: bool = False
+    cost_units: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "eval_steps", "eval_envs", "checkpoint_every", "log_every",
                      "keep_checkpoints"):
             require_int(f"train.{name}", getattr(self, name))
-        for name in ("stagger", "store_post_step_positions", "eval_after_last", "eval_both"):
+        for name in ("stagger", "store_post_step_positions", "eval_after_last", "eval_both", "eval_noisy",
+                     "cost_units"):
             require_flag(f"train.{name}", getattr(self, name))
         require_choice("train.eval_observation", self.eval_observation, EVAL_OBSERVATIONS)
         require_choice("train.eval_env", self.eval_env, EVAL_ENVS)

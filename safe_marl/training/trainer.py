@@ -19,7 +19,7 @@ from safe_marl.diskio import write_json_atomic
 from safe_marl.progress import progress_bar
 from safe_marl.safety import PretrainLog, SafetyLayer
 from safe_marl.training.checkpoint import SETTINGS_FILE, prune_checkpoints, read_checkpoint, save_checkpoint
-from safe_marl.training.episodes import EpisodeTracker
+from safe_marl.training.episodes import CostUnits, EpisodeTracker
 from safe_marl.training.evaluation import evaluate
 from safe_marl.training.logging import MetricsSink
 from safe_marl.training.loop import CollectorSteps, Step, StepPath, actor_of, updater_of
@@ -142,6 +142,8 @@ class Trainer:
         if settings.eval_both:
             other = "fresh" if frozen else "frozen_target"
             self.other_eval = f"eval_{other}", StepPath(eval_env, act, safety, frozen_target=not frozen)
+        # train.eval_noisy: the evaluated policy with the training's noise, on the separate eval env
+        self.noisy_eval = StepPath(eval_env, act, safety, hp.noise_std) if settings.eval_noisy else None
         self.lagrangian = agents.multiplier is not None
         if agents.stack == "torchrl":
             self.buffer = TorchRLReplay(hp.buffer_size, env.n_agents, env.device)
@@ -152,6 +154,7 @@ class Trainer:
                                        cost=self.lagrangian)
         # episode costs (summed per agent): logged for every learner, and the Lagrangian multipliers' input
         self.tracker = EpisodeTracker(num_envs, env.n_agents, env.device, track_extra=True, extra_mean=False)
+        self.cost_units = CostUnits(num_envs, env.n_agents, env.device) if settings.cost_units else None
         self.counters = {"frames": 0, "epoch": 0, "updates": 0, "violations": 0, "failures": 0, "infeasible": 0,
                          "deep_violations": 0, "depth_max": 0.0}
         self.utd_credit = 0.0
@@ -193,10 +196,18 @@ class Trainer:
                            step.agent_done, defer=isinstance(self.path, StepPath), cost=cost)
 
     def _cost(self, step: Step) -> torch.Tensor:
-        """The learner's per-agent-step cost ``(B, N, 1)``: violated signals, or 1 on a hard failure."""
-        if self.agents.settings.cost == "failure":
-            return step.agent_terminated.float()
-        return step.cost
+        """The learner's per-agent-step cost ``(B, N, 1)``: violated signals, their indicator, or 1 on a hard
+        failure; plus ``failure_cost`` on a hard failure's step."""
+        hp = self.agents.settings
+        if hp.cost == "failure":
+            cost = step.agent_terminated.float()
+        elif hp.cost == "indicator":
+            cost = (step.cost > 0).float()
+        else:
+            cost = step.cost
+        if hp.failure_cost:
+            cost = cost + hp.failure_cost * step.agent_terminated
+        return cost
 
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, step: Step, returns, lengths, episode_cost, losses) -> None:
@@ -208,6 +219,8 @@ class Trainer:
             w["returns"].append(returns)
             w["lengths"].append(lengths)
             w["episode_cost"].append(episode_cost)
+        if self.cost_units is not None:
+            w["cost_units"].append(self.cost_units.step(step))
         w["losses"] += losses
         if self.safety is not None:
             w["action"].append(step.action)
@@ -237,6 +250,8 @@ class Trainer:
             out.update({f"train/episode_reward/agent_{i}": returns[:, i].mean().item() for i in range(n)})
             out.update({f"train/episode_cost/agent_{i}": episode_cost[i].item() for i in range(n)})
             out["train/episode_length"] = lengths.float().mean().item()
+            if w["cost_units"]:
+                out.update(CostUnits.metrics(torch.cat(w["cost_units"]), "train"))
         if w["losses"]:  # (updates, values, N): each update's values in the learner's loss_names order
             # nanmean: TD3's actor loss is NaN on the updates that do not step the actor
             means = torch.stack([torch.stack(values) for values in w["losses"]]).nanmean(0)
@@ -318,8 +333,8 @@ class Trainer:
                 cost = step.cost if cost is None else cost
                 returns, lengths, episode_cost = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
                                                                    cost.squeeze(-1), any_done=step.ended)
-                if self.lagrangian and lengths.numel():  # lambda steps on the episodes that just ended
-                    self.agents.update_multipliers(episode_cost)
+                if self.lagrangian:  # lambda steps on finished episodes, when due
+                    self.agents.observe_costs(episode_cost, frames)
                 t1 = clock()
                 n_updates, losses = self._n_updates(lengths, frames), []
                 if n_updates:
@@ -367,17 +382,21 @@ class Trainer:
         return last_eval
 
     def _evaluate(self, epoch: int) -> dict[str, float]:
-        steps, seed = self.settings.eval_steps, self.seed + 10_000 + epoch
+        steps, seed, units = self.settings.eval_steps, self.seed + 10_000 + epoch, self.settings.cost_units
         if self.eval_path.env is self.env:  # eval_env="training": no reseed, and the interrupted episode's counter
             episode_steps = self.env.step_count  # goes on (the training path still carries its observation)
             per_env = -(-steps // self.settings.eval_envs)  # each training env runs what an eval env would
-            metrics = evaluate(self.eval_path, per_env * self.env.num_envs, None)
+            metrics = evaluate(self.eval_path, per_env * self.env.num_envs, None, cost_units=units)
             self.env.set_episode_steps(episode_steps)
         else:
-            metrics = evaluate(self.eval_path, steps, seed)
+            metrics = evaluate(self.eval_path, steps, seed, cost_units=units)
         if self.other_eval is not None:
             prefix, path = self.other_eval
-            metrics.update(evaluate(path, steps, seed, prefix=prefix))
+            metrics.update(evaluate(path, steps, seed, prefix=prefix, cost_units=units))
+        if self.noisy_eval is not None:
+            with torch.random.fork_rng(devices=[]):  # the noise's draws leave the training's stream as it was
+                metrics.update(evaluate(self.noisy_eval, steps, seed, prefix="eval_noisy", explore=True,
+                                        cost_units=units))
         self.sink.log(metrics, self.counters["frames"], epoch)
         return metrics
 
@@ -391,6 +410,8 @@ class Trainer:
             "n_agents": self.env.n_agents, "safety_model": None, "safety_config": None,
             "buffer_len": len(self.buffer), "replay_cursor": self.buffer.cursor,
         }
+        if self.cost_units is not None:
+            state["cost_units"] = self.cost_units.state_dict()
         if self.safety is not None:
             state["safety_model"] = self.safety.model.state_dict()
             state["safety_config"] = self.safety.model.config()
@@ -427,6 +448,8 @@ class Trainer:
         if self.safety is not None:
             self.safety.model.load_state_dict(state["safety_model"])
         self.tracker.load_state_dict(state["tracker"])
+        if self.cost_units is not None and "cost_units" in state:
+            self.cost_units.load_state_dict(state["cost_units"])
         self.buffer.restore(content, state.get("replay_cursor", 0 if content is None else content.batch_size[0]))
         if state["env"] is not None and hasattr(self.env, "load_arena_state"):
             self.env.load_arena_state(state["env"])
@@ -437,6 +460,8 @@ class Trainer:
                           "afresh from a reset", stacklevel=2)
             self.tracker = EpisodeTracker(self.tracker.lengths.shape[0], self.env.n_agents, self.env.device,
                                           track_extra=True, extra_mean=False)
+            if self.cost_units is not None:
+                self.cost_units = CostUnits(self.tracker.lengths.shape[0], self.env.n_agents, self.env.device)
             self.path.reset()
         torch.set_rng_state(state["rng"])
         if self.sink.path.stat().st_size == 0:  # a sink that already holds the history (scripts/train.py) keeps it
