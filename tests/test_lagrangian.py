@@ -270,8 +270,9 @@ def test_algo_presets_name_their_limit():
 
 
 def test_cost_units_and_the_noisy_evaluation_leave_training_as_it_was(tmp_path):
-    """train.cost_units logs every episode's cost as a count and an indicator sum; train.eval_noisy evaluates with
-    the training noise on a forked RNG, so the training records are the same with or without either."""
+    """train.cost_units logs every episode's cost as a count, an indicator sum and a failure; train.eval_noisy
+    evaluates with the training noise on a forked RNG, so the training records are the same with or without
+    either."""
     over = ["algo=iddpg_lag", "algo.noise_std=0.3"]
     _, plain = tiny_run(tmp_path / "plain", *over)
     _, both = tiny_run(tmp_path / "both", *over, "train.cost_units=true", "train.eval_noisy=true")
@@ -285,6 +286,7 @@ def test_cost_units_and_the_noisy_evaluation_leave_training_as_it_was(tmp_path):
             count, indicator = r[f"train/episode_cost_count/agent_{i}"], r[f"train/episode_cost_indicator/agent_{i}"]
             # an agent-step with any violated signal has at least one: indicator <= count, <= the episode's steps
             assert 0 <= indicator <= count and indicator <= 25
+            assert 0 <= r[f"train/episode_cost_failure/agent_{i}"] <= 1  # the share of episodes that failed
             assert r[f"train/episode_cost/agent_{i}"] == count  # the learner's own cost is the count here
     evals = [r for r in both if "eval/episode_reward/agent_0" in r]
     assert evals and all("eval_noisy/episode_reward/agent_0" in r and "eval/episode_cost_indicator/agent_1" in r

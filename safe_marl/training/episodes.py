@@ -64,10 +64,14 @@ class EpisodeTracker:
             self.extra = state["extra"].clone() if "extra" in state else torch.zeros_like(self.returns)
 
 
+UNITS = ("count", "indicator", "failure")
+
+
 class CostUnits:
-    """Every episode's cost in the two units of safe RL, whatever a learner's own cost: ``count``, the violated
-    signals summed over the episode (the env's ``("agents", "cost")``), and ``indicator``, the agent-steps with
-    any violated signal (Safety-Gymnasium's 0/1 per step).
+    """Every episode's cost in the units of safe RL, whatever a learner's own cost: ``count``, the violated
+    signals summed over the episode (the env's ``("agents", "cost")``); ``indicator``, the agent-steps with
+    any violated signal (Safety-Gymnasium's 0/1 per step); and ``failure``, 1 where the episode ended in a hard
+    failure (the agent's ``terminated``), so that any charge per failure can be added afterwards.
 
     Args:
         num_envs: ``B``; n_agents: ``N``; device: where the running sums live.
@@ -75,26 +79,29 @@ class CostUnits:
 
     def __init__(self, num_envs: int, n_agents: int, device: torch.device | str = "cpu"):
         self.n_agents = n_agents
-        self.tracker = EpisodeTracker(num_envs, 2 * n_agents, device)  # its "returns" are the two sums per agent
+        # its "returns" are the per-episode sums of each unit, per agent
+        self.tracker = EpisodeTracker(num_envs, len(UNITS) * n_agents, device)
 
     def step(self, step) -> Tensor:
-        """Add one :class:`~safe_marl.stepping.Step` (its ``cost`` ``(B, N, 1)`` and ``done`` ``(B, 1)``).
+        """Add one :class:`~safe_marl.stepping.Step` (its ``cost`` and ``agent_terminated`` ``(B, N, 1)``, ``done``
+        ``(B, 1)``).
 
         Returns:
-            The episodes that ended: ``(E, N, 2)``, the count then the indicator sum.
+            The episodes that ended: ``(E, N, 3)``, the sums of :data:`UNITS` in that order.
         """
         cost = step.cost.squeeze(-1)
-        per_step = torch.stack((cost, (cost > 0).to(cost.dtype)), -1).flatten(1)  # (B, 2 N): agent-major pairs
+        per_step = torch.stack((cost, (cost > 0).to(cost.dtype), step.agent_terminated.squeeze(-1).to(cost.dtype)),
+                               -1).flatten(1)  # (B, 3 N): agent-major triples
         sums, _, _ = self.tracker.step(per_step, step.done.squeeze(-1), any_done=step.ended)
-        return sums.view(-1, self.n_agents, 2)
+        return sums.view(-1, self.n_agents, len(UNITS))
 
     @staticmethod
     def metrics(sums: Tensor, prefix: str) -> dict[str, float]:
-        """``<prefix>/episode_cost_count/agent_i`` and ``<prefix>/episode_cost_indicator/agent_i``: the mean over
-        the episodes ``sums`` ``(E, N, 2)``, ``E >= 1``."""
+        """``<prefix>/episode_cost_<unit>/agent_i`` for each of :data:`UNITS`: the mean over the episodes
+        ``sums`` ``(E, N, 3)``, ``E >= 1`` (for ``failure``: the share of episodes that ended in one)."""
         means = sums.mean(0)
         return {f"{prefix}/episode_cost_{unit}/agent_{i}": means[i, u].item()
-                for u, unit in enumerate(("count", "indicator")) for i in range(means.shape[0])}
+                for u, unit in enumerate(UNITS) for i in range(means.shape[0])}
 
     def state_dict(self) -> dict[str, Tensor]:
         return self.tracker.state_dict()

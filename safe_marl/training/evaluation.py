@@ -26,8 +26,8 @@ def evaluate(path: StepPath, steps: int, seed: int | None, prefix: str = "eval",
 
     and over every step: ``eval/action_magnitude/agent_i`` (mean ``||a||``), ``eval/violations`` (agent-steps with
     a violated signal per env step) and ``eval/failures`` (episodes ended by a hard failure). With ``cost_units``
-    also ``eval/episode_cost_count/agent_i`` and ``eval/episode_cost_indicator/agent_i`` (the mean over ended
-    episodes of the violated signals, and of the agent-steps with one, summed over the episode) and
+    also ``eval/episode_cost_<unit>/agent_i`` (:class:`~safe_marl.training.episodes.CostUnits`: the mean over
+    ended episodes of the violated signals, of the agent-steps with one, and of the failures) and
     ``eval/episodes``. When no episode ends within ``steps`` the episode metrics are missing and a warning says why.
     """
     env = path.env

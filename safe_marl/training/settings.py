@@ -47,9 +47,10 @@ class TrainSettings:
         eval_noisy: also evaluate with the training's exploration noise after each evaluation, logged as
             ``eval_noisy/...``, on the separate eval env with the same seed (the noise draws on a forked RNG:
             training goes on as without it).
-        cost_units: also log every finished episode's cost in both units, whatever the learner's own cost:
-            ``episode_cost_count`` (violated signals summed over the episode) and ``episode_cost_indicator``
-            (agent-steps with any violated signal), in training and in every evaluation.
+        cost_units: also log every finished episode's cost in the units of safe RL, whatever the learner's own
+            cost: ``episode_cost_count`` (violated signals summed over the episode), ``episode_cost_indicator``
+            (agent-steps with any violated signal) and ``episode_cost_failure`` (1 if it ended in a hard
+            failure), in training and in every evaluation.
     """
 
     epochs: int = 10
