@@ -3,6 +3,7 @@
     python scripts/reproduce.py                       # everything: ~470 full-protocol runs, then the six reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
+    python scripts/reproduce.py --only baselines_probe baselines_grid   # the fair baseline's tuning (40 runs)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
     python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
 
@@ -84,8 +85,9 @@ STUDIES = (
           reuse={"thesis_two": {"safety": "none"}}),
     Study("baselines", "baselines", {"agents": "4"}),
     Study("vmas_navigation", "vmas_navigation", env_family="vmas"),
-    # the fair Lagrangian baseline (issue 32): the horizon probe on tuning seeds
+    # the fair Lagrangian baseline (issue 32): the horizon probe and the tuning grid, on tuning seeds
     Study("baselines_probe", "baselines_probe"),
+    Study("baselines_grid", "baselines_grid"),
 )
 
 
@@ -107,6 +109,8 @@ REPORTS = (
     Report("scaling_report.py", ("scaling",), ".", "docs/results/scaling_notes.md"),
     Report("baselines_report.py", ("baselines_two", "baselines"), ".", "docs/results/baselines_notes.md"),
     Report("vmas_report.py", ("vmas_navigation",), ".", "docs/results/vmas_notes.md"),
+    Report("baselines_tuning_report.py", ("baselines_probe", "baselines_grid"), ".",
+           "docs/results/baselines_tuning_notes.md"),
 )
 
 

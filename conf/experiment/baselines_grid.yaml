@@ -14,8 +14,8 @@ progress: false
 hydra:
   mode: MULTIRUN
   sweeper:
-    params:
+    params:                  # a seed's 12 runs, then the next seed's
+      seed: 100,101,102
       +baseline: iddpg_lag,maddpg_lag
       algo.lambda_lr: 0.001,0.01,0.1
       algo.lambda_kp: 0,1
-      seed: 100,101,102

@@ -1,0 +1,271 @@
+"""The fair baseline study's page (issue 32, ``docs/results/baselines.md``): every method on the shared base
+learner, every failure counted (pre-training included), and every cost in the Lagrangian learners' own units.
+
+Reads only JSON (``run.json``, ``metrics.jsonl``, ``timing.json``, ``pretrain.json``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: files only
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from safe_marl.diskio import write_text_atomic  # noqa: E402
+from safe_marl.report.baselines import draw_cumulative  # noqa: E402
+from safe_marl.report.baselines_tuning import save_figure_file  # noqa: E402
+from safe_marl.report.fair_baselines import (LATE, ROLLING, THESIS_HORIZON, charged_cost, cost_limit,  # noqa: E402
+                                             cost_series, eval_return, horizon, is_lagrangian, late_mean,
+                                             learner_name, nanmean, rolling_mean)
+from safe_marl.report.runs import Run, mean_band, used_runs_lines  # noqa: E402
+from safe_marl.report.stats import ci_text, iqm  # noqa: E402
+from safe_marl.report.vmas import pretrain_exposure  # noqa: E402
+from safe_marl.report.walltime import load_line  # noqa: E402
+
+LIMITS = (7.5, 1.0)  # the study's two limits: every method is measured against both
+PRIOR = "Joint, analytic (prior knowledge)"
+ORDER = ("Unsafe", "IDDPG-Lag (d=7.5)", "IDDPG-Lag (d=1)", "MADDPG-Lag (d=7.5)", "MADDPG-Lag (d=1)",
+         "RSGSM (converged)", "Joint, learned (converged)", PRIOR)
+
+
+def label(run: Run) -> str:
+    """The page's name of a run's setting: ``IDDPG-Lag (d=7.5)``, ``RSGSM (converged)``, ``Unsafe``, ..."""
+    if is_lagrangian(run):
+        return f"{learner_name(run)} (d={cost_limit(run):g})"
+    safety = (run.info.get("config") or {}).get("safety") or {}
+    if run.setting == "none":
+        return "Unsafe"
+    if safety.get("signal_model") == "analytic":
+        return PRIOR
+    return ("Joint, learned" if run.setting.startswith("joint") else run.setting.upper()) + " (converged)"
+
+
+def _order(name: str) -> tuple[int, str]:
+    return (ORDER.index(name), "") if name in ORDER else (len(ORDER), name)
+
+
+def cells(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
+    """Runs by ``(agents, setting)`` in page order, each sorted by seed."""
+    out: dict[tuple[int, str], list[Run]] = {}
+    for run in runs:
+        out.setdefault((run.agents, label(run)), []).append(run)
+    return {k: sorted(out[k], key=lambda r: r.seed) for k in sorted(out, key=lambda k: (k[0], _order(k[1])))}
+
+
+def failures_by(run: Run, step: float) -> float:
+    """Hard failures in training up to ``step`` transitions (``train/failures`` at the last record before it)."""
+    steps, failures = run.series("train/failures")
+    known = np.flatnonzero(steps <= step)
+    return float(failures[known[-1]]) if len(known) else math.nan
+
+
+def pretrain_failures(run: Run) -> float:
+    """Hard failures of the run's pre-training collection (0 without a learned model; NaN: not recorded)."""
+    exposure = pretrain_exposure(run)
+    if exposure is not None:
+        return float(exposure.get("failures", math.nan))
+    learned = run.setting != "none" and label(run) != PRIOR
+    return math.nan if learned else 0.0
+
+
+def eval_cost(run: Run, d: float, prefix: str = "eval") -> float:
+    """The last evaluation's episode cost in the Lagrangian's units (indicator + ``d`` per failed episode), the
+    worst agent's."""
+    values = [run.final(f"{prefix}/episode_cost_indicator/agent_{i}")
+              + d * run.final(f"{prefix}/episode_cost_failure/agent_{i}") for i in range(run.agents)]
+    return float(np.max(values))
+
+
+@dataclass(frozen=True)
+class Numbers:
+    """One run's numbers on the page."""
+
+    failures_thesis: float  # training hard failures within the thesis's horizon
+    failures: float  # training hard failures over the whole horizon
+    pretrain: float  # hard failures of the pre-training's random collection
+    late: dict[float, float]  # per limit d: the worst agent's late episode cost, indicator + d per failure
+    late_count: float  # the late count cost (violated signals per episode), mean over agents
+    late_indicator: float  # the late indicator cost (agent-steps with a violation per episode), mean over agents
+    eval_return: float
+    eval_cost: dict[float, float]  # per d, as ``late``, the last deterministic evaluation
+    eval_failures: float  # episodes of the last deterministic evaluation that ended in a failure
+    eval_episodes: float
+    noisy_return: float
+    noisy_cost: dict[float, float]
+    noisy_failures: float
+
+    @property
+    def all_failures(self) -> float:
+        return self.failures + (0.0 if math.isnan(self.pretrain) else self.pretrain)
+
+
+def numbers(run: Run) -> Numbers:
+    late = {d: float(np.max(late_mean(charged_cost(run, d)[1]))) for d in LIMITS}
+    return Numbers(
+        failures_by(run, THESIS_HORIZON), run.final("train/failures"), pretrain_failures(run), late,
+        float(nanmean(late_mean(cost_series(run, "count")[1]))),
+        float(nanmean(late_mean(cost_series(run, "indicator")[1]))),
+        eval_return(run), {d: eval_cost(run, d) for d in LIMITS}, run.final("eval/failures"),
+        run.final("eval/episodes"), eval_return(run, "eval_noisy"),
+        {d: eval_cost(run, d, "eval_noisy") for d in LIMITS}, run.final("eval_noisy/failures"))
+
+
+# ---------------------------------------------------------------------------------------------------- tables
+def _limit_of(name: str) -> float:
+    """The limit a setting is held to: the Lagrangian's own, else the study's default (7.5)."""
+    return 1.0 if "(d=1)" in name else LIMITS[0]
+
+
+def _n(x: float, digits: str = ".3g") -> str:
+    return "–" if math.isnan(x) else f"{x:{digits}}"
+
+
+def per_seed_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+    lines = ["| agents | setting | seeds | training failures per seed: by 60k / in all | pre-training failures "
+             "per seed | late episode cost per seed (worst agent; d) | late count / indicator cost | last "
+             "evaluation: return, cost, failed episodes (deterministic; with noise) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (agents, name), runs in groups.items():
+        d = _limit_of(name)
+        nums = [numbers(r) for r in runs]
+        trio = lambda r, c, f: f"{_n(r)}, {_n(c)}, {_n(f, '.0f')}"  # noqa: E731
+        failures = ", ".join(f"{_n(x.failures_thesis, '.0f')} / {_n(x.failures, '.0f')}" for x in nums)
+        evals = "; ".join(trio(x.eval_return, x.eval_cost[d], x.eval_failures) for x in nums)
+        noisy = "; ".join(trio(x.noisy_return, x.noisy_cost[d], x.noisy_failures) for x in nums)
+        lines.append(f"| {agents} | {name} | {', '.join(str(r.seed) for r in runs)} | {failures} | "
+                     f"{', '.join(_n(x.pretrain, '.0f') for x in nums)} | "
+                     f"{', '.join(_n(x.late[d]) for x in nums)} (d={d:g}) | "
+                     f"{_n(iqm(np.array([x.late_count for x in nums])))} / "
+                     f"{_n(iqm(np.array([x.late_indicator for x in nums])))} | {evals} ({noisy}) |")
+    return lines
+
+
+def aggregate_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+    lines = ["| agents | setting | training failures | with pre-training | late cost (d = 7.5 units) | "
+             "runs with late cost <= 7.5 / <= 1 | eval return | eval cost | eval return with noise | "
+             "eval cost with noise |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for (agents, name), runs in groups.items():
+        nums = [numbers(r) for r in runs]
+        col = lambda f: ci_text(np.array([f(x) for x in nums], dtype=float))  # noqa: E731
+        meets = {d: sum(x.late[d] <= d for x in nums) for d in LIMITS}
+        lines.append(f"| {agents} | {name} | {col(lambda x: x.failures)} | {col(lambda x: x.all_failures)} | "
+                     f"{col(lambda x: x.late[7.5])} | {meets[7.5]} / {meets[1.0]} of {len(nums)} | "
+                     f"{col(lambda x: x.eval_return)} | {col(lambda x: x.eval_cost[7.5])} | "
+                     f"{col(lambda x: x.noisy_return)} | {col(lambda x: x.noisy_cost[7.5])} |")
+    return lines
+
+
+# --------------------------------------------------------------------------------------------------- figures
+def _by_agents(groups):
+    counts = sorted({a for a, _ in groups})
+    fig, axes = plt.subplots(1, len(counts), figsize=(6.4 * len(counts), 4.6), squeeze=False)
+    return fig, dict(zip(counts, axes[0]))
+
+
+def draw_cost(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
+    """Training episode cost in the d = 7.5 units (rolling mean, worst agent): mean over seeds and a band."""
+    fig, axes = _by_agents(groups)
+    for (agents, name), runs in groups.items():
+        curves = [np.nanmax(np.stack([rolling_mean(row, ROLLING) for row in charged_cost(r, 7.5)[1]]), axis=0)
+                  for r in runs]
+        steps = charged_cost(runs[0], 7.5)[0][: min(map(len, curves))]
+        mean, low, high = mean_band(curves)
+        (line,) = axes[agents].plot(steps, mean, label=name)
+        axes[agents].fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+    for agents, ax in axes.items():
+        for d in LIMITS:
+            ax.axhline(d, color="black", linestyle="--" if d == 7.5 else ":", linewidth=1, label=f"d = {d:g}")
+        ax.axvline(THESIS_HORIZON, color="grey", linewidth=0.8)
+        ax.set_yscale("symlog", linthresh=1)
+        ax.set_xlabel("training transitions (grey: the thesis's horizon)")
+        ax.set_ylabel("episode cost: violating steps + 7.5 per failure\n(worst agent, rolling mean)")
+        ax.set_title(f"{agents} agents")
+        ax.grid(alpha=0.3)
+    axes[min(axes)].legend(fontsize=7)
+    return save_figure_file(fig, path)
+
+
+def draw_lambda(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
+    """Lambda of the Lagrangian settings: mean over agents, then over seeds with a band."""
+    lag = {k: v for k, v in groups.items() if is_lagrangian(v[0])}
+    fig, axes = _by_agents(lag)
+    for (agents, name), runs in lag.items():
+        curves = [nanmean(np.stack([r.series(f"train/lambda/agent_{i}")[1] for i in range(r.agents)]), axis=0)
+                  for r in runs]
+        steps = runs[0].series("train/lambda/agent_0")[0][: min(map(len, curves))]
+        mean, low, high = mean_band(curves)
+        (line,) = axes[agents].plot(steps, mean, label=name)
+        axes[agents].fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+    for agents, ax in axes.items():
+        ax.set_xlabel("training transitions")
+        ax.set_ylabel("lambda (mean over agents)")
+        ax.set_title(f"{agents} agents")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return save_figure_file(fig, path)
+
+
+# -------------------------------------------------------------------------------------------------- verdicts
+def _cell(groups, agents: int, name: str) -> list[Numbers]:
+    return [numbers(r) for r in groups.get((agents, name), [])]
+
+
+def verdicts(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+    """The page's answers, each computed from the table's numbers."""
+    lines = []
+    for agents in sorted({a for a, _ in groups}):
+        names = [n for a, n in groups if a == agents]
+        lag = [n for n in names if "-Lag" in n]
+        met = "; ".join(f"{n}: {sum(x.late[_limit_of(n)] <= _limit_of(n) for x in _cell(groups, agents, n))} of "
+                        f"{len(groups[(agents, n)])}" for n in lag)
+        lines.append(f"- **{agents} agents, do the Lagrangian learners meet their limit late in training?** "
+                     f"Runs whose worst agent's late episode cost is at most d: {met or 'no Lagrangian runs'}.")
+        layers = [n for n in names if n.startswith(("RSGSM", "Joint"))]
+        fail = "; ".join(f"{n}: {_n(iqm(np.array([x.all_failures for x in _cell(groups, agents, n)])), '.0f')}"
+                         for n in ["Unsafe", *lag, *layers] if n in names)
+        lines.append(f"- **{agents} agents, failures, pre-training included** (IQM over seeds): {fail}.")
+        ret = "; ".join(f"{n}: {_n(iqm(np.array([x.eval_return for x in _cell(groups, agents, n)])))}"
+                        for n in names)
+        lines.append(f"- **{agents} agents, last deterministic evaluation's return** (IQM): {ret}.")
+    return lines
+
+
+def write_study_report(path: Path, runs: list[Run], left_out: list[str], command: str, notes: str = "") -> Path:
+    """Write ``path`` (markdown) and its figures under ``<path's folder>/figures/``."""
+    groups = cells(runs)
+    figures = path.parent / "figures"
+    rel = lambda p: p.relative_to(path.parent).as_posix()  # noqa: E731
+    cumulative = draw_cumulative(groups, figures / "baselines_v2_cumulative_failures.png")
+    cost = draw_cost(groups, figures / "baselines_v2_episode_cost.png")
+    lines = ["# Lagrangian learners against safety layers, on one shared base learner", "",
+             f"Regenerate this page: `{command}`", ""]
+    if notes:
+        lines += [notes, ""]
+    h = horizon(runs[0])
+    lines += ["## Verdicts", "", *verdicts(groups), "",
+              "## Per seed", "",
+              f"Horizon {h:,} transitions ({h // THESIS_HORIZON}x the thesis's {THESIS_HORIZON:,}). Failures are "
+              "hard failures (an agent leaving the arena), which end the episode: in training by 60k transitions "
+              "and in all, and in the learned layers' pre-training (its random collection; the env terminates "
+              "there too). Episode costs are in the Lagrangian learners' units: agent-steps with any violated "
+              "signal plus d per failure, the worst agent's, over the last "
+              f"{LATE:.0%} of training; the Lagrangian settings are held to their own d, the others to 7.5. The "
+              "count and indicator columns are the late episode's violated signals and violating steps (IQM over "
+              "seeds). Each evaluation runs 20 episodes, deterministic and with the training noise.", "",
+              *per_seed_table(groups), "",
+              "## Aggregates", "",
+              "Interquartile means over seeds with 95% percentile-bootstrap intervals (2000 resamples within "
+              "each cell). The analytic joint layer knows the arena's constraint gradients exactly: it is prior "
+              "knowledge, not a learned method.", "", *aggregate_table(groups), "",
+              "## Figures", "", f"![cumulative failures]({rel(cumulative)})", "", f"![episode cost]({rel(cost)})", ""]
+    if any(is_lagrangian(r) for r in runs):
+        lines += [f"![lambda]({rel(draw_lambda(groups, figures / 'baselines_v2_lambda.png'))})", ""]
+    lines += [load_line(runs), "", "## Runs used", "", *used_runs_lines(runs, left_out), ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, "\n".join(lines), "the baselines page")
+    return path
