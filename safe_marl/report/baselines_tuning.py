@@ -156,14 +156,17 @@ def write_tuning_report(path: Path, probe: list[Run], grid: list[Run], left_out:
                   f"![probe]({rel(draw_probe(probe, figures / 'baselines_probe.png'))})", ""]
     lines += ["## Selection rule", "", "Written before the study ran, and applied by the code that writes this page "
               "(`safe_marl.report.fair_baselines.select`), per learner:", "", f"> {SELECTION_RULE}", "",
-              "The tuning seeds (100-102) are never reported; the study runs seeds 0-4.", ""]
+              f"The tuning seeds ({', '.join(str(s) for s in sorted({r.seed for r in probe + grid}))}) are never "
+              "reported; the study runs seeds 0-4.", ""]
     if grid:
         cells = grid_cells(grid)
+        seeds = sorted({r.seed for r in grid})
         picks = {learner: select(row) for learner, row in cells.items()}
         winners = {learner: pick for learner, (pick, _) in picks.items()}
         lines += ["## Grid", "",
                   f"{len(grid)} runs: {', '.join(cells)} at d = {cost_limit(grid[0]):g}, {grid[0].agents} agents, "
-                  f"{horizon(grid[0]):,} transitions, lambda_lr x lambda_kp over the tuning seeds.", "",
+                  f"{horizon(grid[0]):,} transitions, lambda_lr x lambda_kp on tuning seeds "
+                  f"{', '.join(map(str, seeds))}.", "",
                   *grid_table(cells, winners), "",
                   f"![grid]({rel(draw_grid(cells, figures / 'baselines_grid.png'))})", "",
                   "## The frozen winner", "",

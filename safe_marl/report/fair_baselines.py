@@ -162,7 +162,7 @@ class GridCell:
 
     @property
     def qualifies(self) -> bool:
-        """It meets the limit on at least 2 of 3 tuning seeds (two thirds of them)."""
+        """It meets the limit on at least two thirds of its tuning seeds (2 of 3; 2 of 2)."""
         return self.seeds_meeting * 3 >= 2 * len(self.runs)
 
     @property
@@ -186,9 +186,9 @@ def grid_cells(runs: Iterable[Run]) -> dict[str, list[GridCell]]:
 
 
 SELECTION_RULE = ("Keep the configurations whose late training episode cost is at most d (for every agent) on at "
-                  "least 2 of the 3 tuning seeds; among them take the best mean return of the last deterministic "
-                  "evaluation (mean over seeds and agents); if none qualifies, take the lowest mean late episode "
-                  "cost (the worst agent's, mean over seeds).")
+                  "least two thirds of the tuning seeds (2 of 3, or 2 of 2); among them take the best mean return "
+                  "of the last deterministic evaluation (mean over seeds and agents); if none qualifies, take the "
+                  "lowest mean late episode cost (the worst agent's, mean over seeds).")
 
 
 def select(cells: Sequence[GridCell]) -> tuple[GridCell, str]:
