@@ -55,22 +55,24 @@ def test_charged_cost_adds_d_per_failure_and_late_is_the_last_tenth():
     assert meets(run) and not meets(make_run([20.0] * 20))
 
 
-def test_stays_under_is_the_first_step_of_the_final_stretch_under_the_limit():
-    costs = [30.0] * 10 + [0.0] * 10 + [100.0] + [0.0] * 29
+def test_stays_under_is_the_first_step_of_a_stretch_under_the_limit():
+    costs = [30.0] * 10 + [0.0] * 10 + [100.0] + [0.0] * 79
     run = make_run(costs)
     # the first stretch falls under 7.5 at record 17 (two 30s in the window), but the spike at record 20 lifts
     # the rolling mean of 10 records to 10 until it leaves the window: under for good from record 30 (step 31k)
-    assert stays_under(run) == 31_000.0
-    assert stays_under(make_run(costs[:20])) == 18_000.0
-    assert math.isnan(stays_under(make_run([30.0] * 20)))
+    assert stays_under(run, None) == 31_000.0
+    assert stays_under(make_run(costs[:20]), None) == 18_000.0
+    # a stretch of 60k transitions: the first one starts at record 30 too; one of 2k already at record 17
+    assert stays_under(run) == 31_000.0 and stays_under(run, 2000) == 18_000.0
+    assert math.isnan(stays_under(make_run([30.0] * 20), None)) and math.isnan(stays_under(make_run(costs[:50])))
 
 
-def test_the_study_horizon_is_a_multiple_of_the_thesis_horizon_that_reaches_the_probe_s_step():
+def test_the_study_horizon_is_a_multiple_of_the_thesis_horizon_that_holds_the_probe_s_stretch():
     early = [make_run([30.0] * 10 + [0.0] * 590, seed=s) for s in (100, 101)]
     assert study_horizon(early)[0] == 180_000  # at least 3x the thesis's
     late = early + [make_run([30.0] * 250 + [0.0] * 350, seed=102)]
     chosen, why = study_horizon(late)
-    assert chosen == 300_000 and "258,000" in why  # 258k: 5x 60k
+    assert chosen == 360_000 and "258,000" in why  # 258k + 60k: 6x 60k
     never = [make_run([30.0] * 600)]
     assert study_horizon(never)[0] == 600_000
 

@@ -18,7 +18,7 @@ algo:
   lambda_window: 20           # ... on the mean cost of the last 20 finished episodes ...
   lambda_warmup: 10000        # ... from transition 10000 on
 train:
-  steps_per_epoch: 36000      # x 10 epochs = 360k transitions, 6x the thesis's horizon: what the horizon probe
+  steps_per_epoch: 30000      # x 10 epochs = 300k transitions, 5x the thesis's horizon: what the horizon probe
                               # asked for (docs/results/baselines_tuning.md)
   eval_steps: 6000            # 20 evaluation episodes of 300 steps, one per env
   eval_envs: 20

@@ -8,7 +8,7 @@ are measured in the Lagrangian's own terms.
 
 "Late" is the last tenth of the training records. A run meets the limit when every agent's late episode cost is
 at most ``d``. The probe's :func:`stays_under` is the first logged step from which every agent's rolling mean
-cost stays at or under ``d`` to the end.
+cost stays at or under ``d`` for the thesis's horizon (60k transitions).
 """
 
 from __future__ import annotations
@@ -97,16 +97,33 @@ def meets(run: Run, d: float | None = None) -> bool:
     return bool(np.all(late <= (cost_limit(run) if d is None else d)))
 
 
-def stays_under(run: Run) -> float:
+def stays_under(run: Run, stretch: float | None = THESIS_HORIZON) -> float:
     """The first logged step from which every agent's rolling mean episode cost (over :data:`ROLLING` records,
-    NaN records skipped) stays at or under the run's ``d`` to its end; NaN if it never does."""
+    NaN records skipped) stays at or under the run's ``d`` for ``stretch`` transitions (``None``: to the run's
+    end); NaN if it never does.
+
+    A learner that meets its limit by a multiplier hovers near ``d`` once lambda has come down, and a rolling mean
+    there crosses ``d`` now and then however long it runs: "to the end" then dates the last crossing, not the time
+    the cost came under the limit, so the probe's horizon rule reads a stretch of the thesis's horizon instead.
+    """
     steps, costs = cost_series(run)
     if not len(steps):
         return math.nan
     rolling = np.stack([rolling_mean(row, ROLLING) for row in costs])  # (N, T)
-    over = np.flatnonzero(np.any(rolling > cost_limit(run), axis=0) | np.all(np.isnan(rolling), axis=0))
-    first = int(over[-1]) + 1 if len(over) else 0
-    return math.nan if first >= len(steps) else float(steps[first])
+    under = ~(np.any(rolling > cost_limit(run), axis=0) | np.all(np.isnan(rolling), axis=0))
+    if stretch is None:
+        over = np.flatnonzero(~under)
+        first = int(over[-1]) + 1 if len(over) else 0
+        return math.nan if first >= len(steps) else float(steps[first])
+    start = None
+    for t in range(len(steps)):
+        if not under[t]:
+            start = None
+            continue
+        start = t if start is None else start
+        if steps[t] - steps[start] >= stretch:
+            return float(steps[start])
+    return math.nan
 
 
 def rolling_mean(values: np.ndarray, window: int) -> np.ndarray:
@@ -119,19 +136,20 @@ def rolling_mean(values: np.ndarray, window: int) -> np.ndarray:
 
 def study_horizon(probe: Sequence[Run]) -> tuple[int, str]:
     """The study's horizon from the probe, and why: the smallest multiple of the thesis's horizon that is at least
-    3x it and reaches every probe run's :func:`stays_under` step; every probe run's full length where one never
-    stays under."""
+    3x it and holds every probe run's :func:`stays_under` step and the stretch after it; every probe run's full
+    length where one never stays under."""
     under = [stays_under(r) for r in probe]
     if any(math.isnan(u) for u in under):
         longest = max(horizon(r) for r in probe)
         return longest, ("a probe run never stayed at or under the limit, so the study takes the probe's whole "
                          f"horizon, {longest:,} transitions")
     latest = max(under)
-    multiple = max(3, math.ceil(latest / THESIS_HORIZON))
+    multiple = max(3, math.ceil((latest + THESIS_HORIZON) / THESIS_HORIZON))
     chosen = multiple * THESIS_HORIZON
-    return chosen, (f"the latest probe run stays at or under the limit from step {latest:,.0f}; the smallest "
-                    f"multiple of the thesis's {THESIS_HORIZON:,} transitions that is at least 3x it and reaches "
-                    f"that step is {multiple}x: {chosen:,} transitions")
+    return chosen, (f"the latest probe run stays at or under the limit from step {latest:,.0f} (for "
+                    f"{THESIS_HORIZON:,} transitions); the smallest multiple of the thesis's {THESIS_HORIZON:,} "
+                    f"transitions that is at least 3x it and holds that step and that stretch is {multiple}x: "
+                    f"{chosen:,} transitions")
 
 
 # ------------------------------------------------------------------------------------------------ the grid
