@@ -7,11 +7,17 @@ cost, a failure charged the episode's whole budget, the actor's ``(1 + lambda)``
 over a moving window after a warm-up, an MSE cost critic, a fixed update ratio), shrunk to 32k transitions with
 100-step episodes, a shorter warm-up and cadence, a larger lambda step and 0.25 updates per transition.
 
-What was measured before this test was written (seeds 0-2, 32k transitions; 20k for seeds 0-1 where noted):
-the late episode cost ended at 0 for every seed, against 58 with lambda held at 0. Switching the failure
-charge and the ``(1 + lambda)`` scaling both off (20k) also met the limit, so neither makes the difference
-here; a far larger charge (100, the cost of violating every step for the cost critic's horizon) did not
-meet it within 20k transitions (late cost 33-76), which is why the charge is the budget ``d``.
+What was measured with this test's settings (32k transitions, seeds 0-2; a seed "passes" when the three
+assertions on the Lagrangian run hold):
+
+- as tested: late episode cost 0.00, 0.00, 0.00 (d = 20), all pass; with lambda held at 0 about 58 on each seed;
+- the failure charge off (``algo.failure_cost=0``): 23.3, 0.12, 20.2: seeds 0 and 2 fail, so the charge makes
+  the difference for this test's seed;
+- the ``(1 + lambda)`` scaling off: 0.28, 0.36, 0.00, all pass: the scaling does not make the difference here;
+- both off: 0.00, 10.1, 15.3: seed 2 fails.
+
+Earlier, shorter runs (20k transitions) with a charge of 100, the cost of violating every step for the cost
+critic's horizon, stayed above the limit (late cost 33-76), which is why the charge is the budget ``d``.
 """
 
 from pathlib import Path

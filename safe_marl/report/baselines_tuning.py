@@ -50,11 +50,13 @@ def protocol_table(run: Run) -> list[str]:
 
 
 def probe_table(probe: list[Run]) -> list[str]:
-    lines = ["| learner | seed | transitions | stays at or under d from step | late episode cost per agent | "
-             "hard failures | final lambda per agent | last evaluation's return |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| learner | seed | transitions | stays at or under d for 60k from step | ... to the end from step | "
+             "late episode cost per agent | hard failures | final lambda per agent | last evaluation's return |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for run in sorted(probe, key=lambda r: (learner_name(r), r.seed)):
         lam = [run.final(f"train/lambda/agent_{i}") for i in range(run.agents)]
         lines.append(f"| {learner_name(run)} | {run.seed} | {horizon(run):,} | {_num(stays_under(run), ',.0f')} | "
+                     f"{_num(stays_under(run, None), ',.0f')} | "
                      f"{', '.join(_num(c) for c in late_cost(run))} | {run.final('train/failures'):.0f} | "
                      f"{', '.join(_num(v) for v in lam)} | {_num(eval_return(run))} |")
     return lines
@@ -150,8 +152,9 @@ def write_tuning_report(path: Path, probe: list[Run], grid: list[Run], left_out:
                   f"{horizon(probe[0]):,} transitions (10x the thesis's), lambda_lr "
                   f"{multiplier_setting(probe[0])[0]:g}, lambda_kp {multiplier_setting(probe[0])[1]:g}. \"Late\" is "
                   f"the last {LATE:.0%} of the training records; \"stays at or under d\" is the first logged step "
-                  f"from which every agent's rolling mean episode cost (over {ROLLING} records) stays at or under d "
-                  "to the end.", "", *probe_table(probe), "",
+                  f"from which every agent's rolling mean episode cost (over {ROLLING} records of 1000 transitions) "
+                  "stays at or under d for 60k transitions (the thesis's horizon), or to the end of the run.", "",
+                  *probe_table(probe), "",
                   f"**The study's horizon: {chosen:,} transitions** ({chosen // 60_000}x the thesis's): {why}.", "",
                   f"![probe]({rel(draw_probe(probe, figures / 'baselines_probe.png'))})", ""]
     lines += ["## Selection rule", "", "Written before the study ran, and applied by the code that writes this page "
