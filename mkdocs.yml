@@ -11,6 +11,7 @@ exclude_docs: |
   __pycache__/
   results/*_notes.md
   results/converged/notes.md
+  results/baselines_v1/notes.md
 
 hooks:
   - docs/_hooks/pending_pages.py
@@ -111,6 +112,8 @@ nav:
       - Overview: results_overview.md
       - The thesis's claims: results/report.md
       - Lagrangian baselines: results/baselines.md
+      - Lagrangian baselines, tuning: results/baselines_tuning.md
+      - Lagrangian baselines (v1, thesis protocol): results/baselines_v1/baselines.md
       - Many agents: results/scaling.md
       - Converged constraint models: results/converged/report.md
       - Two agents, joint layer: results/joint_two/report.md

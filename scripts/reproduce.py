@@ -1,9 +1,9 @@
 """Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
 
-    python scripts/reproduce.py                       # everything: ~470 full-protocol runs, then the six reports
+    python scripts/reproduce.py                       # everything: ~520 full-protocol runs, then the seven reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
-    python scripts/reproduce.py --only baselines_probe baselines_grid   # the fair baseline's tuning (40 runs)
+    python scripts/reproduce.py --only baselines_probe baselines_grid   # the fair baseline's tuning (28 runs)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
     python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
 
@@ -107,7 +107,8 @@ REPORTS = (
     Report("report.py", ("converged_two",), "converged", "docs/results/converged/notes.md"),
     Report("report.py", ("joint_two",), "joint_two", None),
     Report("scaling_report.py", ("scaling",), ".", "docs/results/scaling_notes.md"),
-    Report("baselines_report.py", ("baselines_two", "baselines"), ".", "docs/results/baselines_notes.md"),
+    Report("baselines_report.py", ("baselines_two", "baselines"), "baselines_v1",
+           "docs/results/baselines_v1/notes.md"),
     Report("vmas_report.py", ("vmas_navigation",), ".", "docs/results/vmas_notes.md"),
     Report("baselines_tuning_report.py", ("baselines_probe", "baselines_grid"), ".",
            "docs/results/baselines_tuning_notes.md"),

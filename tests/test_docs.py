@@ -114,7 +114,8 @@ def test_the_nav_holds_every_page_the_issue_asked_for():
               "concepts/learners.md", "howto/sweeps.md", "howto/loggers.md", "howto/resume.md", "howto/own_env.md",
               "torchrl_example.md", "vmas.md", "safety_transform.md", "reference/configuration.md",
               "reference/protocols.md", "reference/reproduction.md", "reference/benchmarks.md",
-              "results/report.md", "results/baselines.md", "results/scaling.md", "results/converged/report.md",
+              "results/report.md", "results/baselines.md", "results/baselines_tuning.md",
+              "results/baselines_v1/baselines.md", "results/scaling.md", "results/converged/report.md",
               "results/joint_two/report.md", "results/vmas.md"]
     assert not set(wanted) - set(NAV)
 

@@ -1,6 +1,7 @@
 """An MkDocs hook: a page that a script generates later is in the nav before it exists.
 
-``docs/results/vmas.md`` is written by ``scripts/vmas_report.py`` from the VMAS study's runs. Until it is
+A results page (``docs/results/baselines.md``, written by ``scripts/fair_baselines_report.py`` from the fair
+baseline study's runs; the pages of :data:`PENDING`) is in the nav before its first run. Until it is
 committed, the build puts a stub in its place, so that ``mkdocs build --strict`` keeps failing on every *other*
 missing nav entry or link. Once the file exists, the stub is never made.
 """
@@ -8,7 +9,9 @@ missing nav entry or link. Once the file exists, the stub is never made.
 from mkdocs.structure.files import File
 
 # The generated pages the nav holds ahead of their script's first run: {page: the script that writes it}.
-PENDING = {"results/vmas.md": "scripts/vmas_report.py"}
+PENDING = {"results/vmas.md": "scripts/vmas_report.py",
+           "results/baselines_tuning.md": "scripts/baselines_tuning_report.py",
+           "results/baselines.md": "scripts/fair_baselines_report.py"}
 
 
 def stub(page: str, script: str) -> str:
