@@ -1,9 +1,10 @@
 """Regenerate every committed result from one command: run each sweep behind docs/results, then its report.
 
-    python scripts/reproduce.py                       # everything: ~520 full-protocol runs, then the seven reports
+    python scripts/reproduce.py                       # everything: ~600 full-protocol runs, then the eight reports
     python scripts/reproduce.py --only thesis_two     # one study (and the reports it completes)
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
     python scripts/reproduce.py --only baselines_probe baselines_grid   # the fair baseline's tuning (28 runs)
+    python scripts/reproduce.py --only baselines_v2   # its study (80 runs, about 7 h on 2 cores)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
     python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
 
@@ -88,6 +89,8 @@ STUDIES = (
     # the fair Lagrangian baseline (issue 32): the horizon probe and the tuning grid, on tuning seeds
     Study("baselines_probe", "baselines_probe"),
     Study("baselines_grid", "baselines_grid"),
+    # its study on fresh seeds, with the grid's frozen winner
+    Study("baselines_v2", "baselines_v2"),
 )
 
 
@@ -112,6 +115,7 @@ REPORTS = (
     Report("vmas_report.py", ("vmas_navigation",), ".", "docs/results/vmas_notes.md"),
     Report("baselines_tuning_report.py", ("baselines_probe", "baselines_grid"), ".",
            "docs/results/baselines_tuning_notes.md"),
+    Report("fair_baselines_report.py", ("baselines_v2",), ".", "docs/results/baselines_notes.md"),
 )
 
 
