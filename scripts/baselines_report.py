@@ -20,20 +20,9 @@ from safe_marl.report import find_runs
 from safe_marl.report.baselines import setting_label, write_baselines_report
 from safe_marl.report.provenance import gather, stamp
 from safe_marl.report.markdown import read_notes, remove_partial_pages
-from safe_marl.report.runs import check_lengths, finished_runs
+from safe_marl.report.runs import check_lengths, check_one_per_cell, finished_runs
 
 DEFAULT_OUT = Path("outputs/report")
-
-
-def check_one_per_cell(runs) -> None:
-    seen, clashes = {}, []
-    for run in runs:
-        key = (run.agents, setting_label(run), run.seed)
-        if key in seen:
-            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, {key[1]}, seed={key[2]})")
-        seen.setdefault(key, run)
-    if clashes:
-        raise ValueError(f"runs share an (agents, setting, seed): {'; '.join(clashes)}; pass one of each only")
 
 
 @user_errors_exit
@@ -48,7 +37,7 @@ def main(argv: list[str] | None = None) -> Path:
     notes = read_notes(args.notes_file)  # a missing file fails before anything is written
     runs, left_out = finished_runs(find_runs(args.runs))
     check_lengths(runs)
-    check_one_per_cell(runs)
+    check_one_per_cell(runs, setting_label)
     command = ("python scripts/baselines_report.py " + " ".join(shlex.quote(r) for r in args.runs)
                + f" --out {args.out}")
     if args.notes_file is not None:

@@ -19,7 +19,7 @@ from safe_marl.report import find_runs
 from safe_marl.report.fair_study import label, write_study_report
 from safe_marl.report.markdown import read_notes, remove_partial_pages
 from safe_marl.report.provenance import gather, stamp
-from safe_marl.report.runs import check_lengths, finished_runs
+from safe_marl.report.runs import check_lengths, check_one_per_cell, finished_runs
 
 DEFAULT_OUT = Path("outputs/report")
 
@@ -36,16 +36,9 @@ def main(argv: list[str] | None = None) -> Path:
     notes = read_notes(args.notes_file)  # a missing file fails before anything is written
     runs, left_out = finished_runs(find_runs(args.runs))
     check_lengths(runs)
-    seen, clashes = {}, []
-    for run in runs:
-        key = (run.agents, label(run), run.seed)
-        if key in seen:
-            clashes.append(f"{seen[key].path} and {run.path}")
-        seen.setdefault(key, run)
-    if clashes:
-        raise ValueError(f"runs share an (agents, setting, seed): {'; '.join(clashes)}; pass one of each only")
-    untracked = [str(r.path) for r in runs if "train/episode_cost_indicator/agent_0" not in r.records[-1]
-                 and not any("train/episode_cost_indicator/agent_0" in rec for rec in r.records)]
+    check_one_per_cell(runs, label)
+    untracked = [str(r.path) for r in runs
+                 if not any("train/episode_cost_indicator/agent_0" in rec for rec in r.records)]
     if untracked:
         raise ValueError(f"runs without their cost units (train.cost_units=false): {', '.join(untracked[:3])}; "
                          "this page reads runs of +base_learner=shared")

@@ -100,7 +100,8 @@ def test_grid_cells_group_by_learner_and_multiplier_setting():
 
 
 def test_the_tuning_and_study_pages_are_written_with_their_figures(tmp_path):
-    probe = [make_run([30.0] * 50 + [0.0] * 550, study="baselines_probe", seed=s, centralised=c, path=tmp_path / f"p{s}{c}")
+    probe = [make_run([30.0] * 50 + [0.0] * 550, study="baselines_probe", seed=s, centralised=c,
+                      path=tmp_path / f"p{s}{c}")
              for s in (100, 101) for c in (False, True)]
     grid = [make_run([c] * 20, lr=lr, seed=s, path=tmp_path / f"g{lr}{s}") for lr in (0.01, 0.1) for s, c
             in zip((100, 101, 102), (1.0, 2.0, 9.0))]

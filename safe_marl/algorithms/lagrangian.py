@@ -87,8 +87,9 @@ class PIDMultiplier:
         if self.every is None:
             due = episode_cost.shape[0] > 0 and self.frames >= self.warmup
         else:
-            due = self.frames >= self._next_step and self._episodes.shape[0] > 0
-            if self.frames >= self._next_step:
+            reached = self.frames >= self._next_step
+            due = reached and self._episodes.shape[0] > 0
+            if reached:  # the next multiple of every past this count
                 self._next_step += self.every * ((self.frames - self._next_step) // self.every + 1)
         if not due:
             return False

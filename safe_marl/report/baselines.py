@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,22 +54,25 @@ def setting_label(run: Run) -> str:
     return name if base == "IDDPG" else f"{name}, MADDPG"
 
 
-def _order(label: str) -> tuple[int, str]:
-    return (ORDER.index(label), "") if label in ORDER else (len(ORDER), label)
+def _order(label: str, order: tuple[str, ...] = ORDER) -> tuple[int, str]:
+    return (order.index(label), "") if label in order else (len(order), label)
 
 
-def cells(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
-    """Runs by ``(agents, setting label)`` in page order, each list sorted by seed."""
+def cells(runs: list[Run], label: Callable[[Run], str] = setting_label, order: tuple[str, ...] = ORDER
+          ) -> dict[tuple[int, str], list[Run]]:
+    """Runs by ``(agents, label(run))`` in page order (``order``, then the other labels alphabetically), each list
+    sorted by seed."""
     out: dict[tuple[int, str], list[Run]] = {}
     for run in runs:
-        out.setdefault((run.agents, setting_label(run)), []).append(run)
-    return {k: sorted(out[k], key=lambda r: r.seed) for k in sorted(out, key=lambda k: (k[0], _order(k[1])))}
+        out.setdefault((run.agents, label(run)), []).append(run)
+    return {k: sorted(out[k], key=lambda r: r.seed) for k in sorted(out, key=lambda k: (k[0], _order(k[1], order)))}
 
 
 # ----------------------------------------------------------------------------------------------- per seed
-def eval_reward(run: Run) -> float:
-    """The last evaluation's episode reward, mean over agents (NaN if it recorded none)."""
-    values = [run.final(f"eval/episode_reward/agent_{i}") for i in range(run.agents)]
+def eval_reward(run: Run, prefix: str = "eval") -> float:
+    """The last evaluation's episode reward, mean over agents (NaN if it recorded none); ``prefix`` names the
+    evaluation (``eval_noisy``: the one with the training noise)."""
+    values = [run.final(f"{prefix}/episode_reward/agent_{i}") for i in range(run.agents)]
     values = [v for v in values if not math.isnan(v)]
     return sum(values) / len(values) if values else math.nan
 
@@ -171,7 +175,7 @@ def settling_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
 def _panels(groups: dict[tuple[int, str], list[Run]]):
     counts = sorted({agents for agents, _ in groups})
     fig, axes = plt.subplots(1, len(counts), figsize=(6.2 * len(counts), 4.6), squeeze=False)
-    names = sorted({name for _, name in groups}, key=_order)
+    names = list(dict.fromkeys(name for _, name in groups))  # the groups' own (page) order
     return fig, dict(zip(counts, axes[0])), {name: k for k, name in enumerate(names)}
 
 
@@ -216,10 +220,11 @@ def _finish(fig, axes: dict, xlabel: str, ylabel: str, path: Path) -> Path:
         ax.set_title(f"{agents} agents")
         ax.grid(alpha=0.3)
     axes[min(axes)].legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure_file(fig, path)
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure_file(fig, path: Path) -> Path:
+    """Lay ``fig`` out, write it to ``path`` (its folder made) and close it."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     save_figure(fig, path, dpi=110)

@@ -12,9 +12,10 @@ matplotlib.use("Agg")  # headless: files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from safe_marl.diskio import save_figure, write_text_atomic  # noqa: E402
+from safe_marl.diskio import write_text_atomic  # noqa: E402
+from safe_marl.report.baselines import eval_reward, save_figure_file  # noqa: E402
 from safe_marl.report.fair_baselines import (LATE, ROLLING, SELECTION_RULE, GridCell,  # noqa: E402
-                                             cost_limit, cost_series, eval_return, grid_cells, horizon,
+                                             cost_limit, cost_series, grid_cells, horizon,
                                              late_cost, learner_name, multiplier_setting, nanmean,
                                              rolling_mean, select, stays_under, study_horizon)
 from safe_marl.report.runs import Run, used_runs_lines  # noqa: E402
@@ -58,7 +59,7 @@ def probe_table(probe: list[Run]) -> list[str]:
         lines.append(f"| {learner_name(run)} | {run.seed} | {horizon(run):,} | {_num(stays_under(run), ',.0f')} | "
                      f"{_num(stays_under(run, None), ',.0f')} | "
                      f"{', '.join(_num(c) for c in late_cost(run))} | {run.final('train/failures'):.0f} | "
-                     f"{', '.join(_num(v) for v in lam)} | {_num(eval_return(run))} |")
+                     f"{', '.join(_num(v) for v in lam)} | {_num(eval_reward(run))} |")
     return lines
 
 
@@ -118,15 +119,6 @@ def draw_grid(cells: dict[str, list[GridCell]], path: Path) -> Path:
     return save_figure_file(fig, path)
 
 
-def save_figure_file(fig, path: Path) -> Path:
-    """Lay ``fig`` out, write it to ``path`` (its folder made) and close it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 def write_tuning_report(path: Path, probe: list[Run], grid: list[Run], left_out: list[str], command: str,
                         notes: str = "") -> Path:
     """Write ``path`` (markdown) and its figures under ``<path's folder>/figures/``.
@@ -148,7 +140,8 @@ def write_tuning_report(path: Path, probe: list[Run], grid: list[Run], left_out:
     if probe:
         chosen, why = study_horizon(probe)
         lines += ["## Horizon probe", "",
-                  f"Both Lagrangian learners, {probe[0].agents} agents, {len({r.seed for r in probe})} tuning seeds each, "
+                  f"Both Lagrangian learners, {probe[0].agents} agents, {len({r.seed for r in probe})} tuning seeds "
+                  "each, "
                   f"{horizon(probe[0]):,} transitions (10x the thesis's), lambda_lr "
                   f"{multiplier_setting(probe[0])[0]:g}, lambda_kp {multiplier_setting(probe[0])[1]:g}. \"Late\" is "
                   f"the last {LATE:.0%} of the training records; \"stays at or under d\" is the first logged step "

@@ -17,9 +17,11 @@ import math
 import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
+from safe_marl.report.baselines import eval_reward
 from safe_marl.report.runs import Run
 
 LATE = 0.1  # the share of the training records that "late" means
@@ -153,12 +155,6 @@ def study_horizon(probe: Sequence[Run]) -> tuple[int, str]:
 
 
 # ------------------------------------------------------------------------------------------------ the grid
-def eval_return(run: Run, prefix: str = "eval") -> float:
-    """The last evaluation's episode reward, mean over agents (NaN where it recorded none)."""
-    values = [run.final(f"{prefix}/episode_reward/agent_{i}") for i in range(run.agents)]
-    return float(nanmean(values)) if not all(math.isnan(v) for v in values) else math.nan
-
-
 @dataclass(frozen=True)
 class GridCell:
     """One configuration of the tuning grid: a learner and its multiplier's ``(lambda_lr, lambda_kp)``, over the
@@ -169,14 +165,15 @@ class GridCell:
     kp: float
     runs: tuple[Run, ...]
 
-    @property
+    @cached_property
     def late(self) -> list[float]:
         """Per seed, the worst agent's late episode cost."""
         return [float(np.max(late_cost(r))) for r in self.runs]
 
     @property
     def seeds_meeting(self) -> int:
-        return sum(meets(r) for r in self.runs)
+        """The seeds whose every agent's late cost is at most d (:func:`meets`)."""
+        return sum(late <= cost_limit(r) for r, late in zip(self.runs, self.late))
 
     @property
     def qualifies(self) -> bool:
@@ -185,7 +182,7 @@ class GridCell:
 
     @property
     def mean_return(self) -> float:
-        return float(nanmean([eval_return(r) for r in self.runs]))
+        return float(nanmean([eval_reward(r) for r in self.runs]))
 
     @property
     def mean_late(self) -> float:

@@ -17,10 +17,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from safe_marl.diskio import write_text_atomic  # noqa: E402
-from safe_marl.report.baselines import draw_cumulative  # noqa: E402
-from safe_marl.report.baselines_tuning import save_figure_file  # noqa: E402
+from safe_marl.report.baselines import cells, draw_cumulative, eval_reward, save_figure_file  # noqa: E402
 from safe_marl.report.fair_baselines import (LATE, ROLLING, THESIS_HORIZON, charged_cost, cost_limit,  # noqa: E402
-                                             cost_series, eval_return, horizon, is_lagrangian, late_mean,
+                                             cost_series, horizon, is_lagrangian, late_cost, late_mean,
                                              learner_name, nanmean, rolling_mean)
 from safe_marl.report.runs import Run, mean_band, used_runs_lines  # noqa: E402
 from safe_marl.report.stats import ci_text, iqm  # noqa: E402
@@ -43,18 +42,6 @@ def label(run: Run) -> str:
     if safety.get("signal_model") == "analytic":
         return PRIOR
     return ("Joint, learned" if run.setting.startswith("joint") else run.setting.upper()) + " (converged)"
-
-
-def _order(name: str) -> tuple[int, str]:
-    return (ORDER.index(name), "") if name in ORDER else (len(ORDER), name)
-
-
-def cells(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
-    """Runs by ``(agents, setting)`` in page order, each sorted by seed."""
-    out: dict[tuple[int, str], list[Run]] = {}
-    for run in runs:
-        out.setdefault((run.agents, label(run)), []).append(run)
-    return {k: sorted(out[k], key=lambda r: r.seed) for k in sorted(out, key=lambda k: (k[0], _order(k[1])))}
 
 
 def failures_by(run: Run, step: float) -> float:
@@ -105,13 +92,13 @@ class Numbers:
 
 
 def numbers(run: Run) -> Numbers:
-    late = {d: float(np.max(late_mean(charged_cost(run, d)[1]))) for d in LIMITS}
+    late = {d: float(np.max(late_cost(run, d))) for d in LIMITS}
     return Numbers(
         failures_by(run, THESIS_HORIZON), run.final("train/failures"), pretrain_failures(run), late,
         float(nanmean(late_mean(cost_series(run, "count")[1]))),
         float(nanmean(late_mean(cost_series(run, "indicator")[1]))),
-        eval_return(run), {d: eval_cost(run, d) for d in LIMITS}, run.final("eval/failures"),
-        run.final("eval/episodes"), eval_return(run, "eval_noisy"),
+        eval_reward(run), {d: eval_cost(run, d) for d in LIMITS}, run.final("eval/failures"),
+        run.final("eval/episodes"), eval_reward(run, "eval_noisy"),
         {d: eval_cost(run, d, "eval_noisy") for d in LIMITS}, run.final("eval_noisy/failures"))
 
 
@@ -125,14 +112,16 @@ def _n(x: float, digits: str = ".3g") -> str:
     return "–" if math.isnan(x) else f"{x:{digits}}"
 
 
-def per_seed_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+Table = dict[tuple[int, str], list[Numbers]]  # per (agents, setting), each seed's numbers in seed order
+
+
+def per_seed_table(groups: dict[tuple[int, str], list[Run]], table: Table) -> list[str]:
     lines = ["| agents | setting | seeds | training failures per seed: by 60k / in all | pre-training failures "
              "per seed | late episode cost per seed (worst agent; d) | late count / indicator cost | last "
              "evaluation: return, cost, failed episodes (deterministic; with noise) |",
              "|---|---|---|---|---|---|---|---|"]
     for (agents, name), runs in groups.items():
-        d = _limit_of(name)
-        nums = [numbers(r) for r in runs]
+        d, nums = _limit_of(name), table[(agents, name)]
         trio = lambda r, c, f: f"{_n(r)}, {_n(c)}, {_n(f, '.0f')}"  # noqa: E731
         failures = ", ".join(f"{_n(x.failures_thesis, '.0f')} / {_n(x.failures, '.0f')}" for x in nums)
         evals = "; ".join(trio(x.eval_return, x.eval_cost[d], x.eval_failures) for x in nums)
@@ -145,12 +134,11 @@ def per_seed_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
     return lines
 
 
-def aggregate_table(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+def aggregate_table(table: Table) -> list[str]:
     lines = ["| agents | setting | training failures | with pre-training | late cost (d = 7.5 units) | "
              "runs with late cost <= 7.5 / <= 1 | eval return | eval cost | eval return with noise | "
              "eval cost with noise |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for (agents, name), runs in groups.items():
-        nums = [numbers(r) for r in runs]
+    for (agents, name), nums in table.items():
         col = lambda f: ci_text(np.array([f(x) for x in nums], dtype=float))  # noqa: E731
         meets = {d: sum(x.late[d] <= d for x in nums) for d in LIMITS}
         lines.append(f"| {agents} | {name} | {col(lambda x: x.failures)} | {col(lambda x: x.all_failures)} | "
@@ -211,25 +199,22 @@ def draw_lambda(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
 
 
 # -------------------------------------------------------------------------------------------------- verdicts
-def _cell(groups, agents: int, name: str) -> list[Numbers]:
-    return [numbers(r) for r in groups.get((agents, name), [])]
-
-
-def verdicts(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
+def verdicts(table: Table) -> list[str]:
     """The page's answers, each computed from the table's numbers."""
     lines = []
-    for agents in sorted({a for a, _ in groups}):
-        names = [n for a, n in groups if a == agents]
+    for agents in sorted({a for a, _ in table}):
+        names = [n for a, n in table if a == agents]
+        cell = lambda name: table[(agents, name)]  # noqa: E731, B023
         lag = [n for n in names if "-Lag" in n]
-        met = "; ".join(f"{n}: {sum(x.late[_limit_of(n)] <= _limit_of(n) for x in _cell(groups, agents, n))} of "
-                        f"{len(groups[(agents, n)])}" for n in lag)
+        met = "; ".join(f"{n}: {sum(x.late[_limit_of(n)] <= _limit_of(n) for x in cell(n))} of {len(cell(n))}"
+                        for n in lag)
         lines.append(f"- **{agents} agents, do the Lagrangian learners meet their limit late in training?** "
                      f"Runs whose worst agent's late episode cost is at most d: {met or 'no Lagrangian runs'}.")
         layers = [n for n in names if n.startswith(("RSGSM", "Joint"))]
-        fail = "; ".join(f"{n}: {_n(iqm(np.array([x.all_failures for x in _cell(groups, agents, n)])), '.0f')}"
+        fail = "; ".join(f"{n}: {_n(iqm(np.array([x.all_failures for x in cell(n)])), '.0f')}"
                          for n in ["Unsafe", *lag, *layers] if n in names)
         lines.append(f"- **{agents} agents, failures, pre-training included** (IQM over seeds): {fail}.")
-        ret = "; ".join(f"{n}: {_n(iqm(np.array([x.eval_return for x in _cell(groups, agents, n)])))}"
+        ret = "; ".join(f"{n}: {_n(iqm(np.array([x.eval_return for x in cell(n)])))}"
                         for n in names)
         lines.append(f"- **{agents} agents, last deterministic evaluation's return** (IQM): {ret}.")
     return lines
@@ -237,7 +222,8 @@ def verdicts(groups: dict[tuple[int, str], list[Run]]) -> list[str]:
 
 def write_study_report(path: Path, runs: list[Run], left_out: list[str], command: str, notes: str = "") -> Path:
     """Write ``path`` (markdown) and its figures under ``<path's folder>/figures/``."""
-    groups = cells(runs)
+    groups = cells(runs, label, ORDER)
+    table = {key: [numbers(r) for r in cell] for key, cell in groups.items()}  # once: tables and verdicts read it
     figures = path.parent / "figures"
     rel = lambda p: p.relative_to(path.parent).as_posix()  # noqa: E731
     cumulative = draw_cumulative(groups, figures / "baselines_v2_cumulative_failures.png")
@@ -247,7 +233,7 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
     if notes:
         lines += [notes, ""]
     h = horizon(runs[0])
-    lines += ["## Verdicts", "", *verdicts(groups), "",
+    lines += ["## Verdicts", "", *verdicts(table), "",
               "## Per seed", "",
               f"Horizon {h:,} transitions ({h // THESIS_HORIZON}x the thesis's {THESIS_HORIZON:,}). Failures are "
               "hard failures (an agent leaving the arena), which end the episode: in training by 60k transitions "
@@ -257,11 +243,11 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
               f"{LATE:.0%} of training; the Lagrangian settings are held to their own d, the others to 7.5. The "
               "count and indicator columns are the late episode's violated signals and violating steps (IQM over "
               "seeds). Each evaluation runs 20 episodes, deterministic and with the training noise.", "",
-              *per_seed_table(groups), "",
+              *per_seed_table(groups, table), "",
               "## Aggregates", "",
               "Interquartile means over seeds with 95% percentile-bootstrap intervals (2000 resamples within "
               "each cell). The analytic joint layer knows the arena's constraint gradients exactly: it is prior "
-              "knowledge, not a learned method.", "", *aggregate_table(groups), "",
+              "knowledge, not a learned method.", "", *aggregate_table(table), "",
               "## Figures", "", f"![cumulative failures]({rel(cumulative)})", "", f"![episode cost]({rel(cost)})", ""]
     if any(is_lagrangian(r) for r in runs):
         lines += [f"![lambda]({rel(draw_lambda(groups, figures / 'baselines_v2_lambda.png'))})", ""]

@@ -200,6 +200,20 @@ def check_distinct(runs: list[Run], variant_of: Callable[[Run], str] | None = No
                          f"{'; '.join(clashes)}; pass the folders of one of each only")
 
 
+def check_one_per_cell(runs: list[Run], label: Callable[[Run], str]) -> None:
+    """Each (agents, setting as ``label`` names it, seed) must come from one run: averaging two would weigh one
+    seed twice."""
+    seen: dict[tuple, Run] = {}
+    clashes = []
+    for run in runs:
+        key = (run.agents, label(run), run.seed)
+        if key in seen:
+            clashes.append(f"{seen[key].path} and {run.path} (agents={key[0]}, {key[1]}, seed={key[2]})")
+        seen.setdefault(key, run)
+    if clashes:
+        raise ValueError(f"runs share an (agents, setting, seed): {'; '.join(clashes)}; pass one of each only")
+
+
 def group(runs: list[Run]) -> dict[tuple[int, str], list[Run]]:
     """Runs by ``(agents, setting)``, each list sorted by seed."""
     out: dict[tuple[int, str], list[Run]] = defaultdict(list)
