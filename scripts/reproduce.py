@@ -55,6 +55,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from safe_marl.cli import user_errors_exit
+from safe_marl import run_records
 from safe_marl.diskio import write_json_atomic, write_text_atomic
 from safe_marl.fingerprint import fingerprints
 from safe_marl.report.provenance import FINGERPRINT_FILE, pages, regenerate_command, stamp, studies_under
@@ -199,6 +200,7 @@ def measured_seconds(run: RunSpec, model: dict, records: dict[str, dict]) -> flo
 
 
 COUNTS = ROOT / "docs" / "results" / "update_counts.json"
+RECORDS = ROOT / "records"  # committed records of finished runs (safe_marl.run_records)
 
 
 def read_counts(path: Path) -> dict[str, int]:
@@ -477,6 +479,12 @@ def main(argv: list[str] | None = None) -> int:
                         "<root>/<protocol>/reports with --set or --where)")
     parser.add_argument("--no-reports", action="store_true", help="run, but write no report")
     parser.add_argument("--plan", action="store_true", help="print what would run and the floor; run nothing")
+    parser.add_argument("--save-records", nargs="?", type=Path, const=RECORDS, metavar="DIR",
+                        help="write a small record of every complete run (its files but its checkpoints) to "
+                        "DIR/<study>/<run>.json.xz (default: records/), for committing; then stop")
+    parser.add_argument("--restore-records", nargs="?", type=Path, const=RECORDS, metavar="DIR",
+                        help="first put back, from DIR (default: records/), every run that is not complete here "
+                        "and whose record has the study's fingerprint of today; then plan as usual")
     parser.add_argument("--migrate", nargs="+", type=Path, metavar="DIR", default=[],
                         help="move the finished runs of earlier source-keyed roots (multirun/reproduce/<code>) "
                         "whose behaviour is today's, then plan as usual")
@@ -512,7 +520,18 @@ def main(argv: list[str] | None = None) -> int:
             migrate(legacy, root, [s for s in STUDIES if s.name in records], records, args.root / ".fingerprints",
                     args.jobs)
         handle.close()
+    if args.restore_records:
+        handle = lock(root)
+        restored, notes = run_records.restore(args.restore_records, root, runs, prints)
+        handle.close()
+        print("\n".join([*notes, f"restored {restored} complete run(s) from {args.restore_records}"]))
     states = {r.key: state(root, r, prints[r.study]) for r in runs}
+    if args.save_records:
+        written, unchanged = run_records.save(root, [r for r in runs if states[r.key].status == "complete"],
+                                              args.save_records)
+        print(f"records of the complete runs under {args.save_records}: {written} written, {unchanged} unchanged; "
+              f"{len(runs) - written - unchanged} run(s) not complete, no record")
+        return 0
     todo = [(r, states[r.key].status) for r in runs if states[r.key].status != "complete"]
     done = len(runs) - len(todo)
     count = {k: sum(s == k for _, s in todo) for k in ("stale", "resume", "start")}

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -134,3 +135,20 @@ def test_killed_and_restarted_it_finishes_every_run_once_and_writes_the_report(t
     assert "4 complete and valid, 0 stale (finished under other behaviour: to run again), 0 to resume, 0 to start" \
         in third.stdout
     assert _records(root) == after
+
+    # another machine: the runs' folders gone, their committed records put back; the report is the same page
+    records = tmp_path / "records"
+    saved = subprocess.run([*cmd, "--save-records", str(records)], capture_output=True, text=True, cwd=tmp_path,
+                           env=env, timeout=600)
+    assert saved.returncode == 0, saved.stdout[-3000:] + saved.stderr[-3000:]
+    assert "4 written, 0 unchanged" in saved.stdout
+    assert not list(records.rglob("checkpoints*"))
+    page = (root / "reports" / "report.md").read_text()
+    shutil.rmtree(root / "thesis_single")
+    shutil.rmtree(root / ".done")
+    (root / "reports" / "report.md").unlink()
+    back = subprocess.run([*cmd, "--restore-records", str(records)], capture_output=True, text=True, cwd=tmp_path,
+                          env=env, timeout=600)
+    assert back.returncode == 0, back.stdout[-3000:] + back.stderr[-3000:]
+    assert "restored 4 complete run(s)" in back.stdout and "4 complete and valid" in back.stdout
+    assert (root / "reports" / "report.md").read_text() == page
