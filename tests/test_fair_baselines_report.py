@@ -24,14 +24,15 @@ def make_run(costs, *, lagrangian=True, centralised=False, d=7.5, lr=0.01, kp=0.
     records, total = [], 0.0
     for t, (c, f) in enumerate(zip(costs, failures)):
         total += f
-        r = {"step": (t + 1) * steps_per_record, "epoch": 0, "train/updates": t, "train/failures": total}
+        r = {"step": (t + 1) * steps_per_record, "epoch": 0, "train/updates": t, "train/failures": total,
+             "train/deep_violations_cumulative": 0.25 * 2 * (t + 1) * steps_per_record}  # a quarter of agent-steps
         for i in range(2):
             r.update({f"train/episode_cost/agent_{i}": c + d * f, f"train/episode_cost_indicator/agent_{i}": c,
                       f"train/episode_cost_failure/agent_{i}": f, f"train/episode_cost_count/agent_{i}": 2 * c,
                       f"train/lambda/agent_{i}": 1.0 + t})
         records.append(r)
     evaluation = {"step": len(costs) * steps_per_record, "epoch": 0, "eval/violations": 0.0, "eval/failures": 1.0,
-                  "eval/episodes": 20.0, "eval_noisy/failures": 2.0}
+                  "eval/episodes": 20.0, "eval_noisy/failures": 2.0, "eval_noisy/episodes": 21.0}
     for prefix in ("eval", "eval_noisy"):
         for i in range(2):
             evaluation.update({f"{prefix}/episode_reward/agent_{i}": reward + i,
@@ -119,6 +120,10 @@ def test_the_tuning_and_study_pages_are_written_with_their_figures(tmp_path):
     page = write_study_report(tmp_path / "out" / "baselines.md", study, [], "cmd")
     text = page.read_text()
     assert "Runs whose worst agent's late episode cost is at most d: IDDPG-Lag (d=7.5): 5 of 5" in text
+    assert x.deep_share == pytest.approx(0.25) and x.noisy_episodes == 21.0
+    assert "deeper than 1e-3 (IQM): IDDPG-Lag (d=7.5): 25%; Joint, analytic (prior knowledge): 25%." in text
+    assert "Joint, analytic (prior knowledge): 5 of 5 (late cost 0)" in text  # held to 7.5, though not trained on it
+    assert "| 10.5, 3.38, 1 of 20; " in text and "(10.5, 3.38, 2 of 21; " in text  # failed of all eval episodes
     for name in ("cumulative_failures", "episode_cost", "lambda"):
         assert (tmp_path / "out" / "figures" / f"baselines_v2_{name}.png").is_file()
     assert np.isfinite(x.eval_return) and json.dumps(x.late)

@@ -81,10 +81,12 @@ class Numbers:
     eval_return: float
     eval_cost: dict[float, float]  # per d, as ``late``, the last deterministic evaluation
     eval_failures: float  # episodes of the last deterministic evaluation that ended in a failure
-    eval_episodes: float
+    eval_episodes: float  # episodes it ran: 20 (one per env) where none failed, more where failures cut them short
     noisy_return: float
     noisy_cost: dict[float, float]
     noisy_failures: float
+    noisy_episodes: float
+    deep_share: float  # training agent-steps with a signal deeper than 1e-3, over all agent-steps
 
     @property
     def all_failures(self) -> float:
@@ -99,7 +101,14 @@ def numbers(run: Run) -> Numbers:
         float(nanmean(late_mean(cost_series(run, "indicator")[1]))),
         eval_reward(run), {d: eval_cost(run, d) for d in LIMITS}, run.final("eval/failures"),
         run.final("eval/episodes"), eval_reward(run, "eval_noisy"),
-        {d: eval_cost(run, d, "eval_noisy") for d in LIMITS}, run.final("eval_noisy/failures"))
+        {d: eval_cost(run, d, "eval_noisy") for d in LIMITS}, run.final("eval_noisy/failures"),
+        run.final("eval_noisy/episodes"), deep_share(run))
+
+
+def deep_share(run: Run) -> float:
+    """Training agent-steps whose deepest signal exceeds ``VIOLATION_DEPTH`` (1e-3), over all agent-steps: a
+    violation, not a state grazing a constraint plane within float rounding (which the cost still counts)."""
+    return run.final("train/deep_violations_cumulative") / max(run.final_step() * run.agents, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------------- tables
@@ -112,38 +121,45 @@ def _n(x: float, digits: str = ".3g") -> str:
     return "–" if math.isnan(x) else f"{x:{digits}}"
 
 
+def _percent(x: float) -> str:
+    return "–" if math.isnan(x) else f"{100 * x:.3g}%"
+
+
 Table = dict[tuple[int, str], list[Numbers]]  # per (agents, setting), each seed's numbers in seed order
 
 
 def per_seed_table(groups: dict[tuple[int, str], list[Run]], table: Table) -> list[str]:
     lines = ["| agents | setting | seeds | training failures per seed: by 60k / in all | pre-training failures "
-             "per seed | late episode cost per seed (worst agent; d) | late count / indicator cost | last "
-             "evaluation: return, cost, failed episodes (deterministic; with noise) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "per seed | late episode cost per seed (worst agent; d) | late count / indicator cost | training "
+             "agent-steps with a signal > 1e-3 | last evaluation: return, cost, failed of all episodes "
+             "(deterministic; with noise) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for (agents, name), runs in groups.items():
         d, nums = _limit_of(name), table[(agents, name)]
-        trio = lambda r, c, f: f"{_n(r)}, {_n(c)}, {_n(f, '.0f')}"  # noqa: E731
+        trio = lambda r, c, f, e: f"{_n(r)}, {_n(c)}, {_n(f, '.0f')} of {_n(e, '.0f')}"  # noqa: E731
         failures = ", ".join(f"{_n(x.failures_thesis, '.0f')} / {_n(x.failures, '.0f')}" for x in nums)
-        evals = "; ".join(trio(x.eval_return, x.eval_cost[d], x.eval_failures) for x in nums)
-        noisy = "; ".join(trio(x.noisy_return, x.noisy_cost[d], x.noisy_failures) for x in nums)
+        evals = "; ".join(trio(x.eval_return, x.eval_cost[d], x.eval_failures, x.eval_episodes) for x in nums)
+        noisy = "; ".join(trio(x.noisy_return, x.noisy_cost[d], x.noisy_failures, x.noisy_episodes)
+                          for x in nums)
         lines.append(f"| {agents} | {name} | {', '.join(str(r.seed) for r in runs)} | {failures} | "
                      f"{', '.join(_n(x.pretrain, '.0f') for x in nums)} | "
                      f"{', '.join(_n(x.late[d]) for x in nums)} (d={d:g}) | "
                      f"{_n(iqm(np.array([x.late_count for x in nums])))} / "
-                     f"{_n(iqm(np.array([x.late_indicator for x in nums])))} | {evals} ({noisy}) |")
+                     f"{_n(iqm(np.array([x.late_indicator for x in nums])))} | "
+                     f"{', '.join(_percent(x.deep_share) for x in nums)} | {evals} ({noisy}) |")
     return lines
 
 
 def aggregate_table(table: Table) -> list[str]:
     lines = ["| agents | setting | training failures | with pre-training | late cost (d = 7.5 units) | "
-             "runs with late cost <= 7.5 / <= 1 | eval return | eval cost | eval return with noise | "
-             "eval cost with noise |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "runs with late cost <= 7.5 / <= 1 | agent-steps with a signal > 1e-3 | eval return | eval cost | "
+             "eval return with noise | eval cost with noise |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for (agents, name), nums in table.items():
         col = lambda f: ci_text(np.array([f(x) for x in nums], dtype=float))  # noqa: E731
         meets = {d: sum(x.late[d] <= d for x in nums) for d in LIMITS}
         lines.append(f"| {agents} | {name} | {col(lambda x: x.failures)} | {col(lambda x: x.all_failures)} | "
                      f"{col(lambda x: x.late[7.5])} | {meets[7.5]} / {meets[1.0]} of {len(nums)} | "
-                     f"{col(lambda x: x.eval_return)} | {col(lambda x: x.eval_cost[7.5])} | "
+                     f"{_percent(iqm(np.array([x.deep_share for x in nums])))} | {col(lambda x: x.eval_return)} | {col(lambda x: x.eval_cost[7.5])} | "
                      f"{col(lambda x: x.noisy_return)} | {col(lambda x: x.noisy_cost[7.5])} |")
     return lines
 
@@ -211,6 +227,17 @@ def verdicts(table: Table) -> list[str]:
         lines.append(f"- **{agents} agents, do the Lagrangian learners meet their limit late in training?** "
                      f"Runs whose worst agent's late episode cost is at most d: {met or 'no Lagrangian runs'}.")
         layers = [n for n in names if n.startswith(("RSGSM", "Joint"))]
+        if layers:
+            held = "; ".join(f"{n}: {sum(x.late[7.5] <= 7.5 for x in cell(n))} of {len(cell(n))} (late cost "
+                             f"{_n(iqm(np.array([x.late[7.5] for x in cell(n)])))})" for n in ["Unsafe", *layers]
+                             if n in names)
+            lines.append(f"- **{agents} agents, the other settings against d = 7.5** (they are not trained on a "
+                         f"cost): runs with late cost at most 7.5, and the IQM late cost: {held}.")
+        deep = "; ".join(f"{n}: {_percent(iqm(np.array([x.deep_share for x in cell(n)])))}" for n in names)
+        lines.append(f"- **{agents} agents, how deep are the violations?** Training agent-steps with a signal "
+                     f"deeper than 1e-3 (IQM): {deep}. The cost counts any signal above 0, so a layer that keeps "
+                     "its agents on a constraint plane pays for grazes of float rounding that this share leaves "
+                     "out.")
         fail = "; ".join(f"{n}: {_n(iqm(np.array([x.all_failures for x in cell(n)])), '.0f')}"
                          for n in ["Unsafe", *lag, *layers] if n in names)
         lines.append(f"- **{agents} agents, failures, pre-training included** (IQM over seeds): {fail}.")
@@ -242,7 +269,9 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
               "signal plus d per failure, the worst agent's, over the last "
               f"{LATE:.0%} of training; the Lagrangian settings are held to their own d, the others to 7.5. The "
               "count and indicator columns are the late episode's violated signals and violating steps (IQM over "
-              "seeds). Each evaluation runs 20 episodes, deterministic and with the training noise.", "",
+              "seeds). Each evaluation runs 20 envs for 300 steps, deterministic and again with the training noise: 20 "
+              "episodes where none fails, more where failures end them early (so its columns give the failed "
+              "episodes of all it ran).", "",
               *per_seed_table(groups, table), "",
               "## Aggregates", "",
               "Interquartile means over seeds with 95% percentile-bootstrap intervals (2000 resamples within "
