@@ -15,6 +15,8 @@ from safe_marl.report import (
     mean_band, side_by_side, variant,
 )
 from safe_marl.report.claims import c1_zero_violations, c3_episode_length, c5_dominance, c6_action_magnitude
+from safe_marl.report.runs import iqm_along
+from safe_marl.report.stats import iqm
 
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ["fig4_1", "fig4_2", "fig4_3", "fig4_4", "fig4_5", "fig4_6", "fig4_7", "fig4_8", "violations_single",
@@ -169,6 +171,20 @@ def test_ema_and_band():
     lengths = [np.array([0.0, 1.0]), np.array([0.0, 2.0]), np.array([30.0, 3.0])]
     mean, low, high = mean_band(lengths)
     assert (low >= 0).all() and (high <= 30).all() and (low <= mean).all() and (mean <= high).all()
+
+
+def test_the_iqm_band_centres_on_the_iqm_of_each_point_and_skips_nans():
+    rng = np.random.default_rng(3)
+    curves = [rng.normal(size=6) for _ in range(7)]
+    curves[2][4] = np.nan
+    stack = np.stack(curves)
+    np.testing.assert_allclose(iqm_along(stack), [iqm(stack[:, t]) for t in range(6)])
+    centre, low, high = mean_band(curves, centre="iqm")
+    np.testing.assert_allclose(centre, [iqm(stack[:, t]) for t in range(6)])
+    assert (low <= centre).all() and (centre <= high).all()
+    assert not np.allclose(centre, mean_band(curves)[0])  # an outlier-robust centre, not the mean
+    with pytest.raises(ValueError, match="centre must be 'mean' or 'iqm', got 'median'"):
+        mean_band(curves, centre="median")
 
 
 def test_no_runs_is_a_clear_error(tmp_path):

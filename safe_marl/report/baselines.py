@@ -192,8 +192,9 @@ def draw_scatter(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
                    path)
 
 
-def draw_cumulative(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
-    """Cumulative hard failures over training steps: mean over seeds and a bootstrap band per setting."""
+def draw_cumulative(groups: dict[tuple[int, str], list[Run]], path: Path, centre: str = "mean") -> Path:
+    """Cumulative hard failures over training steps: mean (``centre="iqm"``: interquartile mean) over seeds and
+    a bootstrap band per setting."""
     fig, axes, index = _panels(groups)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for (agents, name), runs in groups.items():
@@ -202,13 +203,14 @@ def draw_cumulative(groups: dict[tuple[int, str], list[Run]], path: Path) -> Pat
         n = min(len(s[0]) for s in series)
         if n == 0:
             continue
-        mean, low, high = mean_band([v for _, v in series])
+        mean, low, high = mean_band([v for _, v in series], centre=centre)
         steps = series[0][0][:n]
         ax = axes[agents]
         ax.plot(steps, mean, label=name, color=colours[k % len(colours)], marker=MARKERS[k % len(MARKERS)],
                 markevery=max(n // 8, 1), markersize=4)
         ax.fill_between(steps, low, high, color=colours[k % len(colours)], alpha=0.15)
-    return _finish(fig, axes, "training steps (all envs)", "hard failures so far (mean over seeds)", path)
+    centre_name = "IQM" if centre == "iqm" else "mean"
+    return _finish(fig, axes, "training steps (all envs)", f"hard failures so far ({centre_name} over seeds)", path)
 
 
 def _finish(fig, axes: dict, xlabel: str, ylabel: str, path: Path) -> Path:

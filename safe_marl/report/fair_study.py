@@ -172,13 +172,14 @@ def _by_agents(groups):
 
 
 def draw_cost(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
-    """Training episode cost in the d = 7.5 units (rolling mean, worst agent): mean over seeds and a band."""
+    """Training episode cost in the d = 7.5 units (rolling mean, worst agent): IQM over seeds and a bootstrap
+    band."""
     fig, axes = _by_agents(groups)
     for (agents, name), runs in groups.items():
         curves = [np.nanmax(np.stack([rolling_mean(row, ROLLING) for row in charged_cost(r, 7.5)[1]]), axis=0)
                   for r in runs]
         steps = charged_cost(runs[0], 7.5)[0][: min(map(len, curves))]
-        mean, low, high = mean_band(curves)
+        mean, low, high = mean_band(curves, centre="iqm")
         (line,) = axes[agents].plot(steps, mean, label=name)
         axes[agents].fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
     for agents, ax in axes.items():
@@ -187,7 +188,7 @@ def draw_cost(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
         ax.axvline(THESIS_HORIZON, color="grey", linewidth=0.8)
         ax.set_yscale("symlog", linthresh=1)
         ax.set_xlabel("training transitions (grey: the thesis's horizon)")
-        ax.set_ylabel("episode cost: violating steps + 7.5 per failure\n(worst agent, rolling mean)")
+        ax.set_ylabel("episode cost: violating steps + 7.5 per failure\n(worst agent, rolling mean; IQM over seeds)")
         ax.set_title(f"{agents} agents")
         ax.grid(alpha=0.3)
     axes[min(axes)].legend(fontsize=7)
@@ -195,19 +196,19 @@ def draw_cost(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
 
 
 def draw_lambda(groups: dict[tuple[int, str], list[Run]], path: Path) -> Path:
-    """Lambda of the Lagrangian settings: mean over agents, then over seeds with a band."""
+    """Lambda of the Lagrangian settings: mean over agents, then IQM over seeds with a bootstrap band."""
     lag = {k: v for k, v in groups.items() if is_lagrangian(v[0])}
     fig, axes = _by_agents(lag)
     for (agents, name), runs in lag.items():
         curves = [nanmean(np.stack([r.series(f"train/lambda/agent_{i}")[1] for i in range(r.agents)]), axis=0)
                   for r in runs]
         steps = runs[0].series("train/lambda/agent_0")[0][: min(map(len, curves))]
-        mean, low, high = mean_band(curves)
+        mean, low, high = mean_band(curves, centre="iqm")
         (line,) = axes[agents].plot(steps, mean, label=name)
         axes[agents].fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
     for agents, ax in axes.items():
         ax.set_xlabel("training transitions")
-        ax.set_ylabel("lambda (mean over agents)")
+        ax.set_ylabel("lambda (mean over agents; IQM over seeds)")
         ax.set_title(f"{agents} agents")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
@@ -253,7 +254,7 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
     table = {key: [numbers(r) for r in cell] for key, cell in groups.items()}  # once: tables and verdicts read it
     figures = path.parent / "figures"
     rel = lambda p: p.relative_to(path.parent).as_posix()  # noqa: E731
-    cumulative = draw_cumulative(groups, figures / "baselines_v2_cumulative_failures.png")
+    cumulative = draw_cumulative(groups, figures / "baselines_v2_cumulative_failures.png", centre="iqm")
     cost = draw_cost(groups, figures / "baselines_v2_episode_cost.png")
     lines = ["# Lagrangian learners against safety layers, on one shared base learner", "",
              f"Regenerate this page: `{command}`", ""]
@@ -277,7 +278,8 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
               "Interquartile means over seeds with 95% percentile-bootstrap intervals (2000 resamples within "
               "each cell). The analytic joint layer knows the arena's constraint gradients exactly: it is prior "
               "knowledge, not a learned method.", "", *aggregate_table(table), "",
-              "## Figures", "", f"![cumulative failures]({rel(cumulative)})", "", f"![episode cost]({rel(cost)})", ""]
+              "## Figures", "", "Each curve is the IQM over seeds, with a 95% percentile-bootstrap band.", "",
+              f"![cumulative failures]({rel(cumulative)})", "", f"![episode cost]({rel(cost)})", ""]
     if any(is_lagrangian(r) for r in runs):
         lines += [f"![lambda]({rel(draw_lambda(groups, figures / 'baselines_v2_lambda.png'))})", ""]
     lines += [load_line(runs), "", "## Runs used", "", *used_runs_lines(runs, left_out), ""]

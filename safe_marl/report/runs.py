@@ -232,9 +232,22 @@ def ema(values: np.ndarray, weight: float = 0.6) -> np.ndarray:
     return out
 
 
+def iqm_along(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    """The interquartile mean of ``x`` along ``axis`` (NaNs skipped; NaN where a slice has none): the mean of
+    what is left after cutting ``floor(n / 4)`` values from each end, as :func:`safe_marl.report.stats.iqm`."""
+    x = np.moveaxis(np.asarray(x, dtype=float), axis, 0)
+    ordered = np.sort(x, axis=0)  # NaNs sort last
+    n = (~np.isnan(x)).sum(axis=0)
+    rank = np.arange(x.shape[0]).reshape((-1,) + (1,) * (x.ndim - 1))
+    keep = (rank >= n // 4) & (rank < n - n // 4)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(keep, ordered, 0.0).sum(axis=0) / keep.sum(axis=0)
+
+
 def mean_band(curves: list[np.ndarray], confidence: float = 0.95, resamples: int = 2000,
-              seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over seeds and a percentile-bootstrap confidence interval of that mean, per point.
+              seed: int = 0, centre: str = "mean") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean (or, with ``centre="iqm"``, the interquartile mean) over seeds and a percentile-bootstrap confidence
+    interval of it, per point.
 
     Resampling the seeds keeps the interval inside the range of the observed values (an episode length's band
     never goes below 0, unlike a t-band on few seeds). Curves are cut to the shortest; NaNs are skipped.
@@ -249,12 +262,15 @@ def mean_band(curves: list[np.ndarray], confidence: float = 0.95, resamples: int
     stack = np.stack([np.asarray(c[:n], dtype=float) for c in curves])  # (S, T)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(stack, axis=0)
+        if centre not in ("mean", "iqm"):
+            raise ValueError(f"centre must be 'mean' or 'iqm', got {centre!r}")
+        of = (lambda x, axis: np.nanmean(x, axis=axis)) if centre == "mean" else iqm_along
+        mean = of(stack, 0)
         if stack.shape[0] < 2:
             return mean, mean.copy(), mean.copy()
         rng = np.random.default_rng(seed)
         picks = rng.integers(0, stack.shape[0], size=(resamples, stack.shape[0]))
-        means = np.nanmean(stack[picks], axis=1)  # (R, T)
+        means = of(stack[picks], 1)  # (R, T)
         alpha = (1 - confidence) / 2
         low, high = np.nanquantile(means, [alpha, 1 - alpha], axis=0)
     return mean, low, high
