@@ -9,6 +9,7 @@ replay buffer that nothing reads once the run is done)::
 
     {"format": "safe_marl-run-record/1", "key": "<study>__<run name>",
      "done": {"fingerprint": "b70723aa93e6", ...},              # the completion record, as reproduce wrote it
+     "versions": {"torch": "2.13.0+cpu", "numpy": "2.4.6", ...}, # what the fingerprint was measured with
      "files": {"metrics.jsonl": {"text": "..."}, "safety_model.pt": {"base64": "..."}, ...}}
 
 :func:`save` writes one for every complete run given; :func:`restore` puts a record back where its run is not
@@ -56,8 +57,11 @@ def _files(folder: Path) -> dict[str, dict[str, str]]:
     return files
 
 
-def pack(root: Path, run: RunSpec) -> bytes:
+def pack(root: Path, run: RunSpec, versions: dict[str, str] | None = None) -> bytes:
     """The record of a complete run under ``root`` (its completion record and its files), compressed.
+
+    ``versions``: the package versions its study's fingerprint was measured with (the fingerprint includes
+    them), kept so that a stale record can say which differ on another machine.
 
     The same files give the same bytes (sorted keys, a fixed lzma preset), so saving twice changes nothing.
 
@@ -67,12 +71,16 @@ def pack(root: Path, run: RunSpec) -> bytes:
     done = state(root, run).record
     if done is None:
         raise ValueError(f"run {run.key} is not complete under {str(root)!r}: nothing to save")
-    record = {"format": FORMAT, "key": run.key, "done": done, "files": _files(run_dir(root, run))}
+    record = {"format": FORMAT, "key": run.key, "done": done, "files": _files(run_dir(root, run)),
+              "versions": dict(versions or {})}
     return lzma.compress(json.dumps(record, sort_keys=True).encode("utf-8"), preset=6)
 
 
-def save(root: Path, runs: list[RunSpec], dest: Path) -> tuple[int, int]:
+def save(root: Path, runs: list[RunSpec], dest: Path, versions: dict[str, dict[str, str]] | None = None
+         ) -> tuple[int, int]:
     """Write the record of every complete run of ``runs`` to ``dest`` where it is absent or differs.
+
+    ``versions``: per study, the package versions of its fingerprint (see :func:`pack`).
 
     Returns:
         ``(written, unchanged)``: how many records were written, and how many were already there as they are.
@@ -81,7 +89,7 @@ def save(root: Path, runs: list[RunSpec], dest: Path) -> tuple[int, int]:
     for run in runs:
         if state(root, run).status != "complete":
             continue
-        data, path = pack(root, run), record_file(dest, run)
+        data, path = pack(root, run, (versions or {}).get(run.study)), record_file(dest, run)
         if path.is_file() and path.read_bytes() == data:
             unchanged += 1
             continue
@@ -99,6 +107,7 @@ class Record:
     key: str
     done: dict
     files: dict[str, bytes]
+    versions: dict[str, str]
 
     @property
     def fingerprint(self) -> str:
@@ -140,9 +149,12 @@ def load(path: Path) -> Record:
         found = record.get("format") if isinstance(record, dict) else type(record).__name__
         raise _bad(path, f"format {found!r}; allowed: {FORMAT!r}")
     key, done, files = record.get("key"), record.get("done"), record.get("files")
+    versions = record.get("versions", {})
     if not isinstance(key, str) or not isinstance(done, dict) or not isinstance(done.get("fingerprint"), str) \
             or not isinstance(files, dict):
         raise _bad(path, "needs a string 'key', a 'done' object with a string 'fingerprint', and a 'files' object")
+    if not isinstance(versions, dict) or not all(isinstance(v, str) for v in versions.values()):
+        raise _bad(path, "'versions' must map package names to version strings")
     contents = {}
     for name, body in files.items():
         if not _safe_name(name):
@@ -157,14 +169,16 @@ def load(path: Path) -> Record:
                 raise _bad(path, f"file {name!r}: not valid base64") from None
         else:
             raise _bad(path, f"file {name!r}: needs exactly one of 'text' or 'base64' (a string)")
-    return Record(key, done, contents)
+    return Record(key, done, contents, versions)
 
 
-def restore(dest: Path, root: Path, runs: list[RunSpec], prints: dict[str, str]) -> tuple[int, list[str]]:
+def restore(dest: Path, root: Path, runs: list[RunSpec], prints: dict[str, str],
+            versions: dict[str, dict[str, str]] | None = None) -> tuple[int, list[str]]:
     """Put back, under ``root``, every run of ``runs`` that is not complete there and has a valid record.
 
     A record counts while its fingerprint is its study's today (``prints``: study -> fingerprint); a stale
-    record is left out with a line. A run's folder that exists (a partial run) is replaced by the record's,
+    record is left out with a line, which names the package versions that differ from today's (``versions``:
+    per study) where the record kept its own. A run's folder that exists (a partial run) is replaced by the record's,
     and its completion record is written last, so a kill midway leaves a run that is simply started again.
 
     Returns:
@@ -183,8 +197,12 @@ def restore(dest: Path, root: Path, runs: list[RunSpec], prints: dict[str, str])
         if record.key != run.key:
             raise _bad(path, f"holds run {record.key!r}, but its name is that of run {run.key!r}")
         if record.fingerprint != prints[run.study]:
+            here = (versions or {}).get(run.study, {})
+            differ = [f"{name} {old} there, {here.get(name, 'absent')} here" for name, old in
+                      sorted(record.versions.items()) if here and here.get(name) != old]
+            why = f"; versions differ: {', '.join(differ)}" if differ else ""
             notes.append(f"{path}: stale (made under fingerprint {record.fingerprint}, the study behaves as "
-                         f"{prints[run.study]} today): left out, the run will be made")
+                         f"{prints[run.study]} today{why}): left out, the run will be made")
             continue
         todo.append((run, record))
     for run, record in todo:

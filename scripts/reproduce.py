@@ -522,13 +522,15 @@ def main(argv: list[str] | None = None) -> int:
         handle.close()
     if args.restore_records:
         handle = lock(root)
-        restored, notes = run_records.restore(args.restore_records, root, runs, prints)
+        restored, notes = run_records.restore(args.restore_records, root, runs, prints,
+                                              {name: rec["versions"] for name, rec in records.items()})
         handle.close()
         print("\n".join([*notes, f"restored {restored} complete run(s) from {args.restore_records}"]))
     states = {r.key: state(root, r, prints[r.study]) for r in runs}
     if args.save_records:
-        written, unchanged = run_records.save(root, [r for r in runs if states[r.key].status == "complete"],
-                                              args.save_records)
+        complete = [r for r in runs if states[r.key].status == "complete"]
+        written, unchanged = run_records.save(root, complete, args.save_records,
+                                              {name: rec["versions"] for name, rec in records.items()})
         print(f"records of the complete runs under {args.save_records}: {written} written, {unchanged} unchanged; "
               f"{len(runs) - written - unchanged} run(s) not complete, no record")
         return 0

@@ -59,14 +59,17 @@ def test_a_partial_run_is_replaced_and_a_stale_record_is_left_out(tmp_path):
     old, new, dest = tmp_path / "old", tmp_path / "new", tmp_path / "records"
     _finish(old, RUN)
     _finish(old, OTHER, fingerprint="0000stale000")
-    run_records.save(old, [RUN, OTHER], dest)
+    run_records.save(old, [RUN, OTHER], dest, {"study_a": {"numpy": "2.4.6", "torch": "2.13.0"}})
     partial = run_dir(new, RUN)
     (partial / "checkpoints" / "epoch_000").mkdir(parents=True)
     (partial / "metrics.jsonl").write_text('{"step": 1}\n')
     assert state(new, RUN, PRINTS["study_a"]).status == "start"
-    restored, notes = run_records.restore(dest, new, [RUN, OTHER], PRINTS)
+    restored, notes = run_records.restore(dest, new, [RUN, OTHER], PRINTS,
+                                          {"study_a": {"numpy": "2.4.7", "torch": "2.13.0"}})
     assert restored == 1
     assert len(notes) == 1 and "stale" in notes[0] and "0000stale000" in notes[0] and "abc123abc123" in notes[0]
+    assert "versions differ: numpy 2.4.6 there, 2.4.7 here)" in notes[0]
+    assert run_records.load(run_records.record_file(dest, RUN)).versions == {"numpy": "2.4.6", "torch": "2.13.0"}
     assert not (partial / "checkpoints").exists()
     assert (partial / "metrics.jsonl").read_text() == (run_dir(old, RUN) / "metrics.jsonl").read_text()
     assert not run_dir(new, OTHER).exists()
@@ -85,6 +88,7 @@ def _good(run=RUN):
     (lambda r: r["files"].update({"a": {"base64": "***"}}), "file 'a': not valid base64"),
     (lambda r: r["files"].update({"a": {"text": "x", "base64": ""}}), "needs exactly one of 'text' or 'base64'"),
     (lambda r: r.pop("done"), "needs a string 'key', a 'done' object"),
+    (lambda r: r.update(versions={"numpy": 2}), "'versions' must map package names to version strings"),
     (lambda r: r.update(key=OTHER.key), "holds run 'study_a__1__agents-2', but its name is that of run"),
 ])
 def test_a_bad_record_is_named_in_one_line_and_no_run_is_written(tmp_path, change, message):
