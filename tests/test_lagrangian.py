@@ -260,6 +260,30 @@ def test_indicator_cost_and_failure_charge(tmp_path):
     assert bool((data["cost"][:size][~failed] <= 1).all())
 
 
+def test_an_absorbing_failure_adds_its_discounted_cost_to_the_replay_only(tmp_path):
+    """algo.failure_absorbing: a failure's replayed cost adds cost_gamma / (1 - cost_gamma) (99 at 0.99), so
+    the cost critic's target there is the cost of violating on every later step; the episode sums the
+    multiplier reads are those of the plain charge, step for step."""
+    over = ["algo=iddpg_lag", "algo.cost=indicator", "algo.failure_cost=2", "algo.lambda_lr=0.05"]
+    plain, plain_records = tiny_run(tmp_path / "plain", *over, "train.epochs=1")
+    trainer, records = tiny_run(tmp_path / "absorbing", *over, "algo.failure_absorbing=true", "train.epochs=1")
+    assert trainer.agents.settings.absorbing_cost == pytest.approx(99.0)
+    data, size = trainer.buffer.data, len(trainer.buffer)
+    failed = data["terminated"][:size]
+    assert failed.any()
+    before = plain.buffer.data["cost"][:size]
+    # the runs' transitions are the same where no update has acted yet: the random warm-up
+    # (algo.start_steps=40 transitions); after it the cost critics differ, and so may the actors
+    warm = slice(0, 40)
+    torch.testing.assert_close(data["cost"][warm], before[warm] + 99.0 * data["terminated"][warm])
+    assert bool((data["cost"][:size][failed] >= 99.0 + 2.0).all())
+    assert bool((data["cost"][:size][~failed] <= 1).all())
+    episode = [r["train/episode_cost/agent_0"] for r in records if "train/episode_cost/agent_0" in r]
+    assert episode and max(episode) < 25 + 2  # an episode of at most 25 steps: indicator sum + failure_cost
+    with pytest.raises(ValueError, match="algo.failure_absorbing must be true or false, got 'yes'"):
+        DDPGSettings(failure_absorbing="yes")
+
+
 def test_algo_presets_name_their_limit():
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=["algo=maddpg_lag", "algo.cost_limit=1"])

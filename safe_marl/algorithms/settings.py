@@ -66,6 +66,11 @@ class DDPGSettings:
         failure_cost: a terminal cost added to each agent's cost on the step of a hard failure (0: none). The
             cost critic bootstraps 0 after a failure, and an episode cut short accrues no more cost, so without
             it ending an episode early looks cheap to the cost critic and to the episode budget alike.
+        failure_absorbing: the cost critic treats a hard failure as an absorbing state that violates on every
+            step after it: on a failure's step the replayed cost also adds ``cost_gamma / (1 - cost_gamma)``, the
+            discounted cost of that state, where the critic bootstraps 0. Where violations are so frequent that a
+            short failing episode costs less than a long one, ``failure_cost`` alone leaves failing the cheapest
+            policy; this does not. The episode sums that the multiplier reads keep ``failure_cost`` only.
         cost_gamma: the cost critic's discount.
         cost_loss_function: the cost critic's loss (``l2`` or ``smooth_l1``); ``None``: the reward critic's
             ``loss_function``. Smooth L1's unit threshold clips the gradient of cost targets far above 1.
@@ -109,6 +114,7 @@ class DDPGSettings:
     lagrangian: bool = False
     cost: str = "violations"
     failure_cost: float = 0.0
+    failure_absorbing: bool = False
     cost_gamma: float = 0.99
     cost_loss_function: str | None = None
     cost_limit: float = 7.5
@@ -126,6 +132,7 @@ class DDPGSettings:
         require_flag("algo.centralised", self.centralised)
         require_flag("algo.lagrangian", self.lagrangian)
         require_flag("algo.lambda_normalise", self.lambda_normalise)
+        require_flag("algo.failure_absorbing", self.failure_absorbing)
         for name in ("actor_hidden", "critic_hidden"):
             set_(name, require_sizes(f"algo.{name}", getattr(self, name)))
         for name, minimum in (("critic_obs_hidden", 1), ("critic_act_hidden", 1), ("batch_size", 1),
@@ -158,6 +165,12 @@ class DDPGSettings:
         if self.centralised and self.replay == "per_agent":
             raise ValueError("algo.replay='per_agent' needs algo.centralised=false: MADDPG's critic reads every "
                              "agent's part of one joint transition; use algo.replay='shared'")
+
+    @property
+    def absorbing_cost(self) -> float:
+        """The replayed cost a hard failure adds under ``failure_absorbing`` (else 0): ``cost_gamma / (1 -
+        cost_gamma)``, the discounted cost of violating on every step after the failure."""
+        return self.cost_gamma / (1.0 - self.cost_gamma) if self.failure_absorbing else 0.0
 
     @property
     def cost_loss(self) -> str:

@@ -14,9 +14,9 @@ from pathlib import Path
 from safe_marl import diskio
 
 # The Lagrangian baseline's switches and the study's logging (issue 32), at the value every run before them had.
-ISSUE_32_SETTINGS = {"algo.failure_cost": 0.0, "algo.cost_loss_function": None, "algo.lambda_normalise": False,
-                     "algo.lambda_every": None, "algo.lambda_window": None, "algo.lambda_warmup": 0,
-                     "train.eval_noisy": False, "train.cost_units": False}
+ISSUE_32_SETTINGS = {"algo.failure_cost": 0.0, "algo.failure_absorbing": False, "algo.cost_loss_function": None,
+                     "algo.lambda_normalise": False, "algo.lambda_every": None, "algo.lambda_window": None,
+                     "algo.lambda_warmup": 0, "train.eval_noisy": False, "train.cost_units": False}
 # Settings a resumed run may change; every other recorded setting must equal the checkpoint's.
 RESUME_MAY_CHANGE = ("train.epochs", "train.checkpoint_every", "train.keep_checkpoints", "train.log_every", "device",
                      "threads", "update_threads", "progress", "logger", "study", "resume")

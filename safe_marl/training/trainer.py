@@ -209,6 +209,12 @@ class Trainer:
             cost = cost + hp.failure_cost * step.agent_terminated
         return cost
 
+    def _replayed(self, step: Step, cost: torch.Tensor | None) -> torch.Tensor | None:
+        """The cost the replay stores ``(B, N, 1)``: ``cost``, plus the absorbing failure's discounted cost on a
+        hard failure's step under ``failure_absorbing`` (the episode sums keep ``cost``)."""
+        charge = self.agents.settings.absorbing_cost
+        return cost if cost is None or not charge else cost + charge * step.agent_terminated
+
     # -------------------------------------------------------------------------------------------- metrics
     def _record(self, step: Step, returns, lengths, episode_cost, losses) -> None:
         w = self._window  # references only: the reductions run once per record in _flush
@@ -329,7 +335,7 @@ class Trainer:
                 frames = step.observation.shape[0]
                 self.counters["frames"] += frames
                 cost = self._cost(step) if self.lagrangian else None  # computed once: replay and episode sums
-                self._store(step, cost)
+                self._store(step, self._replayed(step, cost))
                 cost = step.cost if cost is None else cost
                 returns, lengths, episode_cost = self.tracker.step(step.reward.squeeze(-1), step.done.squeeze(-1),
                                                                    cost.squeeze(-1), any_done=step.ended)
