@@ -5,6 +5,7 @@
     python scripts/reproduce.py --only baselines_two baselines   # the Lagrangian baselines (80 runs)
     python scripts/reproduce.py --only baselines_probe baselines_grid   # the fair baseline's tuning (28 runs)
     python scripts/reproduce.py --only baselines_v2   # its study (80 runs, about 7 h on 2 cores)
+    python scripts/reproduce.py --only baselines_v2_absorbing   # its post-hoc arm (20 runs, about 2 h)
     python scripts/reproduce.py --plan                # what would run, what is done, the CPU floor; runs nothing
     python scripts/reproduce.py --set train.epochs=1 --set train.steps_per_epoch=300   # a shortened protocol
 
@@ -92,6 +93,8 @@ STUDIES = (
     Study("baselines_grid", "baselines_grid"),
     # its study on fresh seeds, with the grid's frozen winner
     Study("baselines_v2", "baselines_v2"),
+    # its post-hoc arm: the Lagrangian learners with an absorbing failure (added after the study's first seed)
+    Study("baselines_v2_absorbing", "baselines_v2_absorbing"),
 )
 
 
@@ -116,7 +119,8 @@ REPORTS = (
     Report("vmas_report.py", ("vmas_navigation",), ".", "docs/results/vmas_notes.md"),
     Report("baselines_tuning_report.py", ("baselines_probe", "baselines_grid"), ".",
            "docs/results/baselines_tuning_notes.md"),
-    Report("fair_baselines_report.py", ("baselines_v2",), ".", "docs/results/baselines_notes.md"),
+    Report("fair_baselines_report.py", ("baselines_v2", "baselines_v2_absorbing"), ".",
+           "docs/results/baselines_notes.md"),
 )
 
 

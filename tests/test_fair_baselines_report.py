@@ -115,6 +115,9 @@ def test_the_tuning_and_study_pages_are_written_with_their_figures(tmp_path):
     study += [make_run([0.0] * 20, lagrangian=False, safety="joint", signal_model="analytic", study="baselines_v2",
                        seed=s, path=tmp_path / f"j{s}") for s in range(5)]
     assert label(study[0]) == "IDDPG-Lag (d=7.5)" and label(study[-1]) == "Joint, analytic (prior knowledge)"
+    absorbing = make_run([5.0] * 20, study="baselines_v2_absorbing", centralised=True, path=tmp_path / "a0")
+    absorbing.info["config"]["algo"]["failure_absorbing"] = True
+    assert label(absorbing) == "MADDPG-Lag (d=7.5, absorbing)"
     x = numbers(study[0])
     assert x.late[7.5] == 5.0 and x.eval_cost[7.5] == pytest.approx(3.0 + 7.5 * 0.05) and x.pretrain == 0.0
     page = write_study_report(tmp_path / "out" / "baselines.md", study, [], "cmd")

@@ -41,9 +41,10 @@ def test_every_study_expands_to_its_committed_sweep_and_reused_runs_are_the_same
     assert counts == {"thesis_single": 10, "thesis_two": 15, "thesis_code_single": 20, "thesis_code_two": 30,
                       "ablation_two": 135, "ablation_two_reverse": 135, "converged_two": 6 + 5,
                       "joint_two": 10 + 10, "scaling": 30, "baselines_two": 35 + 5, "baselines": 40,
-                      "vmas_navigation": 25, "baselines_probe": 4, "baselines_grid": 24, "baselines_v2": 80}
+                      "vmas_navigation": 25, "baselines_probe": 4, "baselines_grid": 24, "baselines_v2": 80,
+                      "baselines_v2_absorbing": 20}
     # each run once, reused ones not again
-    assert len(runs) == len({r.key for r in runs}) == 391 + 75 + 25 + 4 + 24 + 80
+    assert len(runs) == len({r.key for r in runs}) == 391 + 75 + 25 + 4 + 24 + 80 + 20
     by_key = {r.key: r for r in runs}
     # a reused run is exactly what the borrowing study's own sweep would have run
     for study in reproduce.STUDIES:

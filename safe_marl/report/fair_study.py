@@ -28,15 +28,18 @@ from safe_marl.report.walltime import load_line  # noqa: E402
 
 LIMITS = (7.5, 1.0)  # the study's two limits: every method is measured against both
 PRIOR = "Joint, analytic (prior knowledge)"
-ORDER = ("Unsafe", "IDDPG-Lag (d=7.5)", "IDDPG-Lag (d=1)", "MADDPG-Lag (d=7.5)", "MADDPG-Lag (d=1)",
-         "RSGSM (converged)", "Joint, learned (converged)", PRIOR)
+ORDER = ("Unsafe", "IDDPG-Lag (d=7.5)", "IDDPG-Lag (d=1)", "IDDPG-Lag (d=7.5, absorbing)", "MADDPG-Lag (d=7.5)",
+         "MADDPG-Lag (d=1)", "MADDPG-Lag (d=7.5, absorbing)", "RSGSM (converged)", "Joint, learned (converged)", PRIOR)
 
 
 def label(run: Run) -> str:
-    """The page's name of a run's setting: ``IDDPG-Lag (d=7.5)``, ``RSGSM (converged)``, ``Unsafe``, ..."""
+    """The page's name of a run's setting: ``IDDPG-Lag (d=7.5)``, ``IDDPG-Lag (d=7.5, absorbing)`` (the
+    post-hoc arm's absorbing failure), ``RSGSM (converged)``, ``Unsafe``, ..."""
+    config = run.info.get("config") or {}
     if is_lagrangian(run):
-        return f"{learner_name(run)} (d={cost_limit(run):g})"
-    safety = (run.info.get("config") or {}).get("safety") or {}
+        absorbing = ", absorbing" if (config.get("algo") or {}).get("failure_absorbing") else ""
+        return f"{learner_name(run)} (d={cost_limit(run):g}{absorbing})"
+    safety = config.get("safety") or {}
     if run.setting == "none":
         return "Unsafe"
     if safety.get("signal_model") == "analytic":
