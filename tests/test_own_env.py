@@ -57,28 +57,33 @@ def test_an_env_from_a_config_folder_of_ones_own_trains_checkpoints_and_resumes(
 
 
 @pytest.mark.slow
-def test_on_a_three_d_env_the_layers_cut_failures_and_the_joint_layer_violations(tmp_path):
-    """Safety layers on an env that is not the arena, the same seeds as the unsafe runs.
+def test_on_a_three_d_env_the_layers_cut_failures_and_with_a_margin_violations(tmp_path):
+    """Safety layers on an env that is not the arena (A = 3), the same seeds as the unsafe runs.
 
-    What holds here (two seeds): every layer leaves the box fewer times than the unsafe learner, and the joint
-    layer also violates fewer signals by depth. RSGSM does not cut violations on this env: it keeps agents alive
-    (they no longer leave the box, which resets them to safe starts), but its rival-blind model cannot see the
-    rival's share of a separation row, so more of their steps graze one (docs/howto/own_env.md). Aiming inside the
-    rows (``safety.margin=0.01``) removes most of RSGSM's shallow violations (a model exact to first order puts a
-    corrected action on ``c = 0``, where its error decides the sign), not the deep ones.
+    At their own margins every layer leaves the box fewer times than the unsafe learner, and the joint layer also
+    violates fewer signals by depth; but both violate more signals than the unsafe learner by count. They keep the
+    agents alive (no longer reset to safe starts), and a correction puts an action on ``c = 0``, where the model's
+    error decides the sign; RSGSM's rival-blind model also misses the rival's share of a separation row.
+    Aiming inside the rows by a rival's reach in one step (``safety.margin = dt x bound = 0.05``) covers both:
+    then both layers violate fewer signals than the unsafe learner. Measured, seeds 0-3 (violations, none /
+    RSGSM / joint): 193/0/0, 303/0/0, 198/73/0, 310/4/0; at their own margins 193/773/402 and 303/868/182 (seeds
+    0, 1). docs/howto/own_env.md holds the table.
     """
+    reach = "safety.margin=0.05"  # dt (0.05) x the action bound (1): a rival's largest step along one axis
     for seed in ("0", "1"):
         totals = {}
         for name, safety in (("none", ["safety=none"]), ("rsgsm", ["safety=rsgsm"]), ("joint", ["safety=joint"]),
-                             ("rsgsm_margin", ["safety=rsgsm", "safety.margin=0.01"])):
+                             ("rsgsm_margin", ["safety=rsgsm", reach]), ("joint_margin", ["safety=joint", reach])):
             run = tmp_path / f"{name}_{seed}"
             made = _train(run, *safety, "agents=2", f"seed={seed}", *TINY)
             assert made.returncode == 0, made.stderr[-3000:]
             totals[name] = _totals(run)
-        assert totals["rsgsm"]["failures"] < totals["none"]["failures"], totals
-        assert totals["joint"]["failures"] < totals["none"]["failures"], totals
+        for layer in ("rsgsm", "joint", "rsgsm_margin", "joint_margin"):
+            assert totals[layer]["failures"] < totals["none"]["failures"], (layer, totals)
         assert totals["joint"]["deep"] < 0.1 * totals["none"]["deep"], totals
-        assert totals["rsgsm_margin"]["violations"] < 0.7 * totals["rsgsm"]["violations"], totals
+        for layer in ("rsgsm_margin", "joint_margin"):
+            assert totals[layer]["violations"] < 0.5 * totals["none"]["violations"], (layer, totals)
+            assert totals[layer]["violations"] < 0.5 * totals[layer.removesuffix("_margin")]["violations"], totals
 
 
 def test_the_torchrl_path_draws_start_actions_of_the_envs_size(tmp_path):
