@@ -12,7 +12,7 @@ import pytest
 from safe_marl.report.baselines_tuning import write_tuning_report
 from safe_marl.report.fair_baselines import (GridCell, charged_cost, grid_cells, late_cost, meets, select,
                                              stays_under, study_horizon)
-from safe_marl.report.fair_study import label, numbers, write_study_report
+from safe_marl.report.fair_study import Numbers, first_page_claims, label, numbers, write_study_report
 from safe_marl.report.runs import Run
 
 
@@ -130,3 +130,28 @@ def test_the_tuning_and_study_pages_are_written_with_their_figures(tmp_path):
     for name in ("cumulative_failures", "episode_cost", "lambda"):
         assert (tmp_path / "out" / "figures" / f"baselines_v2_{name}.png").is_file()
     assert np.isfinite(x.eval_return) and json.dumps(x.late)
+
+
+def _numbers(failures=0.0, pretrain=0.0, late=0.0, eval_return=10.0, deep=0.0) -> Numbers:
+    return Numbers(failures, failures, pretrain, {7.5: late, 1.0: late}, 0.0, 0.0, eval_return, {}, 0.0, 20.0,
+                   eval_return, {}, 0.0, 20.0, deep)
+
+
+def test_the_first_page_s_claims_are_checked_on_the_study_s_numbers():
+    table = {(2, "IDDPG-Lag (d=7.5)"): [_numbers(10.0, late=5.0, eval_return=100.0), _numbers(20.0, late=9.0)],
+             (2, "IDDPG-Lag (d=7.5, absorbing)"): [_numbers(0.0)],  # post hoc: not the first page's setting
+             (2, "Joint, learned (converged)"): [_numbers(0.0, pretrain=300.0, eval_return=5.0)] * 2,
+             (4, "IDDPG-Lag (d=7.5)"): [_numbers(100.0, late=20.0)] * 2,
+             (4, "MADDPG-Lag (d=7.5)"): [_numbers(300.0, late=20.0)] * 2}
+    text = "\n".join(first_page_claims(table))
+    assert "2 agents: 2 of 2 Lagrangian runs fail in training (10-20 by 60k, 10-20 in all); **holds**" in text
+    assert "2 agents: 1 of 2 Lagrangian runs end with a late cost at most their d; **does not hold**" in text
+    assert "4 agents: 0 of 4 Lagrangian runs end with a late cost at most their d; **holds**" in text
+    assert "in training 15 against 0, **holds**; with pre-training 15 against 300, **does not hold**" in text
+    assert "over IDDPG-Lag's: 3 at d = 7.5; **holds**" in text
+    assert ("Joint, learned (converged) fails in training in 0 of 2 runs (0-0), with pre-training in 2 (300-300). "
+            "The joint layers without a training failure: **holds**; counting pre-training: **does not hold**") in text
+    assert "2 agents (first page: higher): IQM eval return, Lagrangian 55 to 55, layers 5 to 5; **holds**" in text
+    # a claim without its settings is not called true: no layers at 4 agents, no analytic layer at all
+    assert "4 agents (first page: lower)" not in text
+    assert text.endswith("within one percentage point).* Not checked: none of its settings ran.")

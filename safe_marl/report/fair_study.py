@@ -251,6 +251,132 @@ def verdicts(table: Table) -> list[str]:
     return lines
 
 
+# ------------------------------------------------------------------------------------ the first page's claims
+FIRST_PAGE = "docs/results/baselines_v1/baselines.md"
+TURNOVER = {2: "higher", 4: "lower"}  # the first page: Lagrangian eval returns against the layers', per agent count
+
+
+def _iqm(nums: list[Numbers], field) -> float:
+    return iqm(np.array([field(x) for x in nums], dtype=float))
+
+
+def _span(values) -> str:
+    values = [v for v in values if not math.isnan(v)]
+    return "–" if not values else f"{min(values):.0f}-{max(values):.0f}"
+
+
+def _holds(ok: bool) -> str:
+    return "**holds**" if ok else "**does not hold**"
+
+
+def first_page_claims(table: Table) -> list[str]:
+    """The first baselines page's claims (``FIRST_PAGE``, the untuned learners on the thesis's 60k transitions),
+    each checked on this study's numbers, per agent count. The post-hoc absorbing arm is left out: the first page
+    had no such setting. Each line quotes the claim, gives the numbers and says whether it holds here."""
+    counts = sorted({a for a, _ in table})
+    names = lambda agents: [n for a, n in table if a == agents]  # noqa: E731
+    lag = lambda agents: [n for n in names(agents) if "-Lag" in n and "absorbing" not in n]  # noqa: E731
+    layers = lambda agents: [n for n in names(agents) if n.startswith(("RSGSM", "Joint"))]  # noqa: E731
+    runs = lambda agents, group: [x for n in group(agents) for x in table[(agents, n)]]  # noqa: E731
+    lines = [f"Each claim as the first page (`{FIRST_PAGE}`) made it, checked on this study's runs (the absorbing "
+             "arm left out). Training failures are counted by 60k transitions (the first page's horizon) and over "
+             "the whole run; 'with pre-training' adds the learned layers' random collection.", ""]
+
+    def claim(text: str, per_agents) -> None:
+        parts = [part for part in map(per_agents, counts) if part]
+        lines.append(f"- *{text}* " + (" ".join(parts) or "Not checked: none of its settings ran."))
+
+    def fail_everywhere(a):
+        xs = runs(a, lag)
+        if not xs:
+            return ""
+        failing = sum(x.failures > 0 for x in xs)
+        by_60k, in_all = _span(x.failures_thesis for x in xs), _span(x.failures for x in xs)
+        return (f"{a} agents: {failing} of {len(xs)} Lagrangian runs fail in training ({by_60k} by 60k, {in_all} "
+                f"in all); {_holds(failing == len(xs))}.")
+    claim("\"Every Lagrangian run fails during training\" (first page: 146-1670 hard failures per run with two "
+          "agents, 340-1427 with four).", fail_everywhere)
+
+    def where_layers_do_not(a):
+        if not runs(a, lag) or not runs(a, layers):
+            return ""
+        xs, ys = runs(a, lag), runs(a, layers)
+        train = (_iqm(xs, lambda x: x.failures), _iqm(ys, lambda x: x.failures))
+        total = (_iqm(xs, lambda x: x.all_failures), _iqm(ys, lambda x: x.all_failures))
+        return (f"{a} agents, IQM failures, Lagrangian against layers (read as: the layers' below): in training "
+                f"{train[0]:.0f} against {train[1]:.0f}, {_holds(train[0] > train[1])}; with pre-training "
+                f"{total[0]:.0f} against {total[1]:.0f}, {_holds(total[0] > total[1])}.")
+    claim("\"... where the safety layers do not\" (first page: layer runs 0-45 failures, IQM 0 and 3, pre-training "
+          "not counted).", where_layers_do_not)
+
+    def never_settled(a):
+        xs = [(x, _limit_of(n)) for n in lag(a) for x in table[(a, n)]]
+        if not xs:
+            return ""
+        met = sum(x.late[d] <= d for x, d in xs)
+        return (f"{a} agents: {met} of {len(xs)} Lagrangian runs end with a late cost at most their d; "
+                f"{_holds(met == 0)}.")
+    claim("\"Their episode cost was still above the limit over the last tenth of training in all 40 runs, so lambda "
+          "never settled\".", never_settled)
+
+    def twice(a):
+        ratios = []
+        for d in ("7.5", "1"):
+            pair = [table.get((a, f"{learner} (d={d})")) for learner in ("MADDPG-Lag", "IDDPG-Lag")]
+            if all(pair):
+                central, independent = (_iqm(p, lambda x: x.failures) for p in pair)
+                ratios.append((d, central / max(independent, 1.0)))
+        if a != 4 or not ratios:
+            return ""
+        said = ", ".join(f"{r:.2g} at d = {d}" for d, r in ratios)
+        ok = all(r >= 1.5 for _, r in ratios)
+        return (f"4 agents: MADDPG-Lag's IQM training failures over IDDPG-Lag's: {said}; {_holds(ok)} (read as "
+                "a ratio of at least 1.5).")
+    claim("\"With four agents MADDPG-Lag fails about twice as often as IDDPG-Lag\".", twice)
+
+    def layer_failures(a):
+        parts = []
+        for n in layers(a):
+            xs = table[(a, n)]
+            parts.append(f"{n} fails in training in {sum(x.failures > 0 for x in xs)} of {len(xs)} runs "
+                         f"({_span(x.failures for x in xs)}), with pre-training in "
+                         f"{sum(x.all_failures > 0 for x in xs)} ({_span(x.all_failures for x in xs)})")
+        joint = [x for n in layers(a) if n.startswith("Joint") for x in table[(a, n)]]
+        if not parts:
+            return ""
+        return (f"{a} agents: {'; '.join(parts)}. The joint layers without a training failure: "
+                f"{_holds(bool(joint) and all(x.failures == 0 for x in joint))}; counting pre-training: "
+                f"{_holds(bool(joint) and all(x.all_failures == 0 for x in joint))}.")
+    claim("\"RSGSM fails in 2 of 5 runs with two agents and in 5 of 5 with four; the joint layer, learned "
+          "(converged) or analytic, has 0 hard failures in all 20 of its runs\".", layer_failures)
+
+    def turnover(a):
+        if a not in TURNOVER or not lag(a) or not layers(a):
+            return ""
+        ours = [_iqm(table[(a, n)], lambda x: x.eval_return) for n in lag(a)]
+        theirs = [_iqm(table[(a, n)], lambda x: x.eval_return) for n in layers(a)]
+        ok = min(ours) > max(theirs) if TURNOVER[a] == "higher" else max(ours) < min(theirs)
+        return (f"{a} agents (first page: {TURNOVER[a]}): IQM eval return, Lagrangian {min(ours):.3g} to "
+                f"{max(ours):.3g}, layers {min(theirs):.3g} to {max(theirs):.3g}; {_holds(ok)}.")
+    claim("\"Rewards turn over with the agent count: with two agents the Lagrangian learners' last evaluations "
+          "score higher than the layers'; with four, lower\".", turnover)
+
+    def match(a):
+        learned, prior = table.get((a, "Joint, learned (converged)")), table.get((a, PRIOR))
+        if not learned or not prior:
+            return ""
+        f = (_iqm(learned, lambda x: x.failures), _iqm(prior, lambda x: x.failures))
+        deep = (_iqm(learned, lambda x: x.deep_share), _iqm(prior, lambda x: x.deep_share))
+        ret = (_iqm(learned, lambda x: x.eval_return), _iqm(prior, lambda x: x.eval_return))
+        ok = f[0] <= f[1] and abs(deep[0] - deep[1]) <= 0.01
+        return (f"{a} agents: IQM training failures {f[0]:.0f} against {f[1]:.0f}, agent-steps deeper than 1e-3 "
+                f"{_percent(deep[0])} against {_percent(deep[1])}: {_holds(ok)} on safety; eval return "
+                f"{ret[0]:.3g} against {ret[1]:.3g}.")
+    claim("\"The learned joint layer matches the analytic one once converged\" (no more hard failures, and a "
+          "share of deep violations within one percentage point).", match)
+    return lines
+
+
 def write_study_report(path: Path, runs: list[Run], left_out: list[str], command: str, notes: str = "") -> Path:
     """Write ``path`` (markdown) and its figures under ``<path's folder>/figures/``."""
     groups = cells(runs, label, ORDER)
@@ -265,6 +391,7 @@ def write_study_report(path: Path, runs: list[Run], left_out: list[str], command
         lines += [notes, ""]
     h = horizon(runs[0])
     lines += ["## Verdicts", "", *verdicts(table), "",
+              "## The first page's claims, checked", "", *first_page_claims(table), "",
               "## Per seed", "",
               f"Horizon {h:,} transitions ({h // THESIS_HORIZON}x the thesis's {THESIS_HORIZON:,}). Failures are "
               "hard failures (an agent leaving the arena), which end the episode: in training by 60k transitions "
