@@ -51,6 +51,7 @@ import tempfile
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from tqdm.auto import tqdm
@@ -238,12 +239,15 @@ def floor_line(todo: list[tuple[RunSpec, str]], model: dict, counts: dict[str, i
 
 
 # ------------------------------------------------------------------------------------------------- running
-def _die_with_parent() -> None:
-    """In the child: get SIGKILL when this command dies, however it dies (Linux), so no run outlives it."""
+def _die_with_parent(parent: int) -> None:
+    """In the child: get SIGKILL when this command (pid ``parent``) dies, however it dies (Linux), so no run
+    outlives it."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+    if os.getppid() != parent:  # the command died between the fork and the prctl: no signal will come
+        os._exit(1)
 
 
 
@@ -265,7 +269,7 @@ def launch(run: RunSpec, root: Path, status: str, fingerprint: str) -> tuple[int
     with open(log, "a", encoding="utf-8") as f:
         f.write(f"$ {shlex.join(args)}\n")
         f.flush()
-        rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, preexec_fn=_die_with_parent,
+        rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, preexec_fn=partial(_die_with_parent, os.getpid()),
                             check=False).returncode
     wall = time.perf_counter() - t0
     if rc == 0:

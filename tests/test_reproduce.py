@@ -110,8 +110,12 @@ def test_killed_and_restarted_it_finishes_every_run_once_and_writes_the_report(t
     assert root is not None, "no run finished in time"
     first.send_signal(signal.SIGKILL)
     first.wait()
-    time.sleep(1.0)
-    alive = subprocess.run(["pgrep", "-f", str(root)], capture_output=True, text=True).stdout.split()
+    # the kernel signals the runs when the command dies; on a loaded machine they may take a moment to go
+    for _ in range(50):
+        time.sleep(0.2)
+        alive = subprocess.run(["pgrep", "-f", str(root)], capture_output=True, text=True).stdout.split()
+        if not alive:
+            break
     assert not alive, "a run outlived the killed command"
     before = _records(root)
     assert 1 <= len(before) < 4
