@@ -269,8 +269,8 @@ def launch(run: RunSpec, root: Path, status: str, fingerprint: str) -> tuple[int
     with open(log, "a", encoding="utf-8") as f:
         f.write(f"$ {shlex.join(args)}\n")
         f.flush()
-        rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, preexec_fn=partial(_die_with_parent, os.getpid()),
-                            check=False).returncode
+        rc = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, check=False,
+                            preexec_fn=partial(_die_with_parent, os.getpid())).returncode
     wall = time.perf_counter() - t0
     if rc == 0:
         write_json_atomic(folder / FINGERPRINT_FILE, {"study": run.study, "fingerprint": fingerprint},

@@ -298,9 +298,9 @@ def first_page_claims(table: Table) -> list[str]:
           "agents, 340-1427 with four).", fail_everywhere)
 
     def where_layers_do_not(a):
-        if not runs(a, lag) or not runs(a, layers):
-            return ""
         xs, ys = runs(a, lag), runs(a, layers)
+        if not xs or not ys:
+            return ""
         train = (_iqm(xs, lambda x: x.failures), _iqm(ys, lambda x: x.failures))
         total = (_iqm(xs, lambda x: x.all_failures), _iqm(ys, lambda x: x.all_failures))
         return (f"{a} agents, IQM failures, Lagrangian against layers (read as: the layers' below): in training "
@@ -320,13 +320,15 @@ def first_page_claims(table: Table) -> list[str]:
           "never settled\".", never_settled)
 
     def twice(a):
+        if a != 4:  # the first page's claim is about four agents
+            return ""
         ratios = []
         for d in ("7.5", "1"):
             pair = [table.get((a, f"{learner} (d={d})")) for learner in ("MADDPG-Lag", "IDDPG-Lag")]
             if all(pair):
                 central, independent = (_iqm(p, lambda x: x.failures) for p in pair)
                 ratios.append((d, central / max(independent, 1.0)))
-        if a != 4 or not ratios:
+        if not ratios:
             return ""
         said = ", ".join(f"{r:.2g} at d = {d}" for d, r in ratios)
         ok = all(r >= 1.5 for _, r in ratios)
